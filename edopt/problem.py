@@ -1,0 +1,442 @@
+"""The validated, immutable problem model.
+
+A :class:`Problem` holds everything the centralized solver, the weight design and the
+simulator need: DGs with quadratic costs, subgrids (clusters of agents) with their
+intra-cluster digraphs, utility grids (UGs) with prices, the VPP's aggregation matrix W,
+the inter-cluster digraph among flexible agents (the paper's 𝒜) with its pinned set (B),
+the UG agents' digraph (G) with its pinned set (ℋ), the gains, the horizon, the initial
+state and a schedule of events.
+
+Everything is keyed by name and stored as read-only numpy arrays in file order, so that
+problems with 10^5–10^6 agents stay cheap to build.  Graph edges are ``(receiver, sender)``
+pairs, the paper's convention: edge (v_i1, v_i2) means information flows from i2 to i1,
+and a_{i1 i2} = 1.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Literal
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import ProblemError
+
+__all__ = [
+    "Problem",
+    "Event",
+    "Segment",
+    "WeightSpec",
+    "InitialState",
+    "WEIGHT_RULES",
+    "W_ROW_TOL",
+]
+
+#: How communication weights follow an event.
+WEIGHT_RULES = ("fixed", "redesign", "explicit")
+#: Tolerance on each row sum of W (= 1).
+W_ROW_TOL = 1e-9
+
+
+def _ro(a, dtype=float) -> np.ndarray:
+    a = np.array(a, dtype=dtype, copy=True)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True)
+class WeightSpec:
+    """How the communication weights Ω (inter-cluster) and R (UG) are obtained.
+
+    Parameters
+    ----------
+    objective : str
+        Name of a design objective (see :mod:`edopt.weights`), default ``"min-norm"``
+        (eq. (opti1)).
+    lo, hi : float or None
+        Per-edge bounds lo <= ω <= hi on the designed weights.
+    f : ndarray or None
+        Cost vector of the ``lp`` objective, one entry per edge of 𝒜 in edge order.
+    omega, R : ndarray or None
+        Explicit matrices (m × m, μ × μ); when given they are used instead of a design.
+    """
+
+    objective: str = "min-norm"
+    lo: float | None = None
+    hi: float | None = None
+    f: np.ndarray | None = None
+    omega: np.ndarray | None = None
+    R: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Event:
+    """A change of data at ``time`` [s], and how the weights follow it.
+
+    ``prices`` (μ,), ``loads`` (n,) and ``W`` (m, μ) are the *new values in force* (loads
+    already resolved from ``load_scale``/``loads`` in the file), or None when unchanged.
+    ``weights`` is one of :data:`WEIGHT_RULES`; with ``"explicit"``, ``omega``/``R`` hold
+    the matrices (a missing one is kept fixed).
+    """
+
+    time: float
+    prices: np.ndarray | None = None
+    loads: np.ndarray | None = None
+    W: np.ndarray | None = None
+    weights: Literal["fixed", "redesign", "explicit"] = "fixed"
+    omega: np.ndarray | None = None
+    R: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Segment:
+    """The data in force on ``[t_start, t_end)`` (the last segment ends at the horizon)."""
+
+    index: int
+    t_start: float
+    t_end: float
+    prices: np.ndarray
+    loads: np.ndarray
+    W: np.ndarray
+    weights: str  # rule at the segment's start: "initial" for the first segment
+    omega: np.ndarray | None = None
+    R: np.ndarray | None = None
+
+    @property
+    def target_prices(self) -> np.ndarray:
+        """The subgrids' blended prices W ρ [$/kWh] (eq. (MCc))."""
+        return self.W @ self.prices
+
+
+@dataclass(frozen=True)
+class InitialState:
+    """Initial state of the closed loop (per DG λ, χ; per subgrid P_M; per UG P_UG)."""
+
+    lam: np.ndarray
+    chi: np.ndarray
+    P_M: np.ndarray
+    P_UG: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Problem:
+    """A cluster ED problem with its communication structure (validated on construction).
+
+    Arrays are in file order: DGs grouped by subgrid, subgrids, UGs.  Construct through
+    :func:`edopt.load_problem` or :meth:`Problem.build`; the raw constructor validates too.
+    """
+
+    name: str
+    dg_names: tuple[str, ...]
+    dg_subgrid: np.ndarray  # (n,) int, subgrid index of each DG
+    alpha: np.ndarray  # (n,) [$/kW^2 h]
+    beta: np.ndarray  # (n,) [$/kWh]
+    p_min: np.ndarray  # (n,) [kW], -inf when absent
+    p_max: np.ndarray  # (n,) [kW], +inf when absent
+    load: np.ndarray  # (n,) bus load [kW] at t = 0
+    subgrid_names: tuple[str, ...]
+    flexible: np.ndarray  # (m,) int, DG index of each subgrid's flexible agent
+    intra_edges: np.ndarray  # (e, 2) int DG indices (receiver, sender)
+    ug_names: tuple[str, ...]
+    prices: np.ndarray  # (μ,) [$/kWh] at t = 0
+    W: np.ndarray  # (m, μ) at t = 0
+    flex_edges: np.ndarray  # (k, 2) int subgrid indices (receiver, sender): 𝒜
+    pinned: np.ndarray  # (m,) bool: B
+    ug_edges: np.ndarray  # (g, 2) int UG indices (receiver, sender): G
+    ug_pinned: np.ndarray  # (μ,) bool: ℋ
+    K1: float = 1.0
+    K2: float = 1.0
+    horizon: float = 1200.0
+    initial: InitialState | None = None
+    weights: WeightSpec = field(default_factory=WeightSpec)
+    events: tuple[Event, ...] = ()
+    description: str = ""
+
+    def __post_init__(self):
+        for f_, dt in (("dg_subgrid", np.int64), ("alpha", float), ("beta", float),
+                       ("p_min", float), ("p_max", float), ("load", float),
+                       ("flexible", np.int64), ("prices", float), ("W", float),
+                       ("pinned", bool), ("ug_pinned", bool)):
+            object.__setattr__(self, f_, _ro(getattr(self, f_), dt))
+        for f_ in ("intra_edges", "flex_edges", "ug_edges"):
+            object.__setattr__(self, f_, _ro(np.asarray(getattr(self, f_), np.int64).reshape(-1, 2),
+                                             np.int64))
+        issues = self.check()
+        if issues:
+            raise ProblemError(issues)
+        if self.initial is None:
+            object.__setattr__(self, "initial", self.default_initial())
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def n(self) -> int:
+        """Number of DGs (agents)."""
+        return len(self.dg_names)
+
+    @property
+    def m(self) -> int:
+        """Number of subgrids (clusters)."""
+        return len(self.subgrid_names)
+
+    @property
+    def mu(self) -> int:
+        """Number of utility grids."""
+        return len(self.ug_names)
+
+    # ------------------------------------------------------------ validation
+    def check(self) -> list[str]:
+        """Every rule the model must obey, as messages naming the field (empty if valid)."""
+        out: list[str] = []
+        n, m, mu = len(self.dg_names), len(self.subgrid_names), len(self.ug_names)
+        for label, names in (("dg", self.dg_names), ("subgrid", self.subgrid_names),
+                             ("utility_grid", self.ug_names)):
+            seen: set[str] = set()
+            for nm in names:
+                if nm in seen:
+                    out.append(f"{label} name {nm!r}: duplicate name")
+                seen.add(nm)
+        shapes = {"alpha": (self.alpha, (n,)), "beta": (self.beta, (n,)),
+                  "p_min": (self.p_min, (n,)), "p_max": (self.p_max, (n,)),
+                  "load": (self.load, (n,)), "dg_subgrid": (self.dg_subgrid, (n,)),
+                  "flexible": (self.flexible, (m,)), "prices": (self.prices, (mu,)),
+                  "W": (self.W, (m, mu)), "pinned": (self.pinned, (m,)),
+                  "ug_pinned": (self.ug_pinned, (mu,))}
+        bad_shape = False
+        for fname, (arr, shape) in shapes.items():
+            if np.shape(arr) != shape:
+                out.append(f"{fname}: expected shape {shape}, found {np.shape(arr)}")
+                bad_shape = True
+        if bad_shape:
+            return out
+        if m == 0:
+            out.append("subgrid: at least one subgrid is required")
+        if mu == 0:
+            out.append("utility_grid: at least one utility grid is required")
+        for fname in ("alpha", "beta", "load", "prices", "W"):
+            arr = getattr(self, fname)
+            if not np.all(np.isfinite(arr)):
+                out.append(f"{fname}: NaN or infinite value at index {int(np.flatnonzero(~np.isfinite(arr.ravel()))[0])}")
+        for fname in ("p_min", "p_max"):
+            if np.any(np.isnan(getattr(self, fname))):
+                out.append(f"{fname}: NaN value")
+        for i in np.flatnonzero(~(self.alpha > 0)):
+            out.append(f"dg {self.dg_names[i]!r}: alpha must be > 0 [$/kW^2h], found {float(self.alpha[i])!r}")
+        for i in np.flatnonzero(self.p_min > self.p_max):
+            out.append(f"dg {self.dg_names[i]!r}: p_min {float(self.p_min[i])!r} > p_max {float(self.p_max[i])!r}")
+        counts = np.bincount(self.dg_subgrid, minlength=m) if n else np.zeros(m, int)
+        for j in np.flatnonzero(counts == 0):
+            out.append(f"subgrid {self.subgrid_names[j]!r}: empty subgrid (no DG)")
+        if n and not np.all(np.diff(self.dg_subgrid) >= 0):
+            out.append("dg_subgrid: DGs must be grouped by subgrid in subgrid order")
+        for j in range(m):
+            f = int(self.flexible[j])
+            if not (0 <= f < n) or self.dg_subgrid[f] != j:
+                out.append(f"subgrid {self.subgrid_names[j]!r}: flexible agent must be one of its own DGs")
+        out += self._check_W(self.W, "vpp.W")
+        out += _check_edges(self.intra_edges, n, self.dg_names, "intra-cluster edge")
+        if not out and len(self.intra_edges):
+            r, s = self.intra_edges[:, 0], self.intra_edges[:, 1]
+            for k in np.flatnonzero(self.dg_subgrid[r] != self.dg_subgrid[s]):
+                out.append(f"intra-cluster edge ({self.dg_names[r[k]]!r}, {self.dg_names[s[k]]!r}): "
+                           "joins two subgrids (inter-cluster links go between flexible agents only)")
+        out += _check_edges(self.flex_edges, m, self.subgrid_names, "flexible_edges")
+        out += _check_edges(self.ug_edges, mu, self.ug_names, "ug_edges")
+        if m and not np.any(self.pinned):
+            out.append("pinned: at least one subgrid must be pinned by the VPP (B != 0)")
+        if mu and not np.any(self.ug_pinned):
+            out.append("ug_pinned: at least one UG must be pinned by the VPP (H != 0)")
+        for g in ("K1", "K2", "horizon"):
+            v = getattr(self, g)
+            if not (np.isfinite(v) and v > 0):
+                out.append(f"{g}: must be a finite number > 0, found {v!r}")
+        last = 0.0
+        for k, ev in enumerate(self.events):
+            where = f"event[{k}] (t = {ev.time!r})"
+            if not (np.isfinite(ev.time) and 0 < ev.time < self.horizon):
+                out.append(f"{where}: time must lie in (0, horizon = {self.horizon!r})")
+            elif ev.time <= last:
+                out.append(f"{where}: event times must be strictly increasing")
+            else:
+                last = ev.time
+            if ev.weights not in WEIGHT_RULES:
+                out.append(f"{where}: weights must be one of {WEIGHT_RULES}, found {ev.weights!r}")
+            if ev.prices is not None and (np.shape(ev.prices) != (mu,) or not np.all(np.isfinite(ev.prices))):
+                out.append(f"{where}: prices must be {mu} finite numbers, found {np.shape(ev.prices)}")
+            if ev.loads is not None and (np.shape(ev.loads) != (n,) or not np.all(np.isfinite(ev.loads))):
+                out.append(f"{where}: loads must be {n} finite numbers")
+            if ev.W is not None:
+                if np.shape(ev.W) != (m, mu):
+                    out.append(f"{where}: W: expected shape {(m, mu)}, found {np.shape(ev.W)}")
+                else:
+                    out += self._check_W(ev.W, f"{where}: W")
+            if ev.weights == "explicit" and ev.omega is None and ev.R is None:
+                out.append(f"{where}: weights = 'explicit' needs omega and/or R")
+            out += self._check_matrices(ev.omega, ev.R, where)
+        out += self._check_matrices(self.weights.omega, self.weights.R, "weights")
+        return out
+
+    def _check_W(self, W, label) -> list[str]:
+        out = []
+        if not np.all(np.isfinite(W)):
+            return out  # reported elsewhere
+        for j, k in zip(*np.nonzero(W < 0)):
+            out.append(f"{label}: subgrid {self.subgrid_names[j]!r}, UG {self.ug_names[k]!r}: "
+                       f"entry {float(W[j, k])!r} is negative (W must be >= 0)")
+        s = W.sum(axis=1)
+        for j in np.flatnonzero(np.abs(s - 1) > W_ROW_TOL):
+            out.append(f"{label}: subgrid {self.subgrid_names[j]!r}: W row sums to {s[j]:.12g}, "
+                       f"expected 1 (±{W_ROW_TOL:g})")
+        return out
+
+    def _check_matrices(self, omega, R, where) -> list[str]:
+        out = []
+        for nm, M, size in (("omega", omega, self.m), ("R", R, self.mu)):
+            if M is None:
+                continue
+            if np.shape(M) != (size, size):
+                out.append(f"{where}: {nm}: expected shape {(size, size)}, found {np.shape(M)}")
+            elif not np.all(np.isfinite(M)) or np.any(np.asarray(M) < 0):
+                out.append(f"{where}: {nm}: entries must be finite and >= 0")
+        return out
+
+    # ------------------------------------------------------------ derived data
+    def default_initial(self) -> InitialState:
+        """The paper's practical initial conditions (Theorem TH21).
+
+        λ_i(0) = β_i (so P_i(0) = 0), χ(0) = 0, P_M(0) = D_j − Σ_{i∈j} P_i(0) (that is,
+        P_M(0) − 𝒬ᵀΔP(0) = 0) and P_UG(0) = Wᵀ P_M(0).
+        """
+        lam = self.beta.copy()
+        return self.initial_from(lam)
+
+    def initial_from(self, lam, chi=None, P_M=None, P_UG=None) -> InitialState:
+        """Fill the missing parts of an initial state consistently with the paper's rule."""
+        lam = np.asarray(lam, float)
+        chi = np.zeros(self.n) if chi is None else np.asarray(chi, float)
+        if P_M is None:
+            P0 = (lam - self.beta) / (2 * self.alpha)
+            P_M = self.subgrid_sum(self.load - P0)
+        P_M = np.asarray(P_M, float)
+        P_UG = self.W.T @ P_M if P_UG is None else np.asarray(P_UG, float)
+        return InitialState(_ro(lam), _ro(chi), _ro(P_M), _ro(P_UG))
+
+    def subgrid_sum(self, x) -> np.ndarray:
+        """Σ over each subgrid's DGs of a per-DG vector x, i.e. 𝒬ᵀx (Definition defq)."""
+        return np.bincount(self.dg_subgrid, weights=np.asarray(x, float), minlength=self.m)
+
+    @cached_property
+    def Q(self) -> sp.csr_array:
+        """The n × m cluster indicator matrix 𝒬 (Definition defq)."""
+        return sp.csr_array((np.ones(self.n), (np.arange(self.n), self.dg_subgrid)),
+                            shape=(self.n, self.m))
+
+    @cached_property
+    def L(self) -> sp.csr_array:
+        """Block-diagonal intra-cluster Laplacian L = D − Ã (in-degree, receivers' rows)."""
+        return _laplacian(self.intra_edges, self.n)
+
+    @cached_property
+    def is_flexible(self) -> np.ndarray:
+        """(n,) bool: the diagonal of the paper's B̄ in eq. (pm2)."""
+        b = np.zeros(self.n, bool)
+        b[self.flexible] = True
+        b.setflags(write=False)
+        return b
+
+    @cached_property
+    def L_tilde(self) -> sp.csr_array:
+        """L̃: L with each flexible agent's row set to zero (eqs. (lam0), (pm2), (matr))."""
+        return _rows(self.L, ~self.is_flexible)
+
+    @cached_property
+    def B_tilde(self) -> sp.csr_array:
+        """B̃: the flexible agents' rows of L alone, so L̃ + B̃ = L (eqs. (ER1), (matr))."""
+        return _rows(self.L, self.is_flexible)
+
+    @cached_property
+    def A(self) -> sp.csr_array:
+        """Binary adjacency 𝒜 among flexible agents (m × m), a_{j1 j2} = 1 if j1 hears j2."""
+        return _adjacency(self.flex_edges, self.m)
+
+    @cached_property
+    def G(self) -> sp.csr_array:
+        """Binary adjacency G among UG agents (μ × μ)."""
+        return _adjacency(self.ug_edges, self.mu)
+
+    @cached_property
+    def cluster_balanced(self) -> np.ndarray:
+        """(m,) bool: 1ᵀ L_j = 0, the condition for the estimator's invariant (Thm TH21)."""
+        col = np.asarray(self.L.sum(axis=0)).ravel()
+        bad = np.abs(col) > 1e-12
+        return ~np.bincount(self.dg_subgrid, weights=bad.astype(float), minlength=self.m).astype(bool)
+
+    # -------------------------------------------------------------- time data
+    @cached_property
+    def segments(self) -> tuple[Segment, ...]:
+        """The data in force between events, in time order."""
+        segs = []
+        prices, loads, W = self.prices, self.load, self.W
+        rule, omega, R = "initial", self.weights.omega, self.weights.R
+        t0 = 0.0
+        for k, ev in enumerate(self.events):
+            segs.append(Segment(k, t0, ev.time, prices, loads, W, rule, omega, R))
+            prices = prices if ev.prices is None else _ro(ev.prices)
+            loads = loads if ev.loads is None else _ro(ev.loads)
+            W = W if ev.W is None else _ro(ev.W)
+            rule = ev.weights
+            omega, R = (ev.omega, ev.R) if ev.weights == "explicit" else (None, None)
+            t0 = ev.time
+        segs.append(Segment(len(self.events), t0, self.horizon, prices, loads, W, rule, omega, R))
+        return tuple(segs)
+
+    def segment_at(self, t: float) -> Segment:
+        """The segment whose data is in force at time t (an event at t is in force at t)."""
+        if not (0 <= t <= self.horizon):
+            raise ProblemError(f"--at: time {t!r} outside [0, horizon = {self.horizon!r}]")
+        seg = self.segments[0]
+        for s in self.segments:
+            if s.t_start <= t:
+                seg = s
+        return seg
+
+    def index_of(self, kind: str, name: str) -> int:
+        """Index of a named DG, subgrid or UG (kind ∈ {'dg', 'subgrid', 'ug'})."""
+        names = {"dg": self.dg_names, "subgrid": self.subgrid_names, "ug": self.ug_names}[kind]
+        try:
+            return names.index(name)
+        except ValueError:
+            raise ProblemError(f"unknown {kind} name {name!r}") from None
+
+
+def _check_edges(edges, size, names, label) -> list[str]:
+    e = np.asarray(edges)
+    if e.size == 0:
+        return []
+    if e.ndim != 2 or e.shape[1] != 2:
+        return [f"{label}: expected pairs (receiver, sender), found shape {e.shape}"]
+    out = []
+    if np.any((e < 0) | (e >= size)):
+        return [f"{label}: index out of range"]
+    for r, s in e[e[:, 0] == e[:, 1]]:
+        out.append(f"{label} ({names[r]!r}, {names[s]!r}): self-loop")
+    keys = e[:, 0].astype(np.int64) * size + e[:, 1]
+    u, c = np.unique(keys, return_counts=True)
+    for k in u[c > 1][:10]:
+        out.append(f"{label} ({names[k // size]!r}, {names[k % size]!r}): duplicate edge")
+    return out
+
+
+def _adjacency(edges, size) -> sp.csr_array:
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    return sp.csr_array((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(size, size))
+
+
+def _laplacian(edges, size) -> sp.csr_array:
+    Adj = _adjacency(edges, size)
+    deg = np.asarray(Adj.sum(axis=1)).ravel()
+    return (sp.diags_array(deg) - Adj).tocsr()
+
+
+def _rows(M: sp.csr_array, keep: np.ndarray) -> sp.csr_array:
+    return (sp.diags_array(keep.astype(float)) @ M).tocsr()

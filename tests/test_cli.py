@@ -1,0 +1,67 @@
+"""The CLI through main(argv), and once through a subprocess."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from edopt.cli import main
+
+from conftest import PAPER, ROOT
+
+CASE1 = str(PAPER / "case1.toml")
+
+
+def test_solve_json(capsys):
+    assert main(["solve", CASE1, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["status"] == "optimal" and out["solver"] == "CLARABEL"
+    np.testing.assert_allclose([s["gamma"] for s in out["subgrids"]],
+                               [0.195, 0.195, 0.585, 0.585, 0.78, 0.78, 0.39, 0.39], atol=1e-9)
+    assert [s["name"] for s in out["subgrids"]] == [f"SG{j}" for j in range(1, 9)]
+    assert len(out["dgs"]) == 32 and out["dgs"][5]["subgrid"] == "SG2"
+    assert {"stationarity", "balance", "complementarity"} <= set(out["kkt"])
+    assert [u["name"] for u in out["utility_grids"]] == ["UG1", "UG2", "UG3"]
+    np.testing.assert_allclose(sum(u["P"] for u in out["utility_grids"]),
+                               sum(s["P_M"] for s in out["subgrids"]), atol=1e-6)
+
+
+def test_solve_at_time_and_solvers(capsys):
+    assert main(["solve", str(PAPER / "case2.toml"), "--at", "500", "--solver", "osqp", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["solver"] == "OSQP"
+    np.testing.assert_allclose(out["subgrids"][0]["gamma"], 0.262, atol=1e-8)
+    assert main(["solve", CASE1, "--solver", "analytic"]) == 0
+    text = capsys.readouterr().out
+    assert "status optimal (analytic)" in text and "SG1.DG1" in text
+
+
+def test_validate(capsys):
+    assert main(["validate", str(PAPER / "case3.toml")]) == 0
+    assert "valid problem 'paper-case3'" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["solve", "missing.toml"], "missing.toml: file not found"),
+    (["solve", CASE1, "--solver", "nope"], "unknown or not installed solver 'nope'"),
+    (["solve", CASE1, "--at", "5000"], "outside [0, horizon = 1200.0]"),
+])
+def test_bad_input_exits_2(capsys, argv, needle):
+    assert main(argv) == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_usage_error_exits_2(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["solve"])
+    assert info.value.code == 2
+
+
+def test_subprocess_version_and_help():
+    r = subprocess.run([sys.executable, "-m", "edopt", "--version"], capture_output=True,
+                       text=True, cwd=ROOT)
+    assert r.returncode == 0 and r.stdout.startswith("edopt ")
+    r = subprocess.run([sys.executable, "-m", "edopt", "solve", "--help"], capture_output=True,
+                       text=True, cwd=ROOT)
+    assert r.returncode == 0 and "--solver" in r.stdout
