@@ -4,6 +4,7 @@ from .io import load_problem, parse_problem
 from .problem import Event, Problem, Segment, WeightSpec
 from .centralized import (DispatchResult, analytic_optimum, build_model, kkt_residuals,
                           solve_centralized)
+from .weights import Certificate, WeightDesign, certify, design_graph, design_weights, spectral_radius
 
 __version__ = "0.1.0"
 
@@ -11,4 +12,5 @@ __all__ = [
     "__version__", "EdoptError", "ProblemError", "OptionError", "SolverError", "DesignError",
     "load_problem", "parse_problem", "Problem", "Event", "Segment", "WeightSpec",
     "DispatchResult", "solve_centralized", "analytic_optimum", "build_model", "kkt_residuals",
+    "Certificate", "WeightDesign", "design_weights", "design_graph", "certify", "spectral_radius",
 ]

@@ -42,8 +42,76 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-_EXTRA_PARSERS: list = []
+def _add_weights(sub):
+    w = sub.add_parser("weights", help="design the communication weights Ω and R (Lemma lemwt)")
+    w.add_argument("file")
+    w.add_argument("--objective", default=None,
+                   help="min-norm (default), lp, min-total, min-max, prior, max-min")
+    w.add_argument("--lo", type=float, default=None, help="lower bound on every edge weight")
+    w.add_argument("--hi", type=float, default=None, help="upper bound on every edge weight")
+    w.add_argument("--at", type=float, default=0.0, metavar="T", help="data in force at T [s]")
+    w.add_argument("--method", choices=("closed-form", "cvxpy"), default="closed-form",
+                   help="closed form (fast path, default) or the LP/QP in cvxpy")
+    w.add_argument("--solver", default=None, help="cvxpy solver with --method cvxpy "
+                   "(CLARABEL default; OSQP for QPs, HIGHS for LPs)")
+    w.add_argument("--compare", action="store_true", help="one row per objective")
+    w.add_argument("--json", action="store_true", help="one JSON object on stdout")
+
+
+_EXTRA_PARSERS: list = [_add_weights]
 _COMMANDS: dict = {}
+
+
+def _fmt(x, spec=".3g"):
+    return "-" if x is None else format(x, spec)
+
+
+def _cmd_weights(args) -> int:
+    from .weights import OBJECTIVES, design_weights
+
+    p = load_problem(args.file)
+    opts = dict(t=args.at, lo=args.lo, hi=args.hi, method=args.method, solver=args.solver)
+    if args.compare:
+        rows = []
+        for obj in OBJECTIVES:
+            if obj == "lp" and p.weights.f is None:
+                continue  # needs the file's cost vector
+            d = design_weights(p, objective=obj, **opts)
+            rows.append((obj, d))
+        if args.json:
+            print(dumps([d.to_dict() for _, d in rows]))
+            return 0
+        head = (f"{'objective':<10}{'total':>9}{'largest':>9}{'smallest':>10}{'edges':>8}"
+                f"{'residual':>10}{'Hurwitz':>9}{'rate':>8}{'time [ms]':>11}  certificate")
+        print(f"{p.name}: Ω on 𝒜 ({p.m} agents, {len(p.flex_edges)} edges), data at t = {args.at:g} s")
+        print(head)
+        for obj, d in rows:
+            c = d.omega.certificate
+            print(f"{obj:<10}{c.total_weight:>9.4f}{c.max_weight:>9.4f}{c.min_weight:>10.4f}"
+                  f"{c.edges_used:>4}/{c.edges:<3}{c.residual:>10.1e}{str(c.hurwitz):>9}"
+                  f"{_fmt(c.rate, '.4f'):>8}{d.omega.solve_time * 1e3:>11.3f}  "
+                  f"{'ok' if c.ok else 'FAILS'}")
+        return 0  # a comparison table: FAILS rows are findings, not errors
+    d = design_weights(p, objective=args.objective, **opts)
+    if args.json:
+        print(dumps(d.to_dict()))
+        return 0 if d.omega.certificate.ok and d.R.certificate.ok else 1
+    for label, g, names in (("Ω (inter-cluster, target Wρ)", d.omega, p.subgrid_names),
+                            ("R (UG agents, target Wᵀ P_M*)", d.R, p.ug_names)):
+        c = g.certificate
+        print(f"{label}: objective {g.objective} ({g.method}), ρ = {g.rho:.10g}")
+        if len(names) <= 12:
+            M = g.weights.toarray()
+            print(" " * 10 + "".join(f"{nm:>9}" for nm in names))
+            for i, nm in enumerate(names):
+                print(f"{nm:<10}" + "".join(f"{x:>9.4f}" if x else f"{'0':>9}" for x in M[i]))
+        print(f"  certificate: {'ok' if c.ok else 'FAILS'}; min weight {c.min_weight:.4g}, "
+              f"residual {c.residual:.1e}, irreducible {c.irreducible}, reachable {c.reachable}, "
+              f"Hurwitz {c.hurwitz}, rate {_fmt(c.rate, '.4g')} 1/s")
+        print(f"  (sle): {c.equations} equations, {c.unknowns} unknowns, rank {c.rank}: "
+              f"{'determined' if c.determined else 'underdetermined'} (the paper's Remark predicts "
+              f"{'determined' if c.remark_predicts_determined else 'underdetermined'})\n")
+    return 0 if d.omega.certificate.ok and d.R.certificate.ok else 1
 
 
 def _cmd_validate(args) -> int:
@@ -97,7 +165,7 @@ def _cmd_solve(args) -> int:
     return 0
 
 
-_COMMANDS.update(validate=_cmd_validate, solve=_cmd_solve)
+_COMMANDS.update(validate=_cmd_validate, solve=_cmd_solve, weights=_cmd_weights)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -65,3 +65,33 @@ def test_subprocess_version_and_help():
     r = subprocess.run([sys.executable, "-m", "edopt", "solve", "--help"], capture_output=True,
                        text=True, cwd=ROOT)
     assert r.returncode == 0 and "--solver" in r.stdout
+
+
+def test_weights_json(capsys):
+    assert main(["weights", CASE1, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["objective"] == "min-norm"
+    assert np.array(out["omega"]).shape == (8, 8) and np.array(out["R"]).shape == (3, 3)
+    np.testing.assert_allclose(out["omega"][4][0], 5.5813, atol=5e-5)
+    np.testing.assert_allclose(out["spectral_radius"], 1.39533699, atol=1e-8)
+    c = out["certificate"]
+    assert {"min_weight", "residual", "irreducible", "hurwitz", "rate"} <= set(c)
+    assert c["irreducible"] and c["hurwitz"] and c["residual"] < 1e-12
+
+
+def test_weights_compare_table(capsys):
+    assert main(["weights", CASE1, "--compare"]) == 0
+    out = capsys.readouterr().out
+    for obj in ("min-norm", "min-total", "min-max", "prior", "max-min"):
+        assert obj in out
+    line = next(ln for ln in out.splitlines() if ln.startswith("min-total"))
+    assert "8/12" in line and "FAILS" in line  # the LP drops 4 edges: not irreducible
+
+
+def test_weights_failing_certificate_exits_1_and_bad_objective_exits_2(capsys):
+    assert main(["weights", CASE1, "--objective", "min-total", "--json"]) == 1
+    capsys.readouterr()
+    assert main(["weights", CASE1, "--objective", "nope"]) == 2
+    assert "unknown objective 'nope'" in capsys.readouterr().err
+    assert main(["weights", CASE1, "--hi", "2"]) == 2
+    assert "row 'SG5' infeasible" in capsys.readouterr().err

@@ -1,0 +1,560 @@
+"""Communication-weight design (Lemma lemwt, eqs. (sle), (opti), (opti1)) and certificates.
+
+Given a strongly connected digraph with binary adjacency 𝒜 (edges (i, j): i hears j) and
+a positive target v, find weights ω >= 0 on 𝒜's edges with (𝒜∘Ω) v = ρ(𝒜) v.  Then v is
+the Perron vector of 𝒜∘Ω with eigenvalue ρ(𝒜) (Theorem THPF), and the LFCC error dynamics
+(lame) drive λ_F to v's scaling fixed by the pinned agents: λ_F → Wρ when v = Wρ.
+
+**The scalable route.** Row i of (sle) involves only row i's edges:
+Σ_{j∈N_i} ω_ij v_j = ρ v_i.  Every objective below is separable by rows (min-max and
+max-min up to a tie-break, see :data:`OBJECTIVES`), so the design is a vectorised
+per-row closed form over the edge list, O(|E|) time and memory; the m × m² Kronecker
+matrix of the paper (kept in :mod:`edopt.lemma`) is never formed.
+
+Per row, with c_i = ρ v_i and scalar bounds lo <= ω <= hi (lo >= 0 always: the paper's
+LP (opti) states no sign constraint, but the Lemma needs ω >= 0):
+
+- ``min-norm`` (opti1): ω_ij = clip(τ_i v_j, lo, hi); without bounds
+  ω_ij = ρ v_i v_j / Σ_{k∈N_i} v_k², which equals the paper's M̂⁺ρv (eq. (Wm)).
+- ``prior``: the nearest weights to ω⁰ (default all ones): ω_ij = clip(ω⁰_ij + τ_i v_j, lo, hi).
+- ``min-max`` / ``max-min``: the uniform row ω_ij = clip(τ_i, lo, hi) (= c_i / Σ v_j
+  without bounds), which attains both the global smallest largest weight
+  max_i c_i/Σ_{N_i}v and the global largest smallest weight min_i c_i/Σ_{N_i}v.
+- ``lp`` (opti) with cost f, ``min-total`` (f = 1): a continuous knapsack per row, solved
+  greedily by the ratio f_ij / v_j: every edge at lo, the cheapest raised first.  An LP
+  optimum may leave edges at 0 and so break strong connectivity: the certificate says so.
+
+τ_i is found by bisection on the monotone row equation, then made exact by solving the
+row equation on the free edges.  Each objective is also posed in cvxpy (Clarabel by
+default; OSQP for the QPs, HiGHS for the LPs) with ``method="cvxpy"``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import breadth_first_order, connected_components
+
+from .errors import DesignError, OptionError
+from .problem import Problem
+
+__all__ = ["OBJECTIVES", "Certificate", "WeightDesign", "GraphDesign", "spectral_radius",
+           "design_graph", "certify", "design_weights", "EIG_CHECK_MAX"]
+
+#: Objective names and whether each is an LP or a QP.
+OBJECTIVES = {"min-norm": "QP", "lp": "LP", "min-total": "LP", "min-max": "LP",
+              "prior": "QP", "max-min": "LP"}
+#: An edge counts as used when its weight exceeds this fraction of the largest weight.
+USED_TOL = 1e-9
+#: Largest m for dense eigenvalue checks (Perron vector, spectral abscissa).
+EIG_CHECK_MAX = 2000
+
+
+# ------------------------------------------------------------------ spectra
+def spectral_radius(A, *, tol: float = 1e-13, max_iter: int = 100_000) -> tuple[float, np.ndarray]:
+    """ρ(𝒜) and its positive Perron vector, for a nonnegative irreducible 𝒜.
+
+    Dense eigen-decomposition for m <= :data:`EIG_CHECK_MAX`; otherwise power iteration on
+    the primitive 𝒜 + I with the Collatz–Wielandt bracket
+    min_i (𝒜x)_i/x_i <= ρ <= max_i (𝒜x)_i/x_i as a rigorous stopping rule (relative
+    width <= tol); ARPACK as a fallback.
+    """
+    A = sp.csr_array(A, dtype=float)
+    m = A.shape[0]
+    if m <= EIG_CHECK_MAX:
+        w, V = np.linalg.eig(A.toarray())
+        k = int(np.argmax(w.real))
+        x = np.abs(V[:, k].real)
+        return float(w[k].real), x / x.max()
+    x = np.ones(m)
+    for _ in range(max_iter):
+        y = A @ x
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = y / x
+        lo_, hi_ = ratio.min(), ratio.max()
+        if hi_ - lo_ <= tol * max(hi_, 1e-300):
+            return float(0.5 * (lo_ + hi_)), x / x.max()
+        x = y + x
+        x /= x.max()
+    from scipy.sparse.linalg import eigs
+    w, V = eigs(A, k=1, which="LR", tol=tol)
+    x = np.abs(V[:, 0].real)
+    return float(w[0].real), x / x.max()
+
+
+def _abscissa(S: sp.csr_array) -> float | None:
+    """Largest real part of the eigenvalues of S (dense up to EIG_CHECK_MAX, else None)."""
+    if S.shape[0] > EIG_CHECK_MAX:
+        return None
+    return float(np.max(np.linalg.eigvals(S.toarray()).real))
+
+
+# -------------------------------------------------------------- certificate
+@dataclass(frozen=True)
+class Certificate:
+    """Facts about a weight matrix, computed by edopt from the weights themselves.
+
+    ``residual`` is ‖(𝒜∘Ω)v − ρ v‖∞ / ‖ρ v‖∞.  ``irreducible``: the support of 𝒜∘Ω
+    (edges with ω > USED_TOL·max ω) is
+    strongly connected, so Perron–Frobenius makes ρ a simple eigenvalue with v its unique
+    positive eigenvector (``perron``, when also the residual is small).  ``determined``
+    compares (sle)'s counts: m equations, |E| unknowns, rank = number of rows with an edge.
+    ``abscissa`` is the spectral abscissa of (𝒜∘Ω)/ρ − I − B (error dynamics (lame)),
+    ``rate`` = K·(−abscissa); ``reachable``: every agent hears, through the support, from a
+    pinned one (the condition for the abscissa to be < 0 once the Perron condition holds).
+    """
+
+    m: int
+    edges: int
+    edges_used: int
+    min_weight: float
+    max_weight: float
+    total_weight: float
+    nonnegative: bool
+    residual: float
+    residual_abs: float
+    irreducible: bool
+    perron: bool
+    equations: int
+    unknowns: int
+    rank: int
+    determined: bool
+    remark_predicts_determined: bool
+    reachable: bool
+    abscissa: float | None
+    hurwitz: bool | None
+    rate: float | None
+    eig_rho: float | None = None  # numerical ρ(𝒜∘Ω) (m <= EIG_CHECK_MAX)
+    eig_vector_error: float | None = None  # ‖x/‖x‖∞ − v/‖v‖∞‖∞ for its Perron vector x
+    residual_tol: float = 1e-9
+
+    @property
+    def ok(self) -> bool:
+        """All that the Lemma and Theorem TH1 need: Ω >= 0, residual, irreducible, stable."""
+        return bool(self.nonnegative and self.residual <= self.residual_tol and self.perron
+                    and self.reachable and self.hurwitz is not False)
+
+    def to_dict(self) -> dict:
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d["ok"] = self.ok
+        return d
+
+
+def certify(A, weights, v, rho: float, pinned, *, K: float = 1.0,
+            residual_tol: float = 1e-9, eig_check: bool = True) -> Certificate:
+    """Certify weights on graph 𝒜 for target v with normalisation ρ and pinned set B.
+
+    Parameters
+    ----------
+    A : sparse or dense (m, m)
+        Binary adjacency (edges i hears j).
+    weights : sparse or dense (m, m)
+        Ω; only its entries on 𝒜's edges matter (𝒜∘Ω).
+    v : (m,)
+        Target Perron vector (Wρ, or the desired UG outputs for R).
+    rho : float
+        The normalisation ρ(𝒜) used by the dynamics (eq. (MC)).
+    pinned : (m,) bool
+        The diagonal of B (or ℋ).
+    K : float
+        Gain 𝒦₁ (or 𝒦₂) for the convergence rate.
+    """
+    A = sp.csr_array(A, dtype=float)
+    A.sum_duplicates()
+    rows, cols = _edges_of(A)
+    Om = sp.csr_array(weights, dtype=float)
+    w = np.asarray(Om[rows, cols]).ravel() if len(rows) else np.zeros(0)
+    return _certify_edges(A.shape[0], rows, cols, w, v, rho, pinned, K=K,
+                          residual_tol=residual_tol, eig_check=eig_check)
+
+
+def _certify_edges(m, rows, cols, w, v, rho, pinned, *, K, residual_tol, eig_check) -> Certificate:
+    """:func:`certify` on an edge list with one weight per edge (the O(|E|) path)."""
+    v = np.asarray(v, float)
+    pinned = np.asarray(pinned, bool)
+    AO = sp.csr_array((w, (rows, cols)), shape=(m, m))
+    res_vec = AO @ v - rho * v
+    res_abs = float(np.max(np.abs(res_vec), initial=0.0))
+    scale = float(np.max(np.abs(rho * v), initial=0.0)) or 1.0
+    residual = res_abs / scale
+    # an interior-point LP optimum leaves ~1e-11 on "dropped" edges: count as used only
+    # weights above 1e-9 of the largest
+    used = w > USED_TOL * max(float(np.max(w, initial=0.0)), 1e-300)
+    support = sp.csr_array((np.ones(int(used.sum())), (rows[used], cols[used])), shape=(m, m))
+    irreducible = m == 1 or connected_components(support, directed=True, connection="strong")[0] == 1
+    # information flows sender -> receiver: BFS from pinned agents on the transpose graph
+    reach = _reached_from(support.T.tocsr(), np.flatnonzero(pinned))
+    rows_with_edge = int(np.count_nonzero(np.bincount(rows, minlength=m)))
+    nonneg = bool(np.all(w >= 0))
+    S = (AO / rho - sp.eye_array(m) - sp.diags_array(pinned.astype(float))).tocsr()
+    absc = _abscissa(S) if eig_check else None
+    eig_rho = eig_err = None
+    if eig_check and m <= EIG_CHECK_MAX and len(w):
+        ev, V = np.linalg.eig(AO.toarray())
+        k = int(np.argmax(ev.real))
+        x = V[:, k].real
+        x = x / x[np.argmax(np.abs(x))]
+        eig_rho = float(ev[k].real)
+        eig_err = float(np.max(np.abs(x - v / v[np.argmax(np.abs(v))])))
+    return Certificate(
+        m=m, edges=len(rows), edges_used=int(used.sum()),
+        min_weight=float(w.min()) if len(w) else 0.0,
+        max_weight=float(w.max()) if len(w) else 0.0, total_weight=float(w.sum()),
+        nonnegative=nonneg, residual=residual, residual_abs=res_abs,
+        irreducible=bool(irreducible), perron=bool(irreducible and nonneg and residual <= residual_tol),
+        equations=m, unknowns=len(rows), rank=rows_with_edge,
+        determined=bool(rows_with_edge == m == len(rows)),
+        remark_predicts_determined=bool(len(np.unique(v)) == m),
+        reachable=bool(reach.all()), abscissa=absc,
+        hurwitz=None if absc is None else bool(absc < 0),
+        rate=None if absc is None else float(K * -absc),
+        eig_rho=eig_rho, eig_vector_error=eig_err, residual_tol=residual_tol)
+
+
+def _edges_of(A: sp.csr_array) -> tuple[np.ndarray, np.ndarray]:
+    A = sp.csr_array(A)
+    rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+    keep = A.data != 0
+    return rows[keep].astype(np.int64), A.indices[keep].astype(np.int64)
+
+
+def _reached_from(Gout: sp.csr_array, sources: np.ndarray) -> np.ndarray:
+    m = Gout.shape[0]
+    seen = np.zeros(m, bool)
+    if len(sources) == 0:
+        return seen
+    # one BFS from a virtual super-source linked to every source
+    aug = sp.vstack([sp.hstack([Gout, sp.csr_array((m, 1))]),
+                     sp.csr_array((np.ones(len(sources)), (np.zeros(len(sources), int), sources)),
+                                  shape=(1, m + 1))]).tocsr()
+    order = breadth_first_order(aug, m, directed=True, return_predecessors=False)
+    seen[order[order < m]] = True
+    return seen
+
+
+# ---------------------------------------------------------------- the design
+@dataclass(frozen=True, eq=False)
+class GraphDesign:
+    """Weights designed on one graph: Ω (csr, 𝒜's pattern), its target, ρ, certificate."""
+
+    objective: str
+    method: str  # "closed-form" or the cvxpy solver's name
+    weights: sp.csr_array
+    v: np.ndarray
+    rho: float
+    certificate: Certificate
+    solve_time: float
+    status: str = "optimal"
+
+
+class _IndexNames:
+    """Agent names for messages when none are given: the index itself (no O(m) list)."""
+
+    def __getitem__(self, i):
+        return str(int(i))
+
+
+def _check_graph(A: sp.csr_array, v: np.ndarray, names, what: str) -> None:
+    m = A.shape[0]
+    issues = []
+    if A.shape != (m, m) or v.shape != (m,):
+        raise DesignError(f"{what}: adjacency {A.shape} and target {v.shape} do not match")
+    d = A.diagonal()
+    for i in np.flatnonzero(d):
+        issues.append(f"{what}: self-loop at {names[i]!r}")
+    for i in np.flatnonzero(~(v > 0)):
+        issues.append(f"{what}: target of {names[i]!r} is {v[i]:.6g}; the Lemma needs a positive "
+                      "Perron vector (every entry > 0)")
+    if m > 1:
+        ncomp, lab = connected_components(A, directed=True, connection="strong")
+        if ncomp > 1:
+            root = int(np.flatnonzero(lab == np.bincount(lab).argmax())[0])
+            # information flows sender -> receiver, i.e. along Aᵀ
+            unreached = np.flatnonzero(~_reached_from(A.T.tocsr(), np.array([root])))
+            unheard = np.flatnonzero(~_reached_from(A.tocsr(), np.array([root])))
+
+            def listed(ix):
+                return ", ".join(repr(names[i]) for i in ix[:10]) + (" ..." if len(ix) > 10 else "")
+            parts = []
+            if len(unreached):
+                parts.append(f"cannot be reached from {names[root]!r}: {listed(unreached)}")
+            if len(unheard):
+                parts.append(f"cannot reach {names[root]!r}: {listed(unheard)}")
+            issues.append(f"{what}: graph is not strongly connected ({ncomp} strong components; "
+                          f"the Lemma needs an irreducible 𝒜); agents that " + "; agents that ".join(parts))
+    if issues:
+        raise DesignError("; ".join(issues))
+
+
+def _row_bounds(rows, m, lo, hi, v_cols, c, names, what):
+    """Feasibility of each row Σ ω_j v_j = c_i under lo <= ω <= hi (lo >= 0)."""
+    low = np.bincount(rows, weights=lo * v_cols, minlength=m)
+    high = np.bincount(rows, weights=hi * v_cols, minlength=m) if np.isfinite(hi) else np.full(m, np.inf)
+    bad_lo = np.flatnonzero(low > c * (1 + 1e-12))
+    bad_hi = np.flatnonzero(high < c * (1 - 1e-12))
+    issues = [f"{what}: row {names[i]!r} infeasible: lo·Σ_j v_j = {low[i]:.6g} > ρ·v_i = {c[i]:.6g}"
+              for i in bad_lo[:10]]
+    issues += [f"{what}: row {names[i]!r} infeasible: hi·Σ_j v_j = {high[i]:.6g} < ρ·v_i = {c[i]:.6g}"
+               for i in bad_hi[:10]]
+    if issues:
+        raise DesignError("; ".join(issues))
+
+
+def _waterfill(rows, m, a, b, v_cols, c, lo, hi, iters: int = 80) -> np.ndarray:
+    """Per row, ω_j = clip(a_j + τ_i b_j, lo, hi) with Σ_j v_j ω_j = c_i (b > 0).
+
+    Bisection on τ_i (the row sum is nondecreasing in τ), then τ_i exact from the free set.
+    """
+    def rowsum(tau):
+        return np.bincount(rows, weights=v_cols * np.clip(a + tau[rows] * b, lo, hi), minlength=m)
+
+    # bracket: at τ where every a + τ b <= lo the sum is at its minimum, >= hi at maximum
+    span = np.max(np.abs(a), initial=0) + max(lo, 0) + (hi if np.isfinite(hi) else 0) + \
+        float(np.max(c, initial=0)) / max(float(np.min(v_cols, initial=1)), 1e-300)
+    bmin = float(np.min(b, initial=1.0))
+    tlo = np.full(m, -span / bmin - 1.0)
+    thi = np.full(m, span / bmin + 1.0)
+    for _ in range(iters):
+        mid = 0.5 * (tlo + thi)
+        big = rowsum(mid) > c
+        thi = np.where(big, mid, thi)
+        tlo = np.where(big, tlo, mid)
+    tau = 0.5 * (tlo + thi)
+    x = a + tau[rows] * b
+    free = (x > lo) & (x < hi)
+    clamped = np.clip(x, lo, hi)
+    fixed_sum = np.bincount(rows, weights=np.where(free, 0.0, v_cols * clamped), minlength=m)
+    free_a = np.bincount(rows, weights=np.where(free, v_cols * a, 0.0), minlength=m)
+    free_b = np.bincount(rows, weights=np.where(free, v_cols * b, 0.0), minlength=m)
+    has = free_b > 0
+    tau = np.where(has, (c - fixed_sum - free_a) / np.where(has, free_b, 1.0), tau)
+    return np.where(free, a + tau[rows] * b, clamped)
+
+
+def _greedy_lp(rows, m, f, v_cols, c, lo, hi) -> np.ndarray:
+    """Per row min Σ f_j ω_j s.t. Σ v_j ω_j = c_i, lo <= ω <= hi: fill by ratio f_j/v_j.
+
+    Every edge starts at lo; the remaining c_i − lo·Σ v_j is poured into the row's edges
+    cheapest ratio first, each up to hi (a continuous knapsack; optimal by exchange).
+    """
+    w = np.full(len(rows), float(lo))
+    need = c - np.bincount(rows, weights=lo * v_cols, minlength=m)
+    order = np.lexsort((f / v_cols, rows))  # by row, then cheapest ratio first
+    r, vv = rows[order], v_cols[order]
+    counts = np.bincount(r, minlength=m)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])  # sorted position of each row's first edge
+    take = np.zeros(len(r))
+    if not np.isfinite(hi):
+        has = counts > 0
+        take[first[has]] = need[has]  # the cheapest edge takes it all
+    else:
+        cap = (hi - lo) * vv
+        cs = np.cumsum(cap)
+        before = cs - cap - (cs - cap)[first[r]]  # capacity of cheaper edges in the same row
+        take = np.clip(need[r] - before, 0.0, cap)
+    w[order] += take / vv
+    return w
+
+
+def design_graph(A, v, *, rho: float | None = None, objective: str = "min-norm",
+                 lo: float | None = None, hi: float | None = None, f=None, prior=None,
+                 method: str = "closed-form", solver: str | None = None, names=None,
+                 pinned=None, K: float = 1.0, what: str = "omega",
+                 eig_check: bool = True) -> GraphDesign:
+    """Design weights on one graph (𝒜 for Ω, or G for R) for target v.
+
+    Parameters
+    ----------
+    A : (m, m) sparse or dense binary adjacency; edge (i, j) means i hears j.
+    v : (m,) positive target.
+    rho : ρ(𝒜); computed by :func:`spectral_radius` when None.
+    objective : one of :data:`OBJECTIVES`.
+    lo, hi : per-edge bounds (lo defaults to 0: Ω >= 0 is always enforced).
+    f : cost per edge for ``lp`` (edge order: row-major, as ``A``'s CSR pattern).
+    prior : (m, m) or per-edge weights for ``prior`` (default all ones).
+    method : ``closed-form`` (default, O(|E|)) or ``cvxpy``.
+    solver : cvxpy solver for ``method="cvxpy"`` (default CLARABEL).
+    pinned : (m,) bool pinned set for the certificate (default: agent 0).
+    """
+    if objective not in OBJECTIVES:
+        raise OptionError(f"--objective: unknown objective {objective!r}; "
+                          f"choose one of {', '.join(OBJECTIVES)}")
+    if method not in ("closed-form", "cvxpy"):
+        raise OptionError(f"method must be 'closed-form' or 'cvxpy', found {method!r}")
+    A = sp.csr_array(A, dtype=float)
+    A.sum_duplicates()
+    A.sort_indices()
+    m = A.shape[0]
+    v = np.asarray(v, float)
+    names = names if names is not None else _IndexNames()
+    _check_graph(A, v, names, what)
+    lo_ = 0.0 if lo is None else float(lo)
+    hi_ = np.inf if hi is None else float(hi)
+    if lo_ < 0:
+        raise OptionError(f"--lo: must be >= 0 (the Lemma needs Ω >= 0), found {lo_!r}")
+    if hi_ < lo_:
+        raise OptionError(f"--hi {hi_!r} < --lo {lo_!r}")
+    if rho is None:
+        rho = spectral_radius(A)[0]
+    rows, cols = _edges_of(A)
+    v_cols = v[cols]
+    c = rho * v
+    _row_bounds(rows, m, lo_, hi_, v_cols, c, names, what)
+    if f is not None:
+        f = np.asarray(f, float)
+        if f.shape != (len(rows),):
+            raise OptionError(f"f: expected one cost per edge ({len(rows)}), found shape {f.shape}")
+    elif objective == "lp":
+        raise OptionError("objective 'lp' needs a cost vector f (one entry per edge)")
+    if objective == "prior":
+        if prior is None:
+            w0 = np.ones(len(rows))
+        else:
+            pr = np.asarray(prior.toarray() if sp.issparse(prior) else prior, float)
+            w0 = pr[rows, cols] if pr.ndim == 2 else pr
+            if w0.shape != (len(rows),):
+                raise OptionError(f"prior: expected (m, m) or one weight per edge, found {pr.shape}")
+    t0 = time.perf_counter()
+    status = "optimal"
+    if method == "closed-form":
+        used = "closed-form"
+        if objective == "min-norm" and lo_ == 0 and not np.isfinite(hi_):
+            den_ = np.bincount(rows, weights=v_cols**2, minlength=m)
+            w = c[rows] * v_cols / den_[rows]
+        elif objective == "min-norm":
+            w = _waterfill(rows, m, np.zeros(len(rows)), v_cols, v_cols, c, lo_, hi_)
+        elif objective == "prior":
+            w = _waterfill(rows, m, w0, v_cols, v_cols, c, lo_, hi_)
+        elif objective in ("min-max", "max-min"):
+            w = _waterfill(rows, m, np.zeros(len(rows)), np.ones(len(rows)), v_cols, c, lo_, hi_)
+        else:
+            w = _greedy_lp(rows, m, np.ones(len(rows)) if f is None else f, v_cols, c, lo_, hi_)
+    else:
+        w, status, used = _cvxpy_design(rows, cols, m, v_cols, c, objective, lo_, hi_,
+                                        f, w0 if objective == "prior" else None, solver)
+    dt = time.perf_counter() - t0
+    Om = sp.csr_array((w, (rows, cols)), shape=(m, m))
+    if pinned is None:
+        pinned = np.zeros(m, bool)
+        pinned[0] = True
+    cert = _certify_edges(m, rows, cols, w, v, rho, pinned, K=K, residual_tol=1e-9,
+                          eig_check=eig_check)
+    return GraphDesign(objective, used, Om, v, float(rho), cert, dt, status)
+
+
+def _cvxpy_design(rows, cols, m, v_cols, c, objective, lo, hi, f, w0, solver):
+    import cvxpy as cp
+
+    from .centralized import SOLVER_OPTIONS, _solver_name
+
+    kind = OBJECTIVES[objective]
+    name = _solver_name(solver or "CLARABEL")
+    if name == "OSQP" and kind == "LP":
+        pass  # OSQP solves LPs too (as QPs with P = 0)
+    w = cp.Variable(len(rows), name="omega")
+    Mhat = sp.csr_array((v_cols, (rows, np.arange(len(rows)))), shape=(m, len(rows)))
+    cons = [Mhat @ w == c, w >= lo]
+    if np.isfinite(hi):
+        cons.append(w <= hi)
+    if objective == "min-norm":
+        obj = cp.Minimize(cp.sum_squares(w))
+    elif objective == "prior":
+        obj = cp.Minimize(cp.sum_squares(w - w0))
+    elif objective in ("lp", "min-total"):
+        obj = cp.Minimize((np.ones(len(rows)) if f is None else f) @ w)
+    elif objective == "min-max":
+        t = cp.Variable()
+        cons.append(w <= t)
+        obj = cp.Minimize(t)
+    else:  # max-min
+        s = cp.Variable()
+        cons.append(w >= s)
+        obj = cp.Maximize(s)
+    prob = cp.Problem(obj, cons)
+    opts = SOLVER_OPTIONS.get(name, {})
+    try:
+        prob.solve(solver=name, **opts)
+    except cp.error.SolverError as exc:
+        from .errors import SolverError
+        raise SolverError(f"solver {name} failed on objective {objective!r}: {exc}") from exc
+    if w.value is None:
+        raise DesignError(f"objective {objective!r}: solver {name} returned status {prob.status}")
+    return np.asarray(w.value, float), prob.status, name
+
+
+@dataclass(frozen=True, eq=False)
+class WeightDesign:
+    """Ω on 𝒜 and R on G for the data in force at ``t`` (Lemma lemwt for both)."""
+
+    t: float
+    omega: GraphDesign
+    R: GraphDesign
+    problem: Problem = field(repr=False)
+
+    @property
+    def objective(self) -> str:
+        return self.omega.objective
+
+    def to_dict(self) -> dict:
+        return {
+            "t": self.t, "objective": self.omega.objective, "method": self.omega.method,
+            "subgrids": list(self.problem.subgrid_names), "utility_grids": list(self.problem.ug_names),
+            "omega": self.omega.weights.toarray() if self.problem.m <= 5000 else None,
+            "R": self.R.weights.toarray(),
+            "spectral_radius": self.omega.rho, "spectral_radius_G": self.R.rho,
+            "target": self.omega.v, "target_R": self.R.v,
+            "certificate": self.omega.certificate.to_dict(),
+            "certificate_R": self.R.certificate.to_dict(),
+            "solve_time": self.omega.solve_time, "solve_time_R": self.R.solve_time,
+        }
+
+
+def design_weights(problem: Problem, *, t: float = 0.0, objective: str | None = None,
+                   lo: float | None = None, hi: float | None = None, f=None, prior=None,
+                   method: str = "closed-form", solver: str | None = None,
+                   ug_target=None) -> WeightDesign:
+    """Design Ω (target Wρ on 𝒜, pinned B, gain K1) and R (target Wᵀ P_M* on G, pinned ℋ,
+    gain K2) for the data in force at t.
+
+    P_M* is the centralized optimum of that data (:func:`~edopt.centralized.analytic_optimum`)
+    unless ``ug_target`` is given.  Options left as None come from the problem's
+    ``[weights]`` table.  Explicit ``omega``/``R`` in the problem (or the segment's event)
+    are certified, not designed.
+    """
+    from .centralized import analytic_optimum
+
+    seg = problem.segment_at(t)
+    spec = problem.weights
+    objective = objective or spec.objective
+    lo = spec.lo if lo is None else lo
+    hi = spec.hi if hi is None else hi
+    f = spec.f if f is None else f
+    v = seg.target_prices
+    if ug_target is None:
+        ug_target = analytic_optimum(problem, t=t).P_UG
+    ug_target = np.asarray(ug_target, float)
+    for k in np.flatnonzero(~(ug_target > 0)):
+        raise DesignError(f"R: desired output of UG {problem.ug_names[k]!r} is {ug_target[k]:.6g} kW; "
+                          "the Lemma needs a positive target (a UG that exports or idles at the "
+                          "optimum cannot be a Perron vector entry)")
+    explicit_om = seg.omega if seg.omega is not None else (spec.omega if seg.index == 0 else None)
+    explicit_R = seg.R if seg.R is not None else (spec.R if seg.index == 0 else None)
+    om = _given_or_designed(problem.A, v, explicit_om, objective, lo, hi, f, prior, method,
+                            solver, problem.subgrid_names, problem.pinned, problem.K1, "omega")
+    R = _given_or_designed(problem.G, ug_target, explicit_R, objective if objective != "lp" else "min-norm",
+                           lo, hi, None, None, method, solver, problem.ug_names,
+                           problem.ug_pinned, problem.K2, "R")
+    return WeightDesign(t, om, R, problem)
+
+
+def _given_or_designed(A, v, given, objective, lo, hi, f, prior, method, solver, names, pinned,
+                       K, what) -> GraphDesign:
+    if given is None:
+        return design_graph(A, v, objective=objective, lo=lo, hi=hi, f=f, prior=prior,
+                            method=method, solver=solver, names=names, pinned=pinned, K=K, what=what)
+    rho = spectral_radius(A)[0]
+    W = sp.csr_array(np.asarray(given, float))
+    return GraphDesign("explicit", "given", W, np.asarray(v, float), rho,
+                       certify(A, W, v, rho, pinned, K=K), 0.0)

@@ -1,0 +1,259 @@
+"""Weight design: the paper's literal route, the scalable route, objectives, certificates."""
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from hypothesis import given, settings, strategies as st
+
+from edopt import DesignError, OptionError, load_problem
+from edopt import lemma
+from edopt.synth import random_strong_digraph
+from edopt.weights import OBJECTIVES, certify, design_graph, design_weights, spectral_radius
+
+from conftest import PAPER
+
+# the paper's printed matrices (eqs. (Wt1), (Wt2), (Wt3))
+WT1 = np.array([[0, 0, 0.4651, 0, 0, 0, 0, 0], [0.1395, 0, 0, 0.4186, 0, 0, 0, 0],
+                [0, 0, 0, 0.9660, 0, 0, 0.6440, 0], [0, 0, 0, 0, 0, 0, 0, 2.0930],
+                [5.5813, 0, 0, 0, 0, 0, 0, 0], [0, 0.3283, 0, 0, 1.3133, 0, 0, 0],
+                [0, 0, 0, 0, 0.5581, 0, 0, 0.2791], [0, 0, 0, 0, 0, 0.6977, 0, 0]])
+WT2 = np.array([[0, 0, 0.5833, 0, 0, 0, 0, 0], [0.1698, 0, 0, 0.421, 0, 0, 0, 0],
+                [0, 0, 0, 0.9323, 0, 0, 0.6214, 0], [0, 0, 0, 0, 0, 0, 0, 2.0393],
+                [2.5486, 0, 0, 0, 0, 0, 0, 0], [0, 0.6059, 0, 0, 1.2728, 0, 0, 0],
+                [0, 0, 0, 0, 0.6778, 0, 0, 0.6294], [0, 0, 0, 0, 0, 1.158, 0, 0]])
+WT3 = np.array([[0, 0, 1.3953, 0, 0, 0, 0, 0], [0.6977, 0, 0, 0.6977, 0, 0, 0, 0],
+                [0, 0, 0, 0.6977, 0, 0, 0.6977, 0], [0, 0, 0, 0, 0, 0, 0, 1.3953],
+                [1.3953, 0, 0, 0, 0, 0, 0, 0], [0, 0.6977, 0, 0, 0.6977, 0, 0, 0],
+                [0, 0, 0, 0, 0.6977, 0, 0, 0.6977], [0, 0, 0, 0, 0, 1.3953, 0, 0]])
+R_PAPER = np.array([[0, 0.6, 0], [0, 0, 2.5], [0.6667, 0, 0]])
+HALF_ULP4 = 0.5e-4 + 1e-12  # a 4-decimal print is within half a unit of its last digit
+
+
+# ------------------------------------------------------------ the literal route
+def test_vec_and_den_spar_follow_the_definitions():
+    Theta = np.array([[11, 12, 13], [21, 22, 23]])
+    np.testing.assert_array_equal(lemma.vec(Theta), [11, 21, 12, 22, 13, 23])
+    np.testing.assert_array_equal(lemma.vec_inv(lemma.vec(Theta), (2, 3)), Theta)
+    theta = np.array([11, 0, 12, 0, 13, 0])
+    r = [1, 3, 5]  # the paper's r = {2, 4, 6}, 0-based
+    np.testing.assert_array_equal(lemma.den(theta, r), [11, 12, 13])
+    np.testing.assert_array_equal(lemma.spar(np.array([11, 12, 13]), r, 6), theta)
+
+
+def test_kron_M_vectorises_the_eigen_equation():
+    rng = np.random.default_rng(0)
+    X, v = rng.random((5, 5)), rng.random(5)
+    np.testing.assert_allclose(lemma.kron_M(v) @ lemma.vec(X), X @ v, atol=1e-14)
+    A = (rng.random((5, 5)) < 0.5).astype(float)
+    np.fill_diagonal(A, 0)
+    np.testing.assert_allclose(lemma.M_hat(A, v) @ lemma.den(lemma.vec(A * X), lemma.zero_index(A)),
+                               (A * X) @ v, atol=1e-14)
+
+
+def test_paper_case1_omega_matches_to_4_decimals():
+    p = load_problem(PAPER / "case1.toml")
+    d = design_weights(p)
+    np.testing.assert_allclose(d.omega.rho, 1.3953369944670735, atol=1e-13)
+    np.testing.assert_allclose(d.omega.weights.toarray(), WT1, atol=HALF_ULP4)
+    # the paper's route (eq. (Wm)) gives the same matrix
+    np.testing.assert_allclose(lemma.min_norm_pinv(p.A.toarray(), p.W @ p.prices, d.omega.rho),
+                               d.omega.weights.toarray(), atol=1e-13)
+
+
+def test_paper_case4_omegas():
+    """Wt1 and Wt3 match to 4 decimals.  Wt2 does not: largest deviation 6.1e-4.
+
+    Most likely cause: eq. (Wt2) was computed from a target that differs from the printed
+    W_{400<=t<800} ρ in the 4th significant digit.  The rows with one in-edge fix
+    ρ·v_i/v_j exactly; the ρ each printed entry implies (ω·v_j/v_i) spreads over
+    [1.3949, 1.3957], far more than 4-decimal rounding allows (±1.3e-4), so neither a
+    rounded ρ(𝒜) nor rounding of the print explains it.
+    """
+    p = load_problem(PAPER / "case4.toml")
+    got = [design_weights(p, t=t).omega.weights.toarray() for t in (0, 400, 800)]
+    np.testing.assert_allclose(got[0], WT1, atol=HALF_ULP4)
+    np.testing.assert_allclose(got[2], WT3, atol=HALF_ULP4)
+    dev = np.abs(got[1] - WT2)
+    assert 5e-4 < dev.max() < 7e-4  # documented: 6.1e-4 at SG5 <- SG1 (2.5480 vs 2.5486)
+    assert np.unravel_index(dev.argmax(), dev.shape) == (4, 0)
+    v = p.segment_at(500).target_prices
+    single = [(0, 2), (3, 7), (4, 0), (7, 5)]  # rows with one in-edge
+    implied = [WT2[i, j] * v[j] / v[i] for i, j in single]
+    assert max(implied) - min(implied) > 6e-4  # > the ±1.3e-4 that rounding allows
+    np.testing.assert_allclose(got[1], WT2, atol=7e-4)
+
+
+def test_paper_R_is_not_reproducible_and_its_implied_ratio():
+    """R (eq. Wt1) is built on the ring G, so it fixes the target ratios v1/v2 = 0.6,
+    v2/v3 = 2.5, v3/v1 = 0.6667: v ∝ [0.3, 0.5, 0.2], which is exactly W's last row
+    (subgrid 8), not Wᵀ P_M* at any optimum.  With 8 identical subgrids P_M,j = D − S(γ_j)
+    and P_UG = D·Wᵀ1 − WᵀS: no common load D gives the ratio 3:5:2 (least-squares residual
+    of 239 kW on the default DG data)."""
+    ratio = np.array([R_PAPER[0, 1] * R_PAPER[1, 2], R_PAPER[1, 2], 1.0])
+    np.testing.assert_allclose(ratio / ratio.sum(), [0.3, 0.5, 0.2], atol=1e-4)
+    p = load_problem(PAPER / "case1.toml")
+    np.testing.assert_allclose(p.W[7], [0.3, 0.5, 0.2], atol=0)
+    d = design_weights(p)
+    np.testing.assert_allclose(d.R.rho, 1.0, atol=1e-12)
+    np.testing.assert_allclose(d.R.v / d.R.v.sum(), [0.436, 0.362, 0.201], atol=1e-3)
+    assert np.abs(d.R.weights.toarray() - R_PAPER).max() > 0.5
+    from edopt import analytic_optimum
+    S = p.subgrid_sum(analytic_optimum(p).P)
+    M = np.stack([p.W.sum(axis=0), -np.array([3.0, 5.0, 2.0])], axis=1)
+    x, *_ = np.linalg.lstsq(M, p.W.T @ S, rcond=None)
+    resid = np.abs(M @ x - p.W.T @ S).max()
+    assert resid > 200  # inconsistent: 239 kW
+
+
+def test_remark_on_determinacy_is_wrong():
+    """The Remark says (sle) is determined iff v has distinct entries; in fact it is
+    determined iff every row has exactly one in-edge (|E| = m), whatever v is."""
+    p = load_problem(PAPER / "case1.toml")
+    c = design_weights(p).omega.certificate
+    assert (c.equations, c.unknowns, c.rank, c.determined) == (8, 12, 8, False)
+    ring = np.roll(np.eye(5), 1, axis=1)
+    d = design_graph(ring, np.ones(5))  # equal entries: the Remark says underdetermined
+    assert d.certificate.determined and not d.certificate.remark_predicts_determined
+    d = design_graph(p.A, np.arange(1.0, 9.0))  # distinct entries: Remark says determined
+    assert not d.certificate.determined and d.certificate.remark_predicts_determined
+
+
+# ------------------------------------------------------------ objectives
+@pytest.mark.parametrize("objective", [o for o in OBJECTIVES if o != "lp"])
+@pytest.mark.parametrize("bounds", [(None, None), (0.05, 6.0), (0.1, None)])
+def test_closed_form_equals_cvxpy(objective, bounds):
+    p = load_problem(PAPER / "case1.toml")
+    v = p.W @ p.prices
+    lo, hi = bounds
+    a = design_graph(p.A, v, objective=objective, lo=lo, hi=hi)
+    b = design_graph(p.A, v, objective=objective, lo=lo, hi=hi, method="cvxpy")
+    ca, cb = a.certificate, b.certificate
+    for c in (ca, cb):
+        assert c.nonnegative and c.residual <= 1e-9 and c.min_weight >= (lo or 0) - 1e-9
+        assert hi is None or c.max_weight <= hi + 1e-9
+    if objective in ("min-max", "max-min"):  # optimal value unique, weights not
+        key = "max_weight" if objective == "min-max" else "min_weight"
+        np.testing.assert_allclose(getattr(ca, key), getattr(cb, key), atol=1e-7)
+    else:
+        np.testing.assert_allclose(a.weights.toarray(), b.weights.toarray(), atol=1e-6)
+    if objective == "min-total":
+        np.testing.assert_allclose(ca.total_weight, cb.total_weight, atol=1e-8)
+
+
+def test_min_total_drops_edges_and_the_certificate_says_so():
+    p = load_problem(PAPER / "case1.toml")
+    d = design_graph(p.A, p.W @ p.prices, objective="min-total", pinned=p.pinned)
+    c = d.certificate
+    assert c.edges_used < c.edges and not c.irreducible and not c.perron and not c.ok
+    d = design_graph(p.A, p.W @ p.prices, objective="min-total", lo=0.1, pinned=p.pinned)
+    assert d.certificate.irreducible and d.certificate.ok and d.certificate.min_weight == pytest.approx(0.1)
+
+
+def test_lp_with_cost_vector_against_cvxpy():
+    p = load_problem(PAPER / "case1.toml")
+    v = p.W @ p.prices
+    f = np.random.default_rng(1).uniform(0.5, 2.0, len(p.flex_edges))
+    a = design_graph(p.A, v, objective="lp", f=f, lo=0.02, hi=6.0)
+    for solver in ("CLARABEL", "HIGHS"):
+        b = design_graph(p.A, v, objective="lp", f=f, lo=0.02, hi=6.0, method="cvxpy", solver=solver)
+        rows, cols = p.A.nonzero()
+        wa, wb = a.weights.toarray(), b.weights.toarray()
+        order = np.lexsort((cols, rows))
+        np.testing.assert_allclose(f @ wa[rows[order], cols[order]], f @ wb[rows[order], cols[order]],
+                                   atol=1e-7)
+
+
+def test_prior_all_ones_is_least_change_and_osqp_agrees():
+    p = load_problem(PAPER / "case1.toml")
+    v = p.W @ p.prices
+    a = design_graph(p.A, v, objective="prior")
+    b = design_graph(p.A, v, objective="prior", method="cvxpy", solver="OSQP")
+    np.testing.assert_allclose(a.weights.toarray(), b.weights.toarray(), atol=1e-6)
+    # the projection of ones onto each row's hyperplane: ω = 1 + τ v_j
+    A = p.A.toarray()
+    for i in range(8):
+        nb = A[i] > 0
+        tau = (a.rho * v[i] - v[nb].sum()) / (v[nb] ** 2).sum()
+        np.testing.assert_allclose(a.weights.toarray()[i, nb], np.maximum(1 + tau * v[nb], 0), atol=1e-12)
+
+
+# ------------------------------------------------------------ random graphs
+@settings(max_examples=30, deadline=None)
+@given(m=st.integers(2, 60), deg=st.floats(1.0, 4.0), seed=st.integers(0, 10**6))
+def test_random_digraphs_perron_vector_is_v(m, deg, seed):
+    e = random_strong_digraph(m, deg, seed=seed)
+    A = sp.csr_array((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(m, m))
+    v = np.random.default_rng(seed).uniform(0.05, 1.0, m)
+    d = design_graph(A, v)
+    c = d.certificate
+    assert c.residual <= 1e-10 and c.perron and c.irreducible and c.reachable and c.hurwitz
+    np.testing.assert_allclose(c.eig_rho, d.rho, rtol=1e-9, atol=0)
+    assert c.eig_vector_error <= 1e-8
+    np.testing.assert_allclose(lemma.min_norm_pinv(A.toarray(), v, d.rho), d.weights.toarray(), atol=1e-10)
+
+
+def test_spectral_radius_power_iteration_matches_dense():
+    e = random_strong_digraph(3000, 3.0, seed=2)
+    A = sp.csr_array((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(3000, 3000))
+    rho, x = spectral_radius(A)  # m > EIG_CHECK_MAX: power iteration
+    w = np.linalg.eigvals(A.toarray())
+    np.testing.assert_allclose(rho, w.real.max(), rtol=1e-10, atol=0)
+    np.testing.assert_allclose(A @ x, rho * x, atol=1e-9)
+
+
+def test_certify_flags_weights_for_another_target():
+    p = load_problem(PAPER / "case1.toml")
+    d = design_weights(p)
+    v2 = p.W @ np.array([0.2, 0.4, 0.6])
+    c = certify(p.A, d.omega.weights, v2, d.omega.rho, p.pinned)
+    assert c.residual > 0.1 and not c.perron and not c.ok and c.hurwitz  # stable, wrong target
+
+
+# ------------------------------------------------------------ bad input
+def test_not_strongly_connected_names_agents():
+    A = np.zeros((4, 4))
+    A[1, 0] = A[0, 1] = A[2, 1] = 1  # agent 3 hears nobody; nobody hears 2
+    with pytest.raises(DesignError, match="not strongly connected") as info:
+        design_graph(A, np.ones(4), names=["a", "b", "c", "d"])
+    assert "'c'" in str(info.value) and "'d'" in str(info.value)
+
+
+def test_self_loop_and_nonpositive_target():
+    A = np.array([[1.0, 1], [1, 0]])
+    with pytest.raises(DesignError, match="self-loop at 'x'"):
+        design_graph(A, np.ones(2), names=["x", "y"])
+    A = np.array([[0.0, 1], [1, 0]])
+    with pytest.raises(DesignError, match="target of 'y' is -0.1; the Lemma needs a positive"):
+        design_graph(A, np.array([1.0, -0.1]), names=["x", "y"])
+
+
+def test_zero_price_names_subgrid(write, case1_text):
+    text = case1_text.replace("price = 0.1 ", "price = 0.0 ").replace("price = 0.4 ", "price = 0.0 ")
+    p = load_problem(write(text))  # SG6's W row is [0, 0.05, 0.95]: W_6 ρ > 0 still; SG1..: 0.02*0.8
+    text = text.replace("price = 0.8 ", "price = 0.0 ")
+    p = load_problem(write(text))
+    with pytest.raises(DesignError, match="omega: target of 'SG1' is 0"):
+        design_weights(p)
+
+
+def test_infeasible_bounds_name_the_row():
+    p = load_problem(PAPER / "case1.toml")
+    with pytest.raises(DesignError, match="row 'SG5' infeasible: hi"):
+        design_graph(p.A, p.W @ p.prices, hi=3.0, names=p.subgrid_names)
+    with pytest.raises(DesignError, match="row 'SG2' infeasible: lo"):
+        design_graph(p.A, p.W @ p.prices, lo=1.0, names=p.subgrid_names)
+
+
+def test_bad_options():
+    p = load_problem(PAPER / "case1.toml")
+    with pytest.raises(OptionError, match="unknown objective 'min-sum'"):
+        design_weights(p, objective="min-sum")
+    with pytest.raises(OptionError, match=r"f: expected one cost per edge \(12\)"):
+        design_weights(p, objective="lp", f=np.ones(5))
+    with pytest.raises(OptionError, match="needs a cost vector f"):
+        design_graph(p.A, p.W @ p.prices, objective="lp")
+
+
+def test_nonpositive_ug_target_is_explained():
+    p = load_problem(PAPER / "case1.toml")
+    with pytest.raises(DesignError, match="R: desired output of UG 'UG2' is -5 kW"):
+        design_weights(p, ug_target=[1.0, -5.0, 1.0])
