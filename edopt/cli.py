@@ -58,7 +58,21 @@ def _add_weights(sub):
     w.add_argument("--json", action="store_true", help="one JSON object on stdout")
 
 
-_EXTRA_PARSERS: list = [_add_weights]
+def _add_simulate(sub):
+    s = sub.add_parser("simulate", help="simulate the closed-loop consensus scheme")
+    s.add_argument("file")
+    s.add_argument("--at", type=float, nargs="+", default=[], metavar="T",
+                   help="report the state at these times [s] (an event time: just before it)")
+    s.add_argument("--dt", type=float, default=None, help="output grid step [s]")
+    s.add_argument("--method", default="auto",
+                   help="auto (default), dense, krylov, sparse, or a solve_ivp method (RK45, LSODA)")
+    s.add_argument("--objective", default=None, help="weight-design objective (default: the file's)")
+    s.add_argument("--out", default=None, metavar="DIR",
+                   help="write trajectory.npz, trajectory.csv and final.json into DIR")
+    s.add_argument("--json", action="store_true", help="one JSON object on stdout")
+
+
+_EXTRA_PARSERS: list = [_add_weights, _add_simulate]
 _COMMANDS: dict = {}
 
 
@@ -165,7 +179,54 @@ def _cmd_solve(args) -> int:
     return 0
 
 
-_COMMANDS.update(validate=_cmd_validate, solve=_cmd_solve, weights=_cmd_weights)
+def _state_dict(st: dict) -> dict:
+    return {"t": st["t"], "lambda": st["lambda"], "P": st["P"], "chi": st["chi"],
+            "P_M": st["P_M"], "P_UG": st["P_UG"]}
+
+
+def _cmd_simulate(args) -> int:
+    from .simulate import simulate, write_trajectory
+
+    p = load_problem(args.file)
+    tr = simulate(p, times=args.at, dt=args.dt, method=args.method, objective=args.objective)
+    states = [_state_dict(tr.at(t)) for t in args.at] or [_state_dict(tr.final())]
+    if args.out:
+        write_trajectory(tr, args.out)
+    if args.json:
+        print(dumps({"problem": p.name, "method": tr.method, "wall_time": tr.wall_time,
+                     "invariant_drift": tr.invariant_drift, "warnings": list(tr.warnings),
+                     "segments": [{"t_start": r.segment.t_start, "t_end": r.segment.t_end,
+                                   "weights": r.segment.weights,
+                                   "certificate_omega_ok": r.cert_omega.ok,
+                                   "certificate_R_ok": r.cert_R.ok,
+                                   "invariant_drift": r.invariant_drift} for r in tr.segments],
+                     "states": states}))
+        return 0
+    print(f"{p.name}: simulated 0..{p.horizon:g} s ({len(tr.time)} output times, method "
+          f"{tr.method}) in {tr.wall_time:.3f} s; invariant drift {tr.invariant_drift:.2e} kW")
+    for r in tr.segments:
+        s_ = r.segment
+        print(f"  [{s_.t_start:g}, {s_.t_end:g}) s: weights {s_.weights}; Ω certificate "
+              f"{'ok' if r.cert_omega.ok else 'FAILS'} (residual {r.cert_omega.residual:.1e}), "
+              f"R certificate {'ok' if r.cert_R.ok else 'FAILS'} (residual {r.cert_R.residual:.1e})")
+    for w in tr.warnings:
+        print(f"  warning: {w}")
+    for st in (tr.at(t) for t in args.at) if args.at else [tr.final()]:
+        print(f"\nstate at t = {st['t']:g} s")
+        lamF = st["lambda"][p.flexible]
+        rows = min(p.m, 40)
+        print(f"{'subgrid':<14}{'λ_flex [$/kWh]':>16}{'P_M [kW]':>12}")
+        for j in range(rows):
+            print(f"{p.subgrid_names[j]:<14}{lamF[j]:>16.6f}{st['P_M'][j]:>12.3f}")
+        print("UG outputs [kW]: " + ", ".join(f"{nm} {st['P_UG'][k]:.3f}"
+                                              for k, nm in enumerate(p.ug_names)))
+    if args.out:
+        print(f"\nwrote {args.out}/trajectory.npz, trajectory.csv, final.json")
+    return 0
+
+
+_COMMANDS.update(validate=_cmd_validate, solve=_cmd_solve, weights=_cmd_weights,
+                 simulate=_cmd_simulate)
 
 
 def main(argv: list[str] | None = None) -> int:

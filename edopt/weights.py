@@ -259,6 +259,9 @@ class _IndexNames:
 def _check_graph(A: sp.csr_array, v: np.ndarray, names, what: str) -> None:
     m = A.shape[0]
     issues = []
+    if m < 2:
+        raise DesignError(f"{what}: the Lemma needs at least 2 agents (a single agent has "
+                          "ρ(𝒜) = 0, so (𝒜∘Ω)v = ρ(𝒜)v cannot hold for v > 0)")
     if A.shape != (m, m) or v.shape != (m,):
         raise DesignError(f"{what}: adjacency {A.shape} and target {v.shape} do not match")
     d = A.diagonal()

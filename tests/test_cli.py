@@ -95,3 +95,28 @@ def test_weights_failing_certificate_exits_1_and_bad_objective_exits_2(capsys):
     assert "unknown objective 'nope'" in capsys.readouterr().err
     assert main(["weights", CASE1, "--hi", "2"]) == 2
     assert "row 'SG5' infeasible" in capsys.readouterr().err
+
+
+def test_simulate_json_states_at_requested_times(capsys):
+    assert main(["simulate", str(PAPER / "case3.toml"), "--at", "400", "1200", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [s["t"] for s in out["states"]] == [400.0, 1200.0]
+    s0 = out["states"][0]
+    assert len(s0["lambda"]) == len(s0["P"]) == len(s0["chi"]) == 32
+    assert len(s0["P_M"]) == 8 and len(s0["P_UG"]) == 3
+    # t = 400 is an event time: the state just before the load step (Case 1's optimum)
+    np.testing.assert_allclose(s0["P_M"][0], 356.25, atol=1e-6)
+    np.testing.assert_allclose(out["states"][1]["P_M"][0], 1.2 * 0 + 0.9 * 400 - 43.75, atol=1e-6)
+    assert [seg["weights"] for seg in out["segments"]] == ["initial", "fixed", "fixed"]
+
+
+def test_simulate_out_writes_documented_files(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["simulate", CASE1, "--out", str(out), "--dt", "10"]) == 0
+    data = np.load(out / "trajectory.npz")
+    assert data["lambda"].shape == (32, 121) and data["P_UG"].shape == (3, 121)
+    header = (out / "trajectory.csv").read_text().splitlines()[0].split(",")
+    assert header[0] == "t" and header[1] == "lambda[SG1.DG1]" and header[-1] == "P_UG[UG3]"
+    final = json.loads((out / "final.json").read_text())
+    np.testing.assert_allclose(final["subgrids"][0]["P_M"], 356.25, atol=1e-6)
+    assert not list(out.glob(".*"))  # no temporary files left behind
