@@ -72,7 +72,26 @@ def _add_simulate(sub):
     s.add_argument("--json", action="store_true", help="one JSON object on stdout")
 
 
-_EXTRA_PARSERS: list = [_add_weights, _add_simulate]
+def _add_verify(sub):
+    v = sub.add_parser("verify", help="compare the distributed scheme with the centralized optimum")
+    v.add_argument("file")
+    v.add_argument("--out", default=None, metavar="DIR",
+                   help="write verification.json, report.md, report.html and figures into DIR")
+    v.add_argument("--tol", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a tolerance (code VF01 or name mc_consensus); repeatable")
+    v.add_argument("--ignore", action="append", default=[], metavar="CODE",
+                   help="do not count a check toward the verdict; repeatable")
+    v.add_argument("--solver", default="CLARABEL", help="ground-truth solver (default CLARABEL)")
+    v.add_argument("--objective", default=None, help="weight-design objective (default: the file's)")
+    v.add_argument("--json", action="store_true", help="print verification.json to stdout")
+    r = sub.add_parser("report", help="verify many problems and write an index page")
+    r.add_argument("paths", nargs="+", metavar="PATH", help="problem files or folders of them")
+    r.add_argument("--out", required=True, metavar="DIR")
+    r.add_argument("--tol", action="append", default=[], metavar="NAME=VALUE")
+    r.add_argument("--ignore", action="append", default=[], metavar="CODE")
+
+
+_EXTRA_PARSERS: list = [_add_weights, _add_simulate, _add_verify]
 _COMMANDS: dict = {}
 
 
@@ -225,8 +244,71 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def _cmd_verify(args) -> int:
+    from .report import write_report
+    from .verify import parse_tolerances, verify
+
+    tol = parse_tolerances(args.tol)
+    p = load_problem(args.file)
+    ver = verify(p, tolerances=tol, ignore=args.ignore, solver=args.solver, objective=args.objective)
+    if args.out:
+        write_report(ver, args.out)
+    if args.json:
+        print(dumps(ver.to_dict()))
+        return 0 if ver.passed else 1
+    from .report import _verdict
+    print(f"{p.name}: {_verdict(ver)}")
+    for s in ver.segments:
+        bad = [c for c in s.checks if not c.passed and not c.ignored]
+        status = "pass" if not bad else "FAIL " + ", ".join(f"{c.code} {c.name}={c.value:.3g}" for c in bad)
+        print(f"  [{s.t_start:g}, {s.t_end:g}) s ({s.weights}): {status}")
+    for w in ver.trajectory.warnings:
+        print(f"  warning: {w}")
+    if args.out:
+        print(f"wrote {args.out}/verification.json, report.md, report.html and the figures")
+    return 0 if ver.passed else 1
+
+
+def _problem_files(paths) -> list:
+    from pathlib import Path
+
+    files = []
+    for s in paths:
+        pth = Path(s)
+        if pth.is_dir():
+            files += sorted(pth.rglob("*.toml"))
+        elif pth.exists():
+            files.append(pth)
+        else:
+            raise ProblemError("file not found", str(pth))
+    if not files:
+        raise ProblemError("no problem files (*.toml) found", " ".join(map(str, paths)))
+    return files
+
+
+def _cmd_report(args) -> int:
+    from pathlib import Path
+
+    from .report import write_index, write_report
+    from .verify import parse_tolerances, verify
+
+    tol = parse_tolerances(args.tol)
+    files = _problem_files(args.paths)
+    problems = [(f, load_problem(f)) for f in files]  # all inputs valid before any output
+    out = Path(args.out)
+    entries = []
+    for f, p in problems:
+        ver = verify(p, tolerances=tol, ignore=args.ignore)
+        write_report(ver, out / f.stem)
+        entries.append((str(f), ver, f.stem))
+        print(f"{f}: {'PASSED' if ver.passed else 'FAILED'} -> {out / f.stem}/report.html")
+    write_index(entries, out)
+    print(f"wrote {out}/index.html and index.md")
+    return 0 if all(v.passed for _, v, _ in entries) else 1
+
+
 _COMMANDS.update(validate=_cmd_validate, solve=_cmd_solve, weights=_cmd_weights,
-                 simulate=_cmd_simulate)
+                 simulate=_cmd_simulate, verify=_cmd_verify, report=_cmd_report)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -69,8 +69,9 @@ def test_random_problems_cvxpy_equals_analytic(m, dgs, mu, seed, limits, pscale)
     assert r.status == "optimal"
     np.testing.assert_allclose(r.P, a.P, atol=1e-6)
     np.testing.assert_allclose(r.gamma, a.gamma, atol=1e-6)
-    np.testing.assert_allclose(r.mu_lo, a.mu_lo, atol=1e-6)
-    np.testing.assert_allclose(r.mu_hi, a.mu_hi, atol=1e-6)
+    # interior point leaves μ ~ tol/slack on a DG just inside a bound: 1e-5 $/kWh
+    np.testing.assert_allclose(r.mu_lo, a.mu_lo, atol=1e-5)
+    np.testing.assert_allclose(r.mu_hi, a.mu_hi, atol=1e-5)
     assert r.kkt.worst <= 1e-7
 
 
