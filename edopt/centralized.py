@@ -30,10 +30,11 @@ __all__ = ["CentralizedModel", "DispatchResult", "KKT", "build_model", "solve_ce
            "analytic_optimum", "kkt_residuals", "SOLVER_OPTIONS", "available_solvers"]
 
 #: Tight tolerances per solver, so that KKT residuals are <= 1e-7 relative even at 10^5
-#: DGs (the defaults leave errors of ~0.1 kW there).  Overridable per call.
+#: DGs (the defaults leave errors of ~0.1 kW there) and a DG just inside a limit is within
+#: 1e-6 kW of the analytic optimum (Clarabel at 1e-10 left 1.3e-6 kW there).  Overridable.
 SOLVER_OPTIONS: dict[str, dict] = {
-    "CLARABEL": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10,
-                 "tol_ktratio": 1e-8, "max_iter": 400},
+    "CLARABEL": {"tol_gap_abs": 1e-14, "tol_gap_rel": 1e-14, "tol_feas": 1e-13,
+                 "tol_ktratio": 1e-12, "max_iter": 400},
     "OSQP": {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 400_000, "polishing": True},
     "HIGHS": {},
 }
