@@ -36,7 +36,7 @@ SOLVER_OPTIONS: dict[str, dict] = {
     "CLARABEL": {"tol_gap_abs": 1e-14, "tol_gap_rel": 1e-14, "tol_feas": 1e-13,
                  "tol_ktratio": 1e-12, "max_iter": 400},
     "OSQP": {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 400_000, "polishing": True},
-    "HIGHS": {},
+    "HIGHS": {"output_flag": False},
 }
 
 

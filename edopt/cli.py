@@ -91,7 +91,15 @@ def _add_verify(sub):
     r.add_argument("--ignore", action="append", default=[], metavar="CODE")
 
 
-_EXTRA_PARSERS: list = [_add_weights, _add_simulate, _add_verify]
+def _add_bench(sub):
+    b = sub.add_parser("bench", help="benchmarks against baselines, written to reports/benchmarks.md")
+    b.add_argument("--quick", action="store_true", help="small sizes: under a minute")
+    b.add_argument("--repeat", type=int, default=5, help="timed runs per figure (median; default 5)")
+    b.add_argument("--out", default="reports/benchmarks.md", metavar="FILE",
+                   help="Markdown output (a PNG plot is written beside it)")
+
+
+_EXTRA_PARSERS: list = [_add_weights, _add_simulate, _add_verify, _add_bench]
 _COMMANDS: dict = {}
 
 
@@ -307,8 +315,20 @@ def _cmd_report(args) -> int:
     return 0 if all(v.passed for _, v, _ in entries) else 1
 
 
+def _cmd_bench(args) -> int:
+    from .bench import run_bench, write_markdown
+
+    if args.repeat < 1:
+        raise OptionError(f"--repeat: must be >= 1, found {args.repeat}")
+    print(f"{'group':<42} {'size':>9} {'method':<38} {'median':>12} (runs) speed-up  accuracy")
+    rows = run_bench(quick=args.quick, repeat=args.repeat)
+    write_markdown(rows, args.out, quick=args.quick, repeat=args.repeat)
+    print(f"wrote {args.out}")
+    return 0
+
+
 _COMMANDS.update(validate=_cmd_validate, solve=_cmd_solve, weights=_cmd_weights,
-                 simulate=_cmd_simulate, verify=_cmd_verify, report=_cmd_report)
+                 simulate=_cmd_simulate, verify=_cmd_verify, report=_cmd_report, bench=_cmd_bench)
 
 
 def main(argv: list[str] | None = None) -> int:

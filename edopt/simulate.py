@@ -267,9 +267,13 @@ def _krylov_expm(A: sp.csr_array, v: np.ndarray, ts: np.ndarray) -> np.ndarray |
         Hk = H[:j, :j]
         E = np.empty((j, len(ts)))
         t_prev, F = 0.0, np.eye(j)[:, 0]
+        steps: dict[float, np.ndarray] = {}
         for c, t in enumerate(ts):  # march e^{t H} e_1 through the grid (small dense expm)
             if t > t_prev:
-                F = sla.expm(Hk * (t - t_prev)) @ F
+                key = round(float(t - t_prev), 12)
+                if key not in steps:
+                    steps[key] = sla.expm(Hk * key)
+                F = steps[key] @ F
             E[:, c] = F
             t_prev = t
         X = beta * (V[:j].T @ E)
@@ -288,7 +292,13 @@ def integrate_ivp(M, g, x0, t_eval, *, method: str = "RK45", rtol: float = 1e-10
     from scipy.integrate import solve_ivp
 
     Ms = sp.csr_array(M)
-    extra = {"jac": Ms} if method in ("LSODA", "BDF", "Radau") else {}
+    # LSODA takes a dense Jacobian only; BDF and Radau take the sparse one
+    # LSODA takes a dense Jacobian, as a callable (scipy tests `jac or ...` on it)
+    if method == "LSODA":
+        Jd = Ms.toarray()
+        extra = {"jac": lambda t, x: Jd}
+    else:
+        extra = {"jac": Ms} if method in ("BDF", "Radau") else {}
     sol = solve_ivp(lambda t, x: Ms @ x + g, (0.0, float(t_eval[-1])), x0, method=method,
                     t_eval=t_eval, rtol=rtol, atol=atol, **extra)
     if not sol.success:

@@ -1,0 +1,299 @@
+"""``edopt bench``: side-by-side timings against baselines run in the same process.
+
+Every figure is the median of ``repeat`` (default 5) timed runs after one untimed warm-up,
+and every speed ratio compares two routes on the same input in the same run.  Accuracy
+is printed beside each time (a fast wrong answer does not count).  No test asserts a
+time: the tests run ``--quick`` with one repetition and check the output's structure.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import time
+import tracemalloc
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = ["Row", "run_bench", "write_markdown", "SIZES"]
+
+#: Problem sizes per mode.
+SIZES = {
+    "quick": {"pinv": [8, 100], "design": [10_000], "objectives": [200],
+              "centralized": [32, 1000], "simulate": [50]},
+    "full": {"pinv": [8, 100, 500, 1000], "design": [10_000, 100_000, 1_000_000],
+             "objectives": [1000, 10_000], "centralized": [32, 1000, 10_000, 100_000],
+             "simulate": [1000, 10_000]},
+}
+#: A baseline whose single run takes longer than this is timed once, and said so.
+SLOW_SINGLE_RUN = 20.0
+
+
+@dataclass
+class Row:
+    group: str
+    size: int
+    method: str
+    seconds: float
+    runs: int
+    accuracy: str = ""
+    ratio: float | None = None  # baseline time / this time (for the edopt route)
+    note: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+def _time(fn, repeat: int):
+    """(median seconds, runs, last result); one warm-up call first (not timed)."""
+    t0 = time.perf_counter()
+    out = fn()
+    first = time.perf_counter() - t0
+    if first > SLOW_SINGLE_RUN:
+        return first, 1, out
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts), len(ts), out
+
+
+def _graph(m, seed=1):
+    from .synth import random_strong_digraph
+    e = random_strong_digraph(m, 3.0, seed=seed)
+    return sp.csr_array((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(m, m))
+
+
+def _bench_weights(sizes, repeat, rows, log):
+    from .lemma import min_norm_pinv
+    from .weights import design_graph, spectral_radius
+
+    for m in sizes["pinv"]:
+        A = _graph(m)
+        v = np.random.default_rng(m).uniform(0.1, 1.0, m)
+        rho = spectral_radius(A)[0]
+        Ad = A.toarray()
+        tracemalloc.start()
+        W_dense = min_norm_pinv(Ad, v, rho)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        td, nd, W_dense = _time(lambda: min_norm_pinv(Ad, v, rho), repeat)
+        ts, ns, d = _time(lambda: design_graph(A, v, rho=rho, eig_check=False), repeat)
+        diff = float(np.abs(d.weights.toarray() - W_dense).max())
+        rows.append(Row("weights: min-norm Ω", m, "paper pinv (eq. Wm, dense)", td, nd,
+                        f"peak {peak / 2**20:.1f} MiB", note="baseline"))
+        rows.append(Row("weights: min-norm Ω", m, "edopt closed form + certificate", ts, ns,
+                        f"max |Δω| vs pinv {diff:.1e}", td / ts))
+        log(rows[-2]), log(rows[-1])
+    for m in sizes["design"]:
+        A = _graph(m)
+        v = np.random.default_rng(m).uniform(0.1, 1.0, m)
+        tr, nr, (rho, _) = _time(lambda: spectral_radius(A), min(repeat, 3))
+        ts, ns, d = _time(lambda: design_graph(A, v, rho=rho, eig_check=False), repeat)
+        c = d.certificate
+        rows.append(Row("weights: ρ(𝒜) (power iteration, CW bracket)", m, "edopt", tr, nr,
+                        f"ρ = {rho:.6f}, |E| = {A.nnz}"))
+        rows.append(Row("weights: min-norm design + certificate", m, "edopt", ts, ns,
+                        f"residual {c.residual:.1e}, min ω {c.min_weight:.2e}, strongly connected {c.irreducible}"))
+        log(rows[-2]), log(rows[-1])
+
+
+def _bench_objectives(sizes, repeat, rows, log):
+    from .weights import OBJECTIVES, design_graph, spectral_radius
+
+    for m in sizes["objectives"]:
+        A = _graph(m)
+        v = np.random.default_rng(m).uniform(0.1, 1.0, m)
+        rho = spectral_radius(A)[0]
+        f = np.random.default_rng(0).uniform(0.5, 2.0, A.nnz)
+        for obj, kind in OBJECTIVES.items():
+            kw = dict(objective=obj, rho=rho, f=f if obj == "lp" else None, lo=0.01, eig_check=False)
+            tc, nc, dc = _time(lambda: design_graph(A, v, **kw), repeat)
+            solvers = ["CLARABEL", "OSQP" if kind == "QP" else "HIGHS"]
+            base = None
+            for solver in solvers:
+                tv, nv, dv = _time(lambda: design_graph(A, v, method="cvxpy", solver=solver, **kw), repeat)
+                rows.append(Row(f"objective {obj} ({kind})", m, f"cvxpy + {solver}", tv, nv,
+                                f"residual {dv.certificate.residual:.1e}, "
+                                f"Σω {dv.certificate.total_weight:.6g}", note="baseline"))
+                log(rows[-1])
+                base = tv if base is None else base
+            rows.append(Row(f"objective {obj} ({kind})", m, "edopt closed form", tc, nc,
+                            f"residual {dc.certificate.residual:.1e}, Σω {dc.certificate.total_weight:.6g}",
+                            base / tc))
+            log(rows[-1])
+
+
+def _bench_centralized(sizes, repeat, rows, log):
+    from .centralized import analytic_optimum, solve_centralized
+    from .io import load_problem
+    from .synth import random_problem
+
+    here = Path(__file__).resolve().parents[1] / "problems" / "paper" / "case1.toml"
+    for n in sizes["centralized"]:
+        p = load_problem(here) if n == 32 and here.exists() else random_problem(max(n // 4, 2), seed=7,
+                                                                                 limits=True)
+        ta, na, a = _time(lambda: analytic_optimum(p), repeat)
+        base = None
+        for solver in ("CLARABEL", "OSQP"):
+            tt, nt, r = _time(lambda: solve_centralized(p, solver=solver), repeat)
+            err = float(np.abs(r.P - a.P).max())
+            rows.append(Row("centralized ED", p.n, f"cvxpy + {solver}", tt, nt,
+                            f"KKT {r.kkt.worst:.1e}, max|P − P*| {err:.1e} kW",
+                            note="baseline", extra={"build": r.build_time, "solve": r.solve_time}))
+            rows[-1].note = f"build {r.build_time:.3g} s + solve {r.solve_time:.3g} s"
+            log(rows[-1])
+            base = tt if base is None else base
+        rows.append(Row("centralized ED", p.n, "edopt analytic (eq. MCc)", ta, na,
+                        f"KKT {a.kkt.worst:.1e}", base / ta))
+        log(rows[-1])
+
+
+def _bench_simulate(sizes, repeat, rows, log):
+    from .io import load_problem
+    from .simulate import closed_loop, integrate_ivp, simulate
+    from .synth import random_problem
+    from .weights import design_weights
+
+    here = Path(__file__).resolve().parents[1] / "problems" / "paper" / "case1.toml"
+    cases = ([("paper case 1", load_problem(here))] if here.exists() else []) + \
+        [(f"{m} subgrids × 4 DGs", random_problem(m, seed=3, n_pinned=max(1, m // 10))) for m in sizes["simulate"]]
+    for label, p in cases:
+        N = 2 * p.n + p.m + p.mu
+        te, ne, tr = _time(lambda: simulate(p, dt=p.horizon / 240), repeat)
+        d = design_weights(p)
+        M, g = closed_loop(p, p.segments[0], d.omega, d.R)
+        # the same system in the same (power) coordinates as edopt's propagation
+        scale = np.concatenate([1.0 / (2 * p.alpha), np.ones(N - p.n)])
+        shift = np.concatenate([p.beta, np.zeros(N - p.n)])
+        Mp = (sp.diags_array(scale) @ M @ sp.diags_array(1 / scale)).tocsr()
+        gp = scale * (M @ shift + g)
+        x0 = scale * (np.concatenate([p.initial.lam, p.initial.chi, p.initial.P_M, p.initial.P_UG]) - shift)
+        t_eval = tr.time
+        X_exact = np.vstack([tr.lam, tr.chi, tr.P_M, tr.P_UG])
+        X_exact = scale[:, None] * (X_exact - shift[:, None])
+        from .simulate import _propagate
+        meth = "dense" if tr.method == "dense" else "krylov"
+        rel = t_eval - t_eval[0]
+        tp, npr, Xp = _time(lambda: _propagate(Mp, gp, x0, rel, meth), repeat)
+        errp = float(np.abs(Xp - X_exact).max())
+        ours = Row("simulation over the horizon", N, f"edopt exact propagation ({meth})", tp, npr,
+                   f"{label}; max |Δ| vs simulate() {errp:.1e} kW")
+        whole = Row("simulation over the horizon", N, "edopt simulate() end to end", te, ne,
+                    f"{label}; with weight design, certificates, invariant (drift "
+                    f"{tr.invariant_drift:.1e} kW)")
+        for method in ("RK45", "LSODA"):
+            if method == "LSODA" and N > 3000:
+                base = Row("simulation over the horizon", N, "solve_ivp LSODA", float("nan"), 0,
+                           "not run: LSODA factorises a dense N × N Jacobian", note="baseline")
+            else:
+                tt, nt, Y = _time(lambda: integrate_ivp(Mp, gp, x0, t_eval, method=method,
+                                                        rtol=1e-8, atol=1e-8), repeat)
+                err = float(np.abs(Y - X_exact).max())
+                base = Row("simulation over the horizon", N, f"solve_ivp {method} (rtol = atol = 1e-8)",
+                           tt, nt, f"{label}; max error vs exact {err:.1e} kW", note="baseline")
+                if method == "RK45":
+                    ours.ratio = tt / tp
+                    whole.ratio = tt / te
+            rows.append(base)
+            log(base)
+        for r in (ours, whole):
+            rows.append(r)
+            log(r)
+
+
+def run_bench(*, quick: bool = False, repeat: int = 5, sizes: dict | None = None, log=print) -> list[Row]:
+    """Run every benchmark group; returns the rows (also passed to ``log`` as they come)."""
+    sz = sizes or SIZES["quick" if quick else "full"]
+    rows: list[Row] = []
+
+    def show(r: Row):
+        if log:
+            ratio = f"{r.ratio:8.1f}×" if r.ratio else " " * 9
+            log(f"{r.group[:42]:<42} {r.size:>9} {r.method[:38]:<38} {r.seconds:>10.4g} s "
+                f"({r.runs}) {ratio}  {r.accuracy}")
+    for fn in (_bench_weights, _bench_objectives, _bench_centralized, _bench_simulate):
+        fn(sz, repeat, rows, show)
+    return rows
+
+
+def machine() -> dict:
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    blas = "unknown"
+    try:
+        cfg = np.show_config(mode="dicts")
+        b = cfg.get("Build Dependencies", {}).get("blas", {})
+        blas = f"{b.get('name', '?')} {b.get('version', '')}".strip()
+    except Exception:  # pragma: no cover - old numpy
+        pass
+    import cvxpy
+    import scipy
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "numpy": np.__version__, "scipy": scipy.__version__, "cvxpy": cvxpy.__version__,
+            "blas": blas, "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE", "")}
+
+
+def write_markdown(rows: list[Row], path, *, quick: bool, repeat: int) -> None:
+    """Write the table, the machine and a log-log plot (PNG beside the Markdown file)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .io import write_atomic
+
+    path = Path(path)
+    mach = machine()
+    lines = ["# edopt benchmarks", "",
+             f"Generated by `edopt bench{' --quick' if quick else ''}` on {time.strftime('%Y-%m-%d')}. "
+             f"Each time is the median of {repeat} runs after a warm-up (a run over "
+             f"{SLOW_SINGLE_RUN:g} s is timed once: runs = 1); ratios compare routes on the same input "
+             "in the same process; accuracy is beside every time.", "",
+             "Machine: " + ", ".join(f"{k} {v}" for k, v in mach.items() if v), "",
+             "| group | size | method | time [s] | runs | speed-up | accuracy / notes |",
+             "|---|---:|---|---:|---:|---:|---|"]
+    for r in rows:
+        t = "n/a" if not np.isfinite(r.seconds) else f"{r.seconds:.4g}"
+        ratio = f"{r.ratio:.1f}×" if r.ratio else ""
+        acc = "; ".join(x for x in (r.accuracy, r.note if r.note != "baseline" else "baseline") if x)
+        lines.append(f"| {r.group} | {r.size} | {r.method} | {t} | {r.runs} | {ratio} | {acc} |")
+    png = path.with_suffix(".png")
+    lines += ["", "Size is m (flexible agents) for weights, n (DGs) for the centralized problem, "
+              "the state dimension N = 2n + m + μ for the simulation.", "",
+              f"![time against size]({png.name})", ""]
+    groups = {}
+    for r in rows:
+        if np.isfinite(r.seconds):
+            key = (r.group.split(":")[0].split(" (")[0], r.method)
+            groups.setdefault(key, []).append((r.size, r.seconds))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
+    panels = {"weights": axes[0], "centralized ED": axes[1], "simulation over the horizon": axes[2]}
+    for (g, meth), pts in groups.items():
+        ax = next((a for k, a in panels.items() if g.startswith(k)), None)
+        if ax is None or len(pts) < 1:
+            continue
+        pts.sort()
+        x, y = zip(*pts)
+        base = "pinv" in meth or "cvxpy" in meth or "solve_ivp" in meth
+        ax.loglog(x, y, ("--" if base else "-") + "o", ms=4, label=f"{g.split('weights')[-1]} {meth}"[:60])
+    for k, ax in panels.items():
+        ax.set_title(k)
+        ax.set_xlabel("size")
+        ax.set_ylabel("time [s]")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    import io as _io
+    buf = _io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    write_atomic(png, buf.getvalue())
+    write_atomic(path, "\n".join(lines) + "\n")
