@@ -68,7 +68,7 @@ def _graph(m, seed=1):
 
 def _bench_weights(sizes, repeat, rows, log):
     from .lemma import min_norm_pinv
-    from .weights import design_graph, spectral_radius
+    from .weights import design_graph, min_norm, spectral_radius
 
     for m in sizes["pinv"]:
         A = _graph(m)
@@ -80,13 +80,18 @@ def _bench_weights(sizes, repeat, rows, log):
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
         td, nd, W_dense = _time(lambda: min_norm_pinv(Ad, v, rho), repeat)
+        tc, nc, W = _time(lambda: min_norm(A, v, rho), repeat)
         ts, ns, d = _time(lambda: design_graph(A, v, rho=rho, eig_check=False), repeat)
-        diff = float(np.abs(d.weights.toarray() - W_dense).max())
-        rows.append(Row("weights: min-norm Ω", m, "paper pinv (eq. Wm, dense)", td, nd,
-                        f"peak {peak / 2**20:.1f} MiB", note="baseline"))
-        rows.append(Row("weights: min-norm Ω", m, "edopt closed form + certificate", ts, ns,
-                        f"max |Δω| vs pinv {diff:.1e}", td / ts))
-        log(rows[-2]), log(rows[-1])
+        diff = float(np.abs(W.toarray() - W_dense).max())
+        new = [Row("weights: min-norm Ω", m, "paper pinv (eq. Wm, dense)", td, nd,
+                   f"peak {peak / 2**20:.1f} MiB", note="baseline"),
+               Row("weights: min-norm Ω", m, "edopt closed form (sparse)", tc, nc,
+                   f"max |Δω| vs pinv {diff:.1e}", td / tc),
+               Row("weights: min-norm Ω", m, "edopt closed form + checks + certificate", ts, ns,
+                   f"residual {d.certificate.residual:.1e}", td / ts)]
+        for r in new:
+            rows.append(r)
+            log(r)
     for m in sizes["design"]:
         A = _graph(m)
         v = np.random.default_rng(m).uniform(0.1, 1.0, m)

@@ -27,7 +27,8 @@ from .errors import OptionError, SolverError
 from .problem import Problem, Segment
 
 __all__ = ["CentralizedModel", "DispatchResult", "KKT", "build_model", "solve_centralized",
-           "analytic_optimum", "kkt_residuals", "SOLVER_OPTIONS", "available_solvers"]
+           "analytic_optimum", "kkt_residuals", "infeasibility", "SOLVER_OPTIONS",
+           "available_solvers"]
 
 #: Tight tolerances per solver, so that KKT residuals are <= 1e-7 relative even at 10^5
 #: DGs (the defaults leave errors of ~0.1 kW there) and a DG just inside a limit is within
@@ -94,6 +95,8 @@ class DispatchResult:
     kkt: KKT
     build_time: float = 0.0
     solve_time: float = 0.0
+    message: str = ""
+    nu: dict = field(default_factory=dict)  # coupled-limit multipliers: pm_min, pm_max (m,), ug_min, ug_max (μ,)
 
     @property
     def lam(self) -> np.ndarray:
@@ -127,7 +130,7 @@ class DispatchResult:
         p = self.problem
         lam = self.lam
         return {
-            "status": self.status, "solver": self.solver, "t": self.t,
+            "status": self.status, "message": self.message, "solver": self.solver, "t": self.t,
             "objective": self.objective,
             "build_time": self.build_time, "solve_time": self.solve_time,
             "subgrids": [{"name": nm, "gamma": self.gamma[j], "P_M": self.P_M[j],
@@ -153,6 +156,7 @@ class CentralizedModel:
     upper: cp.Constraint | None
     lower_idx: np.ndarray
     upper_idx: np.ndarray
+    coupled: dict = field(default_factory=dict)  # name -> (constraint, index array)
 
 
 def build_model(problem: Problem, *, t: float = 0.0) -> CentralizedModel:
@@ -176,8 +180,19 @@ def build_model(problem: Problem, *, t: float = 0.0) -> CentralizedModel:
     if len(hi_idx):
         upper = P[hi_idx] <= problem.p_max[hi_idx]
         cons.append(upper)
+    coupled = {}
+    PUG = seg.W.T @ P_M
+    for key, lim, expr, sense in (("pm_min", problem.pm_min, P_M, ">="),
+                                  ("pm_max", problem.pm_max, P_M, "<="),
+                                  ("ug_min", problem.ug_min, PUG, ">="),
+                                  ("ug_max", problem.ug_max, PUG, "<=")):
+        idx = np.flatnonzero(np.isfinite(lim))
+        if len(idx):
+            con = expr[idx] >= lim[idx] if sense == ">=" else expr[idx] <= lim[idx]
+            coupled[key] = (con, idx)
+            cons.append(con)
     return CentralizedModel(problem, t, cp.Problem(cp.Minimize(cost), cons), P, P_M,
-                            balance, lower, upper, lo_idx, hi_idx)
+                            balance, lower, upper, lo_idx, hi_idx, coupled)
 
 
 def _solver_name(solver: str) -> str:
@@ -217,6 +232,13 @@ def solve_centralized(problem: Problem, *, t: float = 0.0, solver: str = "CLARAB
     """
     name = _solver_name(solver)
     t0 = time.perf_counter()
+    why = infeasibility(problem, t=t)
+    if why:
+        n, m = problem.n, problem.m
+        nan_n, nan_m = np.full(n, np.nan), np.full(m, np.nan)
+        return DispatchResult(problem, t, "infeasible", name, np.nan, nan_n, nan_m, nan_m,
+                              nan_n, nan_n, KKT(*([np.nan] * 5), 1.0, 1.0),
+                              time.perf_counter() - t0, 0.0, "; ".join(why))
     model = build_model(problem, t=t)
     opts = dict(SOLVER_OPTIONS.get(name, {}) if options is None else options)
     t1 = time.perf_counter()
@@ -234,8 +256,10 @@ def solve_centralized(problem: Problem, *, t: float = 0.0, solver: str = "CLARAB
     if status not in ("optimal", "optimal_inaccurate"):
         nan_n, nan_m = np.full(n, np.nan), np.full(m, np.nan)
         kkt = KKT(*([np.nan] * 5), 1.0, 1.0)
+        msg = ("the limits on P_M and on the UG outputs are jointly infeasible with the DG limits"
+               if status.startswith("infeasible") else f"solver status {status}")
         return DispatchResult(problem, t, status, name, np.nan, nan_n, nan_m, nan_m,
-                              nan_n, nan_n, kkt, t1 - t0, solve_time)
+                              nan_n, nan_n, kkt, t1 - t0, solve_time, msg)
     P = np.asarray(model.P.value, float)
     P_M = np.asarray(model.P_M.value, float)
     gamma = np.asarray(model.balance.dual_value, float).reshape(m)
@@ -244,18 +268,64 @@ def solve_centralized(problem: Problem, *, t: float = 0.0, solver: str = "CLARAB
         mu_lo[model.lower_idx] = np.asarray(model.lower.dual_value, float)
     if model.upper is not None:
         mu_hi[model.upper_idx] = np.asarray(model.upper.dual_value, float)
-    kkt = kkt_residuals(problem, t, P, P_M, gamma, mu_lo, mu_hi)
+    nu = {}
+    for key, size in (("pm_min", m), ("pm_max", m), ("ug_min", problem.mu), ("ug_max", problem.mu)):
+        arr = np.zeros(size)
+        if key in model.coupled:
+            con, idx = model.coupled[key]
+            arr[idx] = np.asarray(con.dual_value, float)
+        nu[key] = arr
+    kkt = kkt_residuals(problem, t, P, P_M, gamma, mu_lo, mu_hi, nu)
     return DispatchResult(problem, t, status, name, float(model.cvx.value), P, P_M, gamma,
-                          mu_lo, mu_hi, kkt, t1 - t0, solve_time)
+                          mu_lo, mu_hi, kkt, t1 - t0, solve_time, "", nu)
 
 
-def analytic_optimum(problem: Problem, *, t: float = 0.0) -> DispatchResult:
+def infeasibility(problem: Problem, *, t: float = 0.0) -> list[str]:
+    """Reasons the data at t is infeasible, naming the subgrid or UG (empty: none found).
+
+    Subgrid j can balance only if [D_j − Σp_max, D_j − Σp_min] meets [pm_min, pm_max];
+    UG k's output ranges over Σ_j w_jk·(that intersection) and must meet [ug_min, ug_max].
+    A joint infeasibility these interval tests miss is left to the solver's status.
+    """
+    if not problem.has_coupled_limits:
+        return []
+    seg = problem.segment_at(t)
+    D = problem.subgrid_sum(seg.loads)
+    lo = np.maximum(D - problem.subgrid_sum(problem.p_max), problem.pm_min)
+    hi = np.minimum(D - problem.subgrid_sum(problem.p_min), problem.pm_max)
+    out = []
+    for j in np.flatnonzero(lo > hi + 1e-9):
+        out.append(f"subgrid {problem.subgrid_names[j]!r}: the exchange P_M must lie in "
+                   f"[{problem.pm_min[j]:g}, {problem.pm_max[j]:g}] kW but the DG limits allow only "
+                   f"[{D[j] - problem.subgrid_sum(problem.p_max)[j]:g}, "
+                   f"{D[j] - problem.subgrid_sum(problem.p_min)[j]:g}] kW (D = {D[j]:g} kW)")
+    if out:
+        return out
+    with np.errstate(invalid="ignore"):
+        ulo = np.nansum(np.where(seg.W > 0, seg.W * lo[:, None], 0.0), axis=0)
+        uhi = np.nansum(np.where(seg.W > 0, seg.W * hi[:, None], 0.0), axis=0)
+    for k in np.flatnonzero((ulo > problem.ug_max + 1e-9) | (uhi < problem.ug_min - 1e-9)):
+        out.append(f"utility grid {problem.ug_names[k]!r}: its output must lie in "
+                   f"[{problem.ug_min[k]:g}, {problem.ug_max[k]:g}] kW but the subgrids' feasible "
+                   f"exchanges give [{ulo[k]:g}, {uhi[k]:g}] kW")
+    return out
+
+
+def analytic_optimum(problem: Problem, *, t: float = 0.0,
+                     ignore_coupled: bool = False) -> DispatchResult:
     """The closed-form optimum from the KKT conditions (eq. (MCc)).
 
     Since P_M,j is free, stationarity in P_M,j fixes γ_j = W_j ρ; then each DG is at
     P_i = clip((γ_j − β_i)/(2α_i), p_min,i, p_max,i) and P_M,j = D_j − Σ_{i∈j} P_i.
     Bound multipliers: μ_lo = max(λ − γ, 0) at p_min, μ_hi = max(γ − λ, 0) at p_max.
+
+    With limits on P_M or on the UG outputs there is no such closed form (γ_j ≠ W_jρ where
+    one binds): an :class:`OptionError` unless ``ignore_coupled``, which gives the optimum
+    *without* those limits — the point the distributed scheme is built to reach.
     """
+    if problem.has_coupled_limits and not ignore_coupled:
+        raise OptionError("no closed-form optimum with limits on P_M or on UG outputs; "
+                          "use solve_centralized (cvxpy)")
     t0 = time.perf_counter()
     seg = problem.segment_at(t)
     gamma = seg.W @ seg.prices
@@ -271,10 +341,20 @@ def analytic_optimum(problem: Problem, *, t: float = 0.0) -> DispatchResult:
                           mu_hi, kkt, 0.0, time.perf_counter() - t0)
 
 
-def kkt_residuals(problem: Problem, t: float, P, P_M, gamma, mu_lo, mu_hi) -> KKT:
-    """KKT residuals of a candidate primal-dual point (all relative, see :class:`KKT`)."""
+def kkt_residuals(problem: Problem, t: float, P, P_M, gamma, mu_lo, mu_hi, nu=None) -> KKT:
+    """KKT residuals of a candidate primal-dual point (all relative, see :class:`KKT`).
+
+    ``nu`` holds the coupled-limit multipliers (``pm_min``, ``pm_max``, ``ug_min``,
+    ``ug_max``), entering P_M's stationarity c_j − γ_j − ν_lo,j + ν_hi,j
+    + Σ_k w_jk (η_hi,k − η_lo,k) = 0.
+    """
     seg = problem.segment_at(t)
     c = seg.W @ seg.prices
+    nu = nu or {}
+    zm, zu = np.zeros(problem.m), np.zeros(problem.mu)
+    n_lo, n_hi = nu.get("pm_min", zm), nu.get("pm_max", zm)
+    e_lo, e_hi = nu.get("ug_min", zu), nu.get("ug_max", zu)
+    c = c - n_lo + n_hi + seg.W @ (e_hi - e_lo)
     D = problem.subgrid_sum(seg.loads)
     lam = 2 * problem.alpha * P + problem.beta
     g = gamma[problem.dg_subgrid]
@@ -283,11 +363,19 @@ def kkt_residuals(problem: Problem, t: float, P, P_M, gamma, mu_lo, mu_hi) -> KK
     stat = max(float(np.max(np.abs(lam - g - mu_lo + mu_hi), initial=0)),
                float(np.max(np.abs(c - gamma), initial=0))) / ps
     bal = float(np.max(np.abs(problem.subgrid_sum(P) + P_M - D), initial=0)) / ws
-    viol = np.maximum(problem.p_min - P, 0) + np.maximum(P - problem.p_max, 0)
+    PUG = seg.W.T @ P_M
+    viol = np.concatenate([np.maximum(problem.p_min - P, 0) + np.maximum(P - problem.p_max, 0),
+                           np.maximum(problem.pm_min - P_M, 0) + np.maximum(P_M - problem.pm_max, 0),
+                           np.maximum(problem.ug_min - PUG, 0) + np.maximum(PUG - problem.ug_max, 0)])
     bounds = float(np.max(viol, initial=0)) / ws
-    dual = float(np.max(np.maximum(-np.concatenate([mu_lo, mu_hi]), 0), initial=0)) / ps
-    with np.errstate(invalid="ignore"):
-        slo = np.where(np.isfinite(problem.p_min), P - problem.p_min, 0.0)
-        shi = np.where(np.isfinite(problem.p_max), problem.p_max - P, 0.0)
-    comp = float(np.max(np.abs(np.concatenate([mu_lo * slo, mu_hi * shi])), initial=0)) / (ps * ws)
+    dual = float(np.max(np.maximum(-np.concatenate([mu_lo, mu_hi, n_lo, n_hi, e_lo, e_hi]), 0),
+                        initial=0)) / ps
+
+    def slack(x, lim, sign):
+        with np.errstate(invalid="ignore"):
+            return np.where(np.isfinite(lim), sign * (x - lim), 0.0)
+    pairs = [(mu_lo, slack(P, problem.p_min, 1)), (mu_hi, slack(P, problem.p_max, -1)),
+             (n_lo, slack(P_M, problem.pm_min, 1)), (n_hi, slack(P_M, problem.pm_max, -1)),
+             (e_lo, slack(PUG, problem.ug_min, 1)), (e_hi, slack(PUG, problem.ug_max, -1))]
+    comp = float(max(np.max(np.abs(a * b), initial=0) for a, b in pairs)) / (ps * ws)
     return KKT(stat, bal, bounds, dual, comp, ps, ws)

@@ -182,6 +182,8 @@ def _cmd_solve(args) -> int:
         return 0 if r.ok else 1
     print(f"{p.name}: status {r.status} ({r.solver}), data at t = {args.at:g} s")
     if not r.ok:
+        if r.message:
+            print(f"  {r.message}")
         return 1
     print(f"objective {r.objective:.6f} $/h   build {r.build_time * 1e3:.1f} ms, "
           f"solve {r.solve_time * 1e3:.1f} ms")

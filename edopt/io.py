@@ -33,9 +33,11 @@ _SCHEMA: dict[str, dict[str, tuple[str, bool, Any]]] = {
     "problem": {"name": ("str", True, None), "description": ("str", False, ""),
                 "horizon": ("num", False, 1200.0), "K1": ("num", False, 1.0),
                 "K2": ("num", False, 1.0)},
-    "utility_grid": {"name": ("str", True, None), "price": ("num", True, None)},
+    "utility_grid": {"name": ("str", True, None), "price": ("num", True, None),
+                     "p_min": ("num", False, None), "p_max": ("num", False, None)},
     "subgrid": {"name": ("str", True, None), "flexible": ("str", True, None),
                 "topology": ("str", False, None), "edges": ("list", False, None),
+                "pm_min": ("num", False, None), "pm_max": ("num", False, None),
                 "dg": ("list", True, None)},
     "dg": {"name": ("str", True, None), "alpha": ("num", True, None),
            "beta": ("num", True, None), "p_min": ("num", False, None),
@@ -175,6 +177,9 @@ def parse_problem(raw: dict[str, Any], source: str | None = None) -> Problem:
     prices = np.array([u["price"] if isinstance(u["price"], _NUM) else np.nan for u in ugs])
     ug_index = {nm: k for k, nm in enumerate(ug_names) if isinstance(nm, str)}
 
+    ug_min = np.array([-np.inf if u["p_min"] is None else u["p_min"] for u in ugs], float)
+    ug_max = np.array([np.inf if u["p_max"] is None else u["p_max"] for u in ugs], float)
+    pm_lo, pm_hi = [], []
     sg_names, dg_names, dg_sub, flexible, intra = [], [], [], [], []
     cols = {c: [] for c in ("alpha", "beta", "p_min", "p_max", "load")}
     for j, s_raw in enumerate(top["subgrid"] or []):
@@ -182,6 +187,8 @@ def parse_problem(raw: dict[str, Any], source: str | None = None) -> Problem:
         sname = s["name"] if isinstance(s["name"], str) else f"#{j}"
         where = f"subgrid {sname!r}"
         sg_names.append(sname)
+        pm_lo.append(-np.inf if s["pm_min"] is None else s["pm_min"])
+        pm_hi.append(np.inf if s["pm_max"] is None else s["pm_max"])
         first = len(dg_names)
         local: dict[str, int] = {}
         for k, d_raw in enumerate(s["dg"] or []):
@@ -286,7 +293,8 @@ def parse_problem(raw: dict[str, Any], source: str | None = None) -> Problem:
             ug_names=tuple(ug_names), prices=prices, W=W, flex_edges=flex_edges,
             pinned=pinned, ug_edges=ug_edges, ug_pinned=ug_pinned,
             K1=float(prob["K1"]), K2=float(prob["K2"]), horizon=float(prob["horizon"]),
-            weights=spec, events=tuple(events))
+            weights=spec, events=tuple(events), pm_min=np.array(pm_lo, float),
+            pm_max=np.array(pm_hi, float), ug_min=ug_min, ug_max=ug_max)
     except ProblemError as exc:
         raise ProblemError(exc.issues, source) from None
     if any(v is not None for v in init.values()):

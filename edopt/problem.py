@@ -152,6 +152,10 @@ class Problem:
     weights: WeightSpec = field(default_factory=WeightSpec)
     events: tuple[Event, ...] = ()
     description: str = ""
+    pm_min: np.ndarray | None = None  # (m,) limits on each subgrid's exchange P_M,j [kW]
+    pm_max: np.ndarray | None = None
+    ug_min: np.ndarray | None = None  # (μ,) limits on each UG's output P_UG,k [kW]
+    ug_max: np.ndarray | None = None
 
     def __post_init__(self):
         for f_, dt in (("dg_subgrid", np.int64), ("alpha", float), ("beta", float),
@@ -159,6 +163,12 @@ class Problem:
                        ("flexible", np.int64), ("prices", float), ("W", float),
                        ("pinned", bool), ("ug_pinned", bool)):
             object.__setattr__(self, f_, _ro(getattr(self, f_), dt))
+        for f_, size, fill in (("pm_min", len(self.subgrid_names), -np.inf),
+                               ("pm_max", len(self.subgrid_names), np.inf),
+                               ("ug_min", len(self.ug_names), -np.inf),
+                               ("ug_max", len(self.ug_names), np.inf)):
+            val = getattr(self, f_)
+            object.__setattr__(self, f_, _ro(np.full(size, fill) if val is None else val, float))
         for f_ in ("intra_edges", "flex_edges", "ug_edges"):
             object.__setattr__(self, f_, _ro(np.asarray(getattr(self, f_), np.int64).reshape(-1, 2),
                                              np.int64))
@@ -224,6 +234,16 @@ class Problem:
             out.append(f"dg {self.dg_names[i]!r}: alpha must be > 0 [$/kW^2h], found {float(self.alpha[i])!r}")
         for i in np.flatnonzero(self.p_min > self.p_max):
             out.append(f"dg {self.dg_names[i]!r}: p_min {float(self.p_min[i])!r} > p_max {float(self.p_max[i])!r}")
+        for lo_f, hi_f, names, label in (("pm_min", "pm_max", self.subgrid_names, "subgrid"),
+                                         ("ug_min", "ug_max", self.ug_names, "utility_grid")):
+            lo, hi = getattr(self, lo_f), getattr(self, hi_f)
+            if np.shape(lo) != (len(names),) or np.shape(hi) != (len(names),):
+                out.append(f"{lo_f}/{hi_f}: expected shape ({len(names)},)")
+                continue
+            if np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
+                out.append(f"{lo_f}/{hi_f}: NaN value")
+            for k in np.flatnonzero(lo > hi):
+                out.append(f"{label} {names[k]!r}: {lo_f} {float(lo[k])!r} > {hi_f} {float(hi[k])!r}")
         counts = np.bincount(self.dg_subgrid, minlength=m) if n else np.zeros(m, int)
         for j in np.flatnonzero(counts == 0):
             out.append(f"subgrid {self.subgrid_names[j]!r}: empty subgrid (no DG)")
@@ -304,22 +324,41 @@ class Problem:
     def default_initial(self) -> InitialState:
         """The paper's practical initial conditions (Theorem TH21).
 
-        λ_i(0) = β_i (so P_i(0) = 0), χ(0) = 0, P_M(0) = D_j − Σ_{i∈j} P_i(0) (that is,
+        λ_i(0) = β_i (so P_i(0) = clip(0, p_min, p_max)), χ(0) = 0,
+        P_M(0) = D_j − Σ_{i∈j} P_i(0) (that is,
         P_M(0) − 𝒬ᵀΔP(0) = 0) and P_UG(0) = Wᵀ P_M(0).
         """
-        lam = self.beta.copy()
-        return self.initial_from(lam)
+        return self.initial_from(self.beta.copy())
 
     def initial_from(self, lam, chi=None, P_M=None, P_UG=None) -> InitialState:
         """Fill the missing parts of an initial state consistently with the paper's rule."""
         lam = np.asarray(lam, float)
         chi = np.zeros(self.n) if chi is None else np.asarray(chi, float)
         if P_M is None:
-            P0 = (lam - self.beta) / (2 * self.alpha)
-            P_M = self.subgrid_sum(self.load - P0)
+            P_M = self.subgrid_sum(self.load - self.output(lam))
         P_M = np.asarray(P_M, float)
         P_UG = self.W.T @ P_M if P_UG is None else np.asarray(P_UG, float)
         return InitialState(_ro(lam), _ro(chi), _ro(P_M), _ro(P_UG))
+
+    @property
+    def has_dg_limits(self) -> bool:
+        return bool(np.any(np.isfinite(self.p_min)) or np.any(np.isfinite(self.p_max)))
+
+    @property
+    def has_coupled_limits(self) -> bool:
+        """Limits on P_M,j or on P_UG,k: they break the W-weighted price structure."""
+        return bool(any(np.any(np.isfinite(getattr(self, f)))
+                        for f in ("pm_min", "pm_max", "ug_min", "ug_max")))
+
+    def output(self, lam) -> np.ndarray:
+        """DG outputs for MCs λ: P_i = clip((λ_i − β_i)/(2α_i), p_min, p_max) [kW].
+
+        Works on (n,) or (n, T) arrays.
+        """
+        lam = np.asarray(lam, float)
+        shape = (-1,) + (1,) * (lam.ndim - 1)
+        a, b = self.alpha.reshape(shape), self.beta.reshape(shape)
+        return np.clip((lam - b) / (2 * a), self.p_min.reshape(shape), self.p_max.reshape(shape))
 
     def subgrid_sum(self, x) -> np.ndarray:
         """Σ over each subgrid's DGs of a per-DG vector x, i.e. 𝒬ᵀx (Definition defq)."""

@@ -45,7 +45,7 @@ __all__ = ["Trajectory", "SegmentRun", "closed_loop", "simulate", "integrate_ivp
 
 #: Largest state dimension propagated with dense ``expm``; above it, Krylov.
 DENSE_MAX = 1500
-#: Tolerance [kW] before an output outside [p_min, p_max] is reported.
+#: Tolerance [kW] before an unclipped output counts as past a limit (saturated).
 LIMIT_TOL = 1e-6
 
 
@@ -81,12 +81,13 @@ class Trajectory:
     warnings: tuple[str, ...]
     method: str
     wall_time: float
+    saturated: int = 0  # number of DGs that reach a limit at some time
+    switches: int = 0  # saturation switches located by the piecewise-linear propagation
 
     @property
     def P(self) -> np.ndarray:
-        """DG outputs P_i = (λ_i − β_i)/(2α_i) [kW], (n, T)."""
-        p = self.problem
-        return (self.lam - p.beta[:, None]) / (2 * p.alpha[:, None])
+        """DG outputs P_i = clip((λ_i − β_i)/(2α_i), p_min, p_max) [kW], (n, T)."""
+        return self.problem.output(self.lam)
 
     @property
     def loads(self) -> np.ndarray:
@@ -130,11 +131,13 @@ class Trajectory:
         return max(s.invariant_drift for s in self.segments)
 
 
-def closed_loop(problem: Problem, seg: Segment, omega: GraphDesign, R: GraphDesign):
+def closed_loop(problem: Problem, seg: Segment, omega: GraphDesign, R: GraphDesign,
+                active: np.ndarray | None = None):
     """The affine closed loop ẋ = M x + g of one segment (sparse M, dense g).
 
     See the module docstring for the blocks; eqs. (lam1), (ci), (lam0), (pm2), (ER1),
-    (agg), (ci2).
+    (agg), (ci2).  ``active`` (n,) bool marks the DGs inside their limits: a saturated DG's
+    output does not change, so its Ṗ_i = 0 in (pm2)/(ER1) instead of λ̇_i/(2α_i).
     """
     p = problem
     n, m, mu = p.n, p.m, p.mu
@@ -144,7 +147,8 @@ def closed_loop(problem: Problem, seg: Segment, omega: GraphDesign, R: GraphDesi
          - sp.diags_array(p.pinned.astype(float)))
     Lam = K1 * (E @ S @ E.T - p.L_tilde)
     g_lam = K1 * (E @ (p.pinned * seg.target_prices))
-    Nd = sp.diags_array(1.0 / (2 * p.alpha))
+    act = np.ones(n) if active is None else np.asarray(active, float)
+    Nd = sp.diags_array(act / (2 * p.alpha))
     fol = sp.diags_array((~p.is_flexible).astype(float))
     flx = sp.diags_array(p.is_flexible.astype(float))
     chi_lam = -(fol @ Nd @ Lam)
@@ -165,9 +169,9 @@ def closed_loop(problem: Problem, seg: Segment, omega: GraphDesign, R: GraphDesi
 
 
 def invariant(problem: Problem, lam, chi, P_M, loads) -> np.ndarray:
-    """Theorem TH21's invariant 𝒬ᵀ(χ − ΔP) + P_M with ΔP = d − P (per subgrid) [kW]."""
-    P = (lam - problem.beta) / (2 * problem.alpha)
-    return problem.subgrid_sum(chi - (loads - P)) + P_M
+    """Theorem TH21's invariant 𝒬ᵀ(χ − ΔP) + P_M with ΔP = d − P (per subgrid) [kW],
+    P the actual (clipped) outputs."""
+    return problem.subgrid_sum(chi - (loads - problem.output(lam))) + P_M
 
 
 def _split(p: Problem, x):
@@ -286,12 +290,161 @@ def _krylov_expm(A: sp.csr_array, v: np.ndarray, ts: np.ndarray) -> np.ndarray |
     return None
 
 
+#: Tolerance [kW] on the unclipped output at a limit when deciding saturation.
+SATURATION_TOL = 1e-9
+#: Bisection steps locating a saturation switch inside an output interval.
+SWITCH_BISECTIONS = 60
+
+
+def _propagate_switched(p: Problem, mats, x0, rel, method, max_switches: int | None = None):
+    """Exact piecewise-linear propagation with DG saturation (power coordinates).
+
+    ``mats(active)`` gives (M, g) for a set of unsaturated DGs.  The MC dynamics do not
+    depend on saturation, so the unclipped outputs P̂ = x[:n] follow one linear law; the
+    estimator and P_M see Ṗ_i = 0 for saturated DGs.  Between switches the loop is linear
+    and propagated exactly; a switch (a DG reaching a limit, or its P̂ moving back inside)
+    is detected on the output grid and located by the Illinois (regula falsi) method on
+    that DG's P̂_i(t) − limit to 1e-12 s, each evaluation an exact propagation.  Excursions
+    shorter than one output step are missed: keep the grid fine (the default 0.5 s is).
+    Returns (states, number of switches).
+    """
+    n = p.n
+    lo, hi = p.p_min, p.p_max
+    tol = SATURATION_TOL
+    cache: dict[bytes, tuple] = {}
+
+    def get(active):
+        key = np.packbits(active).tobytes()
+        if key not in cache:
+            M, g = mats(active)
+            dense = None
+            if method == "dense":
+                N = M.shape[0]
+                dense = np.zeros((N + 1, N + 1))
+                dense[:N, :N] = M.toarray()
+                dense[:N, N] = g
+            cache[key] = (M, g, dense)
+        return cache[key]
+
+    def state(mode, x, tau):
+        M, g, dense = mode
+        if dense is not None:
+            return (sla.expm(dense * tau) @ np.append(x, 1.0))[:-1]
+        return _propagate(M, g, x, np.array([tau]), method)[:, 0]
+
+    def status(x, mode):
+        M, g, _ = mode
+        Ph = x[:n]
+        dP = (M @ x + g)[:n]  # the MC block is the same in every mode
+        low = (Ph < lo - tol) | ((Ph <= lo + tol) & (dP <= 0))
+        high = (Ph > hi + tol) | ((Ph >= hi - tol) & (dP >= 0))
+        return ~(low | high)
+
+    def wrong(X, active):
+        Ph = X[:n] if X.ndim == 2 else X[:n, None]
+        outside = (Ph < lo[:, None] - tol) | (Ph > hi[:, None] + tol)
+        inside = (Ph > lo[:, None] + tol) & (Ph < hi[:, None] - tol)
+        return (active[:, None] & outside) | (~active[:, None] & inside)
+
+    def crossing(mode, x, a, b, xa, xb, active):
+        """Earliest τ in (a, b] where some DG's mode is wrong (x at a: not wrong)."""
+        for _ in range(50):
+            i = int(np.flatnonzero(wrong(xb, active)[:, 0])[0])
+            # the limit DG i crosses: the violated one (active) or the one it sat on
+            ref = xb[i] if active[i] else xa[i]
+            bound = lo[i] if abs(ref - lo[i]) < abs(ref - hi[i]) else hi[i]
+            fa, fb = xa[i] - bound, xb[i] - bound
+            ta, tb = a, b
+            side = 0
+            for _ in range(100):
+                if tb - ta <= 1e-12 * max(1.0, tb):
+                    break
+                tm = tb - fb * (tb - ta) / (fb - fa) if fb != fa else 0.5 * (ta + tb)
+                if not (ta < tm < tb):
+                    tm = 0.5 * (ta + tb)
+                fm = state(mode, x, tm)[i] - bound
+                if (fm > 0) == (fb > 0):
+                    tb, fb = tm, fm
+                    if side == 1:
+                        fa *= 0.5
+                    side = 1
+                else:
+                    ta, fa = tm, fm
+                    if side == -1:
+                        fb *= 0.5
+                    side = -1
+            xt = state(mode, x, tb)
+            # another DG may have switched earlier in (a, tb): look just before tb
+            before = state(mode, x, ta)
+            if not wrong(before, active).any():
+                return tb, xt
+            b, xb = ta, before
+        return b, xb
+
+    out = np.empty((len(x0), len(rel)))
+    x, t_cur, k, switches = np.asarray(x0, float), 0.0, 0, 0
+    first = get(np.ones(n, bool))
+    active = status(x, first)
+    limit = max_switches or 20 * n + 100
+    chunk = 64  # propagate ahead in chunks: a switch discards only the rest of a chunk
+    while k < len(rel):
+        mode = get(active)
+        M, g, _ = mode
+        j = min(k + chunk, len(rel))
+        X = _propagate(M, g, x, rel[k:j] - t_cur, method)
+        bad = np.flatnonzero(wrong(X, active).any(axis=0))
+        if len(bad) == 0:
+            out[:, k:j] = X
+            x, t_cur, k = X[:, -1], rel[j - 1], j
+            chunk = min(chunk * 2, 4096)
+            continue
+        chunk = 64
+        c = int(bad[0])
+        out[:, k:k + c] = X[:, :c]
+        a = rel[k + c - 1] - t_cur if c > 0 else 0.0
+        xa = X[:, c - 1] if c > 0 else x
+        tau, x = crossing(mode, x, a, rel[k + c] - t_cur, xa, X[:, c], active)
+        t_cur += tau
+        k += c
+        new = status(x, first)
+        switches += 1
+        if switches > limit or np.array_equal(new, active):
+            raise RuntimeError(f"saturation switching did not settle at t = {t_cur:g} s")
+        active = new
+    return out, switches
+
+
 def integrate_ivp(M, g, x0, t_eval, *, method: str = "RK45", rtol: float = 1e-10,
-                  atol: float = 1e-10):
-    """The same affine system with ``scipy.integrate.solve_ivp`` (an independent check)."""
+                  atol: float = 1e-10, saturation=None):
+    """The same system with ``scipy.integrate.solve_ivp`` (an independent check).
+
+    ``saturation = (problem, )`` integrates the clipped (piecewise-linear) loop directly:
+    M and g are the all-active matrices in power coordinates, and at every right-hand-side
+    evaluation a saturated DG's Ṗ is removed from the estimator and P_M rows.
+    """
     from scipy.integrate import solve_ivp
 
     Ms = sp.csr_array(M)
+    if saturation is not None:
+        p = saturation
+        n = p.n
+        fol = (~p.is_flexible).astype(float)
+        Qflx = (p.Q.T @ sp.diags_array(p.is_flexible.astype(float))).tocsr()
+        lo, hi = p.p_min, p.p_max
+
+        def rhs(t, x):
+            dx = Ms @ x + g
+            Ph, dP = x[:n], dx[:n]
+            sat = ((Ph <= lo) & (dP < 0)) | ((Ph >= hi) & (dP > 0)) | (Ph < lo) | (Ph > hi)
+            corr = np.where(sat, dP, 0.0)
+            dx[n:2 * n] += fol * corr  # undo −(1 − b̄)∘Ṗ̂ for saturated DGs
+            dx[2 * n:2 * n + p.m] += Qflx @ corr  # undo −𝒬ᵀ(b̄∘Ṗ̂)
+            return dx
+        sol = solve_ivp(rhs, (0.0, float(t_eval[-1])), x0, method=method, t_eval=t_eval,
+                        rtol=rtol, atol=atol)
+        if not sol.success:
+            raise RuntimeError(sol.message)
+        return sol.y
     # LSODA takes a dense Jacobian only; BDF and Radau take the sparse one
     # LSODA takes a dense Jacobian, as a callable (scipy tests `jac or ...` on it)
     if method == "LSODA":
@@ -361,6 +514,7 @@ def simulate(problem: Problem, *, times=(), dt: float | None = None,
     init = p.initial
     x = np.concatenate([init.lam, init.chi, init.P_M, init.P_UG])
     cols_t, cols_x, runs = [], [], []
+    switches = 0
     om = R = None
     for seg in p.segments:
         if seg.index == 0:
@@ -382,7 +536,7 @@ def simulate(problem: Problem, *, times=(), dt: float | None = None,
                 if seg.R is not None:
                     R = _given(p.G, seg.R, R.v, R.rho, p.ug_pinned, p.K2)
         from .centralized import analytic_optimum
-        ug_target = analytic_optimum(p, t=seg.t_start).P_UG
+        ug_target = analytic_optimum(p, t=seg.t_start, ignore_coupled=True).P_UG
         cert_om = certify(p.A, om.weights, seg.target_prices, om.rho, p.pinned, K=p.K1)
         cert_R = certify(p.G, R.weights, ug_target, R.rho, p.ug_pinned, K=p.K2)
         M, g = closed_loop(p, seg, om, R)
@@ -391,10 +545,17 @@ def simulate(problem: Problem, *, times=(), dt: float | None = None,
         Mp = (Dm @ M @ Di).tocsr()
         gp = scale * (M @ shift + g)
         xp = scale * (x - shift)
-        if method in ("dense", "sparse", "krylov"):
+        if p.has_dg_limits and method in ("dense", "sparse", "krylov"):
+            def mats(active, seg=seg, om=om, R=R):
+                Ma, ga = closed_loop(p, seg, om, R, active=active)
+                return (Dm @ Ma @ Di).tocsr(), scale * (Ma @ shift + ga)
+            Xp, nsw = _propagate_switched(p, mats, xp, rel, method)
+            switches += nsw
+        elif method in ("dense", "sparse", "krylov"):
             Xp = _propagate(Mp, gp, xp, rel, method)
         else:
-            Xp = integrate_ivp(Mp, gp, xp, rel, method=method)
+            Xp = integrate_ivp(Mp, gp, xp, rel, method=method,
+                               saturation=p if p.has_dg_limits else None)
         X = Xp / scale[:, None] + shift[:, None]
         lam, chi, PM, _ = _split(p, X)
         inv = np.stack([invariant(p, lam[:, k], chi[:, k], PM[:, k], seg.loads)
@@ -407,16 +568,10 @@ def simulate(problem: Problem, *, times=(), dt: float | None = None,
     T = np.concatenate(cols_t)
     X = np.concatenate(cols_x, axis=1)
     lam, chi, PM, PUG = _split(p, X)
-    P = (lam - p.beta[:, None]) / (2 * p.alpha[:, None])
-    over = np.maximum(P - p.p_max[:, None], p.p_min[:, None] - P)
-    if np.any(over > LIMIT_TOL):
-        i, k = np.unravel_index(np.argmax(over), over.shape)
-        count = int(np.count_nonzero(np.any(over > LIMIT_TOL, axis=1)))
-        warnings.append(f"{count} DG(s) leave [p_min, p_max] in this linear simulation, which "
-                        f"does not clip outputs; worst: {p.dg_names[i]!r} by {over[i, k]:.4g} kW "
-                        f"at t = {T[k]:g} s (P = {P[i, k]:.4g} kW)")
+    Ph = (lam - p.beta[:, None]) / (2 * p.alpha[:, None])
+    sat = np.any((Ph > p.p_max[:, None] + LIMIT_TOL) | (Ph < p.p_min[:, None] - LIMIT_TOL), axis=1)
     return Trajectory(p, T, lam, chi, PM, PUG, tuple(runs), tuple(warnings),
-                      method, time.perf_counter() - t_wall)
+                      method, time.perf_counter() - t_wall, int(sat.sum()), switches)
 
 
 def _given(A, W, v, rho, pinned, K) -> GraphDesign:

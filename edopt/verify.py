@@ -202,7 +202,7 @@ def verify(problem: Problem, *, tolerances: dict | None = None, ignore=(),
         n, m = p.n, p.m
         x = run.state_end
         lam, chi, PM, PUG = x[:n], x[n:2 * n], x[2 * n:2 * n + m], x[2 * n + m:]
-        P = (lam - p.beta) / (2 * p.alpha)
+        P = p.output(lam)  # the DGs' actual (clipped) outputs
         D = p.subgrid_sum(seg.loads)
         vals = {
             "VF01": _worst(lam - opt.gamma[p.dg_subgrid], p.dg_names),

@@ -41,7 +41,7 @@ from .errors import DesignError, OptionError
 from .problem import Problem
 
 __all__ = ["OBJECTIVES", "Certificate", "WeightDesign", "GraphDesign", "spectral_radius",
-           "design_graph", "certify", "design_weights", "EIG_CHECK_MAX"]
+           "design_graph", "certify", "design_weights", "min_norm", "EIG_CHECK_MAX"]
 
 #: Objective names and whether each is an LP or a QP.
 OBJECTIVES = {"min-norm": "QP", "lp": "LP", "min-total": "LP", "min-max": "LP",
@@ -361,6 +361,25 @@ def _greedy_lp(rows, m, f, v_cols, c, lo, hi) -> np.ndarray:
     return w
 
 
+def _min_norm_edges(rows, m, v_cols, c) -> np.ndarray:
+    """ω_ij = c_i v_j / Σ_{k∈N_i} v_k²: the minimum-norm solution of row i of (sle)."""
+    den_ = np.bincount(rows, weights=v_cols**2, minlength=m)
+    return c[rows] * v_cols / den_[rows]
+
+
+def min_norm(A, v, rho: float) -> sp.csr_array:
+    """The min-norm Ω of eq. (opti1) in closed form, O(|E|), without checks or certificate.
+
+    Equals the paper's M̂⁺ρv (eq. (Wm)); :func:`design_graph` is the checked, certified
+    entry point.  For timing against :func:`edopt.lemma.min_norm_pinv`.
+    """
+    A = sp.csr_array(A, dtype=float)
+    rows, cols = _edges_of(A)
+    v = np.asarray(v, float)
+    w = _min_norm_edges(rows, A.shape[0], v[cols], rho * v)
+    return sp.csr_array((w, (rows, cols)), shape=A.shape)
+
+
 def design_graph(A, v, *, rho: float | None = None, objective: str = "min-norm",
                  lo: float | None = None, hi: float | None = None, f=None, prior=None,
                  method: str = "closed-form", solver: str | None = None, names=None,
@@ -424,8 +443,7 @@ def design_graph(A, v, *, rho: float | None = None, objective: str = "min-norm",
     if method == "closed-form":
         used = "closed-form"
         if objective == "min-norm" and lo_ == 0 and not np.isfinite(hi_):
-            den_ = np.bincount(rows, weights=v_cols**2, minlength=m)
-            w = c[rows] * v_cols / den_[rows]
+            w = _min_norm_edges(rows, m, v_cols, c)
         elif objective == "min-norm":
             w = _waterfill(rows, m, np.zeros(len(rows)), v_cols, v_cols, c, lo_, hi_)
         elif objective == "prior":
@@ -536,7 +554,8 @@ def design_weights(problem: Problem, *, t: float = 0.0, objective: str | None = 
     f = spec.f if f is None else f
     v = seg.target_prices
     if ug_target is None:
-        ug_target = analytic_optimum(problem, t=t).P_UG
+        # the scheme's own target: the optimum without P_M/UG limits, which it cannot see
+        ug_target = analytic_optimum(problem, t=t, ignore_coupled=True).P_UG
     ug_target = np.asarray(ug_target, float)
     for k in np.flatnonzero(~(ug_target > 0)):
         raise DesignError(f"R: desired output of UG {problem.ug_names[k]!r} is {ug_target[k]:.6g} kW; "

@@ -21,7 +21,7 @@ def test_bench_rows_and_markdown(tmp_path):
     for r in rows:  # accuracy is reported beside every time
         assert r.accuracy
     # the sparse design equals the paper's pinv route
-    acc = next(r.accuracy for r in rows if r.method.startswith("edopt closed form + certificate"))
+    acc = next(r.accuracy for r in rows if r.method == "edopt closed form (sparse)")
     assert float(acc.split()[-1]) < 1e-12
     out = tmp_path / "b.md"
     write_markdown(rows, out, quick=True, repeat=1)

@@ -203,7 +203,11 @@ def test_fixed_weights_after_price_change_miss_the_optimum():
     np.testing.assert_allclose(lam[p.flexible], v_old * new[0] / v_old[0], atol=1e-8)
     assert np.abs(lam[p.flexible] - new).max() > 0.45
     assert not run.cert_omega.perron and run.cert_omega.residual > 0.5
-    assert any("leave [p_min, p_max]" in w for w in tr.warnings)  # λ = 1.048 pushes DGs past 120 kW
+    # λ = 1.048 in SG5/SG6 drives DGs past p_max: their outputs are clipped at 120 kW
+    P = p.output(lam)
+    i = p.index_of("dg", "SG5.DG2")
+    assert (lam[i] - p.beta[i]) / (2 * p.alpha[i]) > 150 and P[i] == 120.0
+    assert tr.saturated >= 8
 
 
 def test_unbalanced_cluster_is_flagged_and_breaks_the_estimator(write, case1_text):
