@@ -238,6 +238,15 @@ def _blocks(ver: Verification) -> list:
                            + "; ".join(f"{c.code} {c.name} = {_fmt(c.value)} {CHECKS[c.code][1]} "
                                        f"(tolerance {_fmt(c.tolerance)})" + (f" at {c.where}" if c.where else "")
                                        for c in f) + "." + why))
+        for u in ver.unreachable:
+            B.append(("p", f"**A limitation of the scheme, not a bug:** in [{u['t_start']:g}, {u['t_end']:g}) s "
+                           f"the coupled limits bind at the optimum ({'; '.join(u['binding']) or 'see VF13'}), so the "
+                           f"optimal price of {u['gamma_gap_at']} is γ = {u['gamma']:.6g} $/kWh instead of "
+                           f"W_jρ = {u['W_rho']:.6g} $/kWh (gap {u['gamma_gap']:.4g} $/kWh; P_M differs by up to "
+                           f"{u['P_M_gap']:.4g} kW). The scheme's MC targets are W_jρ by construction (eq. (ci)) "
+                           "and it has no input for these limits: it converges to the optimum without them "
+                           f"(cost {u['cost_scheme_target']:.6g} $/h there, {u['cost_optimum']:.6g} $/h at the "
+                           "constrained optimum, which that point violates)."))
         claim = _PAPER_CLAIMS.get(p.name)
         if claim:
             B.append(("p", f"**The paper's claim does not hold in its own stated setting.** It states: {claim} "
@@ -358,8 +367,9 @@ def write_index(entries: list[tuple[str, Verification, str]], out) -> None:
                      f"{_fmt(c.value)} / {_fmt(c.tolerance)}", _fmt(ver.settling_time), rel])
     npass = sum(v.passed for _, v, _ in entries)
     blocks = [("h1", "edopt verification index"),
-              ("p", f"{npass} of {len(entries)} problem(s) pass every check. Regenerate with "
-                    "`edopt report problems/paper --out reports/paper`.")]
+              ("p", f"{npass} of {len(entries)} problem(s) pass every check. Regenerate the "
+                    "committed reports with `edopt report problems/paper --out reports/paper` and "
+                    "`edopt report problems/limits --out reports/limits`.")]
     md = _md(blocks + [("table", head, [r[:-1] + [f"[report]({r[-1]}/report.md)"] for r in rows])])
     write_atomic(out / "index.md", md)
     body = _html(blocks + [("table", head, rows)], {}, "edopt verification index")

@@ -23,7 +23,15 @@ VF09    omega_certificate      ‖(𝒜∘Ω)v − ρv‖∞/‖ρv‖∞ for th
 VF10    R_certificate          the same for R, G, ℋ and v = Wᵀ P_M*
 VF11    invariant_drift        max over the segment of |𝒬ᵀ(χ − ΔP) + P_M − its start| [kW]
 VF12    ground_truth_kkt       the centralized solve's own worst KKT residual (relative)
+VF13    coupled_limits         max violation of the P_M and UG-output limits [kW] (0 when
+                               the problem has none)
 ======  =====================  ==========================================================
+
+With limits on P_M or on the UG outputs (the coupled constraints) the optimum's γ_j is
+no longer W_jρ where a limit binds, while the scheme's MC targets are W_jρ by
+construction (eq. (ci)) and it has no input for those limits: it converges to the
+optimum *without* them.  VF01/VF03/VF13 then fail by exactly that distance, and
+:attr:`Verification.unreachable` quantifies it.  That is a limitation of the scheme.
 """
 from __future__ import annotations
 
@@ -53,12 +61,13 @@ CHECKS: dict[str, tuple[str, str, str]] = {
     "VF10": ("R_certificate", "", "R certificate residual for this segment's target Wᵀ P_M*"),
     "VF11": ("invariant_drift", "kW", "drift of the estimator invariant 𝒬ᵀ(χ − ΔP) + P_M"),
     "VF12": ("ground_truth_kkt", "", "worst relative KKT residual of the centralized solve"),
+    "VF13": ("coupled_limits", "kW", "violation of the limits on P_M and on UG outputs"),
 }
 #: Default tolerances: a converged, correct design passes them by orders of magnitude
 #: (paper Case 1: VF01 ~1e-12, VF03 ~1e-9).  VF08 uses the segment's length.
 DEFAULT_TOLERANCES: dict[str, float] = {
     "VF01": 1e-6, "VF02": 1e-4, "VF03": 1e-4, "VF04": 1e-4, "VF05": 1e-4, "VF06": 1e-4,
-    "VF07": 1e-4, "VF09": 1e-9, "VF10": 1e-9, "VF11": 1e-6, "VF12": 1e-7,
+    "VF07": 1e-4, "VF09": 1e-9, "VF10": 1e-9, "VF11": 1e-6, "VF12": 1e-7, "VF13": 1e-4,
 }
 SETTLING_BAND = 0.01
 _NAME_TO_CODE = {v[0]: k for k, v in CHECKS.items()}
@@ -166,6 +175,38 @@ class Verification:
         return self.segments[0], self.segments[0].checks[0]
 
     @property
+    def unreachable(self) -> list[dict]:
+        """Per segment where coupled limits bind: how far the optimum is from what the
+        scheme can reach (the optimum without those limits).  Empty when none bind."""
+        from .centralized import analytic_optimum
+
+        p = self.problem
+        out = []
+        if not p.has_coupled_limits:
+            return out
+        for s in self.segments:
+            o = s.optimum
+            if not o.ok:
+                continue
+            free = analytic_optimum(p, t=s.t_start, ignore_coupled=True)
+            dg = np.abs(o.gamma - free.gamma)
+            j = int(np.argmax(dg))
+            if dg[j] <= 1e-9:
+                continue
+            binding = [f"P_M of {p.subgrid_names[k]!r} at {lim:g} kW" for k, lim in
+                       [(k, p.pm_min[k]) for k in np.flatnonzero(np.isclose(o.P_M, p.pm_min, atol=1e-6))]
+                       + [(k, p.pm_max[k]) for k in np.flatnonzero(np.isclose(o.P_M, p.pm_max, atol=1e-6))]]
+            binding += [f"output of UG {p.ug_names[k]!r} at {lim:g} kW" for k, lim in
+                        [(k, p.ug_min[k]) for k in np.flatnonzero(np.isclose(o.P_UG, p.ug_min, atol=1e-6))]
+                        + [(k, p.ug_max[k]) for k in np.flatnonzero(np.isclose(o.P_UG, p.ug_max, atol=1e-6))]]
+            out.append({"t_start": s.t_start, "t_end": s.t_end, "binding": binding,
+                        "gamma_gap": float(dg[j]), "gamma_gap_at": p.subgrid_names[j],
+                        "gamma": float(o.gamma[j]), "W_rho": float(free.gamma[j]),
+                        "cost_optimum": o.objective, "cost_scheme_target": free.objective,
+                        "P_M_gap": float(np.max(np.abs(o.P_M - free.P_M)))})
+        return out
+
+    @property
     def settling_time(self) -> float:
         """The largest VF08 value over the segments [s]."""
         return max(s.check("VF08").value for s in self.segments)
@@ -174,6 +215,7 @@ class Verification:
         return {"problem": self.problem.name, "passed": self.passed, "solver": self.solver,
                 "tolerances": self.tolerances, "ignored": list(self.ignored),
                 "warnings": list(self.trajectory.warnings),
+                "unreachable": self.unreachable,
                 "segments": [s.to_dict() for s in self.segments]}
 
 
@@ -216,6 +258,10 @@ def verify(problem: Problem, *, tolerances: dict | None = None, ignore=(),
             "VF10": (run.cert_R.residual, "" if run.cert_R.ok else _cert_why(run.cert_R)),
             "VF11": (run.invariant_drift, ""),
             "VF12": (opt.kkt.worst if opt.ok else np.inf, opt.status),
+            "VF13": _worst(np.concatenate([
+                np.maximum(p.pm_min - PM, 0) + np.maximum(PM - p.pm_max, 0),
+                np.maximum(p.ug_min - PUG, 0) + np.maximum(PUG - p.ug_max, 0)]),
+                list(p.subgrid_names) + list(p.ug_names)),
         }
         cols = np.flatnonzero(seg_of_col == seg.index)
         vals["VF08"] = (_settling(p, tr, cols, opt, seg.t_start), "")

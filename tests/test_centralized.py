@@ -49,13 +49,15 @@ def test_shipped_problems_cvxpy_equals_analytic(path, solver):
     p = load_problem(path)
     for seg in p.segments:
         r = solve_centralized(p, t=seg.t_start, solver=solver)
-        a = analytic_optimum(p, t=seg.t_start)
+        # with coupled limits there is no closed form: the other solver is the cross-check
+        a = (solve_centralized(p, t=seg.t_start, solver="OSQP" if solver == "CLARABEL" else "CLARABEL")
+             if p.has_coupled_limits else analytic_optimum(p, t=seg.t_start))
         assert r.status == "optimal"
         np.testing.assert_allclose(r.P, a.P, atol=1e-6)
         np.testing.assert_allclose(r.P_M, a.P_M, atol=1e-6)
         np.testing.assert_allclose(r.gamma, a.gamma, atol=1e-6)
         np.testing.assert_allclose(r.objective, a.objective, rtol=1e-8, atol=1e-6)
-        assert r.kkt.worst <= 1e-7 and a.kkt.worst <= 1e-12
+        assert r.kkt.worst <= 1e-7 and a.kkt.worst <= (1e-7 if p.has_coupled_limits else 1e-12)
 
 
 @settings(max_examples=25, deadline=None)
