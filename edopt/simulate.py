@@ -45,6 +45,11 @@ __all__ = ["Trajectory", "SegmentRun", "closed_loop", "simulate", "integrate_ivp
 
 #: Largest state dimension propagated with dense ``expm``; above it, Krylov.
 DENSE_MAX = 1500
+#: Largest m for which simulate() runs the certificates' dense eigen checks (spectral
+#: abscissa, Perron vector); above it the certificate relies on irreducibility and
+#: reachability (which imply Hurwitz once the Perron condition holds) and says
+#: ``hurwitz = None``.  ``edopt weights`` checks up to EIG_CHECK_MAX = 2000.
+SIM_EIG_CHECK_MAX = 300
 #: Tolerance [kW] before an unclipped output counts as past a limit (saturated).
 LIMIT_TOL = 1e-6
 
@@ -515,10 +520,13 @@ def simulate(problem: Problem, *, times=(), dt: float | None = None,
     x = np.concatenate([init.lam, init.chi, init.P_M, init.P_UG])
     cols_t, cols_x, runs = [], [], []
     switches = 0
+    fol = (~p.is_flexible).astype(float)
+    Qflx = (p.Q.T @ sp.diags_array(p.is_flexible.astype(float))).tocsr()
     om = R = None
     for seg in p.segments:
+        eig = p.m <= SIM_EIG_CHECK_MAX
         if seg.index == 0:
-            d = design_weights(p, t=0.0, objective=objective)
+            d = design_weights(p, t=0.0, objective=objective, eig_check=eig)
             om, R = d.omega, d.R
         else:
             prev = p.segments[seg.index - 1]
@@ -528,7 +536,7 @@ def simulate(problem: Problem, *, times=(), dt: float | None = None,
                 x[p.n:2 * p.n] += np.where(p.is_flexible, 0.0, dd)
                 x[2 * p.n:2 * p.n + p.m] += p.subgrid_sum(np.where(p.is_flexible, dd, 0.0))
             if seg.weights == "redesign":
-                d = design_weights(p, t=seg.t_start, objective=objective)
+                d = design_weights(p, t=seg.t_start, objective=objective, eig_check=eig)
                 om, R = d.omega, d.R
             elif seg.weights == "explicit":
                 if seg.omega is not None:
@@ -537,7 +545,8 @@ def simulate(problem: Problem, *, times=(), dt: float | None = None,
                     R = _given(p.G, seg.R, R.v, R.rho, p.ug_pinned, p.K2)
         from .centralized import analytic_optimum
         ug_target = analytic_optimum(p, t=seg.t_start, ignore_coupled=True).P_UG
-        cert_om = certify(p.A, om.weights, seg.target_prices, om.rho, p.pinned, K=p.K1)
+        cert_om = certify(p.A, om.weights, seg.target_prices, om.rho, p.pinned, K=p.K1,
+                          eig_check=eig)
         cert_R = certify(p.G, R.weights, ug_target, R.rho, p.ug_pinned, K=p.K2)
         M, g = closed_loop(p, seg, om, R)
         grid = _grid(seg.t_start, seg.t_end, dt, times)
@@ -546,9 +555,17 @@ def simulate(problem: Problem, *, times=(), dt: float | None = None,
         gp = scale * (M @ shift + g)
         xp = scale * (x - shift)
         if p.has_dg_limits and method in ("dense", "sparse", "krylov"):
-            def mats(active, seg=seg, om=om, R=R):
-                Ma, ga = closed_loop(p, seg, om, R, active=active)
-                return (Dm @ Ma @ Di).tocsr(), scale * (Ma @ shift + ga)
+            top, gtop = Mp[:p.n], gp[:p.n]  # dP̂/dt = top @ x + gtop, in every mode
+
+            def mats(active, Mp=Mp, gp=gp, top=top, gtop=gtop):
+                # a saturated DG's Ṗ leaves (pm2) and (ER1): add back what the all-active
+                # matrix subtracts; equal to closed_loop(..., active) in power coordinates
+                sat = (~active).astype(float)
+                rows_chi = sp.diags_array(fol * sat) @ top
+                rows_pm = Qflx @ sp.diags_array(sat) @ top
+                C = sp.vstack([sp.csr_array((p.n, N)), rows_chi, rows_pm, sp.csr_array((p.mu, N))])
+                cg = np.concatenate([np.zeros(p.n), fol * sat * gtop, Qflx @ (sat * gtop), np.zeros(p.mu)])
+                return (Mp + C).tocsr(), gp + cg
             Xp, nsw = _propagate_switched(p, mats, xp, rel, method)
             switches += nsw
         elif method in ("dense", "sparse", "krylov"):

@@ -535,7 +535,7 @@ class WeightDesign:
 def design_weights(problem: Problem, *, t: float = 0.0, objective: str | None = None,
                    lo: float | None = None, hi: float | None = None, f=None, prior=None,
                    method: str = "closed-form", solver: str | None = None,
-                   ug_target=None) -> WeightDesign:
+                   ug_target=None, eig_check: bool = True) -> WeightDesign:
     """Design Ω (target Wρ on 𝒜, pinned B, gain K1) and R (target Wᵀ P_M* on G, pinned ℋ,
     gain K2) for the data in force at t.
 
@@ -564,19 +564,21 @@ def design_weights(problem: Problem, *, t: float = 0.0, objective: str | None = 
     explicit_om = seg.omega if seg.omega is not None else (spec.omega if seg.index == 0 else None)
     explicit_R = seg.R if seg.R is not None else (spec.R if seg.index == 0 else None)
     om = _given_or_designed(problem.A, v, explicit_om, objective, lo, hi, f, prior, method,
-                            solver, problem.subgrid_names, problem.pinned, problem.K1, "omega")
+                            solver, problem.subgrid_names, problem.pinned, problem.K1, "omega",
+                            eig_check)
     R = _given_or_designed(problem.G, ug_target, explicit_R, objective if objective != "lp" else "min-norm",
                            lo, hi, None, None, method, solver, problem.ug_names,
-                           problem.ug_pinned, problem.K2, "R")
+                           problem.ug_pinned, problem.K2, "R", True)
     return WeightDesign(t, om, R, problem)
 
 
 def _given_or_designed(A, v, given, objective, lo, hi, f, prior, method, solver, names, pinned,
-                       K, what) -> GraphDesign:
+                       K, what, eig_check) -> GraphDesign:
     if given is None:
         return design_graph(A, v, objective=objective, lo=lo, hi=hi, f=f, prior=prior,
-                            method=method, solver=solver, names=names, pinned=pinned, K=K, what=what)
+                            method=method, solver=solver, names=names, pinned=pinned, K=K,
+                            what=what, eig_check=eig_check)
     rho = spectral_radius(A)[0]
     W = sp.csr_array(np.asarray(given, float))
     return GraphDesign("explicit", "given", W, np.asarray(v, float), rho,
-                       certify(A, W, v, rho, pinned, K=K), 0.0)
+                       certify(A, W, v, rho, pinned, K=K, eig_check=eig_check), 0.0)

@@ -228,3 +228,30 @@ def test_single_subgrid_cannot_be_designed():
     p = random_problem(1, mu=2, seed=0)
     with pytest.raises(DesignError, match="at least 2 agents"):
         simulate(p)
+
+
+def test_mode_matrices_equal_closed_loop_with_active_set():
+    """simulate()'s cheap per-mode update equals closed_loop(..., active) transformed."""
+    import scipy.sparse as sp
+    from edopt.weights import design_weights
+    p = load_problem(PAPER / "case1.toml")
+    d = design_weights(p)
+    seg = p.segments[0]
+    N = 2 * p.n + p.m + p.mu
+    scale = np.concatenate([1 / (2 * p.alpha), np.ones(N - p.n)])
+    shift = np.concatenate([p.beta, np.zeros(N - p.n)])
+    D, Di = sp.diags_array(scale), sp.diags_array(1 / scale)
+    active = np.ones(p.n, bool)
+    active[[1, 6, 17, 30]] = False
+    Ma, ga = closed_loop(p, seg, d.omega, d.R, active=active)
+    M0, g0 = closed_loop(p, seg, d.omega, d.R)
+    Mp, gp = (D @ M0 @ Di).tocsr(), scale * (M0 @ shift + g0)
+    fol = (~p.is_flexible).astype(float)
+    Qflx = p.Q.T @ sp.diags_array(p.is_flexible.astype(float))
+    sat = (~active).astype(float)
+    top = Mp[:p.n]
+    C = sp.vstack([sp.csr_array((p.n, N)), sp.diags_array(fol * sat) @ top,
+                   Qflx @ sp.diags_array(sat) @ top, sp.csr_array((p.mu, N))])
+    np.testing.assert_allclose((Mp + C).toarray(), (D @ Ma @ Di).toarray(), atol=1e-12)
+    cg = np.concatenate([np.zeros(p.n), fol * sat * gp[:p.n], Qflx @ (sat * gp[:p.n]), np.zeros(p.mu)])
+    np.testing.assert_allclose(gp + cg, scale * (Ma @ shift + ga), atol=1e-12)
