@@ -20,3 +20,17 @@ def write(tmp_path):
         path.write_text(text)
         return path
     return _write
+
+
+def assert_generator_output_matches(script: Path, tmp_path: Path, monkeypatch) -> None:
+    """Run a problems/*/generate.py into tmp_path and compare with the shipped files."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(f"gen_{script.parent.name}", script)
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    monkeypatch.setattr(gen, "HERE", tmp_path)
+    gen.main()
+    written = sorted(tmp_path.glob("*.toml"))
+    assert written
+    for f in written:
+        assert f.read_text() == (script.parent / f.name).read_text(), f.name

@@ -6,7 +6,7 @@ import pytest
 
 from edopt import ProblemError, load_problem
 
-from conftest import ALL_PROBLEMS, PAPER
+from conftest import ALL_PROBLEMS, PAPER, assert_generator_output_matches
 
 
 @pytest.mark.parametrize("path", ALL_PROBLEMS, ids=lambda p: p.stem)
@@ -16,14 +16,7 @@ def test_shipped_problem_loads(path):
 
 
 def test_shipped_paper_files_match_generator(tmp_path, monkeypatch):
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("gen", PAPER / "generate.py")
-    gen = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(gen)
-    monkeypatch.setattr(gen, "HERE", tmp_path)
-    gen.main()
-    for f in tmp_path.glob("*.toml"):
-        assert f.read_text() == (PAPER / f.name).read_text(), f.name
+    assert_generator_output_matches(PAPER / "generate.py", tmp_path, monkeypatch)
 
 
 def _err(write, text) -> str:

@@ -9,7 +9,7 @@ from edopt.cli import main
 from edopt.simulate import simulate
 from edopt.verify import verify
 
-from conftest import ROOT
+from conftest import ROOT, assert_generator_output_matches
 
 LIM = ROOT / "problems" / "limits"
 
@@ -122,11 +122,4 @@ def test_coupled_limit_bad_input(write):
 
 
 def test_limit_files_match_generator(tmp_path, monkeypatch):
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("genl", LIM / "generate.py")
-    gen = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(gen)
-    monkeypatch.setattr(gen, "HERE", tmp_path)
-    gen.main()
-    for f in tmp_path.glob("*.toml"):
-        assert f.read_text() == (LIM / f.name).read_text(), f.name
+    assert_generator_output_matches(LIM / "generate.py", tmp_path, monkeypatch)
