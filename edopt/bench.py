@@ -28,8 +28,9 @@ SIZES = {
              "objectives": [1000, 10_000], "centralized": [32, 1000, 10_000, 100_000],
              "simulate": [1000, 10_000]},
 }
-#: A baseline whose single run takes longer than this is timed once, and said so.
-SLOW_SINGLE_RUN = 20.0
+#: A route whose single (warm-up) run takes longer than this is timed once, and said so
+#: (runs = 1 in the table): it keeps the full run near 8 minutes on 2 cores.
+SLOW_SINGLE_RUN = 10.0
 
 
 @dataclass

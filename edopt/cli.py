@@ -338,6 +338,9 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return _COMMANDS[args.command](args)
+    except BrokenPipeError:  # `edopt ... | head`: the reader left; not an error of ours
+        sys.stderr.close()
+        return 0
     except (ProblemError, OptionError, DesignError) as exc:
         print(f"edopt: error: {exc}", file=sys.stderr)
         return 2
