@@ -181,31 +181,39 @@ def _bench_simulate(sizes, repeat, rows, log):
         X_exact = np.vstack([tr.lam, tr.chi, tr.P_M, tr.P_UG])
         X_exact = scale[:, None] * (X_exact - shift[:, None])
         from .simulate import _propagate
-        meth = "dense" if tr.method == "dense" else "krylov"
-        rel = t_eval - t_eval[0]
-        tp, npr, Xp = _time(lambda: _propagate(Mp, gp, x0, rel, meth), repeat)
-        errp = float(np.abs(Xp - X_exact).max())
-        ours = Row("simulation over the horizon", N, f"edopt exact propagation ({meth})", tp, npr,
-                   f"{label}; max |Δ| vs simulate() {errp:.1e} kW")
+        sat = p if p.has_dg_limits else None  # the paper's cases saturate at p_min = 0
+        rows_new = []
+        if sat is None:
+            meth = "dense" if tr.method == "dense" else "krylov"
+            rel = t_eval - t_eval[0]
+            tp, npr, Xp = _time(lambda: _propagate(Mp, gp, x0, rel, meth), repeat)
+            errp = float(np.abs(Xp - X_exact).max())
+            ours = Row("simulation over the horizon", N, f"edopt exact propagation ({meth})", tp, npr,
+                       f"{label}; max |Δ| vs simulate() {errp:.1e} kW")
+        else:
+            ours, tp = None, None
         whole = Row("simulation over the horizon", N, "edopt simulate() end to end", te, ne,
                     f"{label}; with weight design, certificates, invariant (drift "
-                    f"{tr.invariant_drift:.1e} kW)")
+                    f"{tr.invariant_drift:.1e} kW)" + (f", {tr.switches} saturation switches"
+                                                        if sat is not None else ""))
         for method in ("RK45", "LSODA"):
             if method == "LSODA" and N > 3000:
                 base = Row("simulation over the horizon", N, "solve_ivp LSODA", float("nan"), 0,
                            "not run: LSODA factorises a dense N × N Jacobian", note="baseline")
             else:
-                tt, nt, Y = _time(lambda: integrate_ivp(Mp, gp, x0, t_eval, method=method,
-                                                        rtol=1e-8, atol=1e-8), repeat)
+                tt, nt, Y = _time(lambda: integrate_ivp(Mp, gp, x0, t_eval, method=method, rtol=1e-8,
+                                                        atol=1e-8, saturation=sat), repeat)
                 err = float(np.abs(Y - X_exact).max())
-                base = Row("simulation over the horizon", N, f"solve_ivp {method} (rtol = atol = 1e-8)",
+                base = Row("simulation over the horizon", N, f"solve_ivp {method} (rtol = atol = 1e-8)"
+                           + (", clipped loop" if sat is not None else ""),
                            tt, nt, f"{label}; max error vs exact {err:.1e} kW", note="baseline")
                 if method == "RK45":
-                    ours.ratio = tt / tp
                     whole.ratio = tt / te
-            rows.append(base)
-            log(base)
-        for r in (ours, whole):
+                    if ours is not None:
+                        ours.ratio = tt / tp
+            rows_new.append(base)
+        rows_new += [r for r in (ours, whole) if r is not None]
+        for r in rows_new:
             rows.append(r)
             log(r)
 
