@@ -234,11 +234,8 @@ def solve_centralized(problem: Problem, *, t: float = 0.0, solver: str = "CLARAB
     t0 = time.perf_counter()
     why = infeasibility(problem, t=t)
     if why:
-        n, m = problem.n, problem.m
-        nan_n, nan_m = np.full(n, np.nan), np.full(m, np.nan)
-        return DispatchResult(problem, t, "infeasible", name, np.nan, nan_n, nan_m, nan_m,
-                              nan_n, nan_n, KKT(*([np.nan] * 5), 1.0, 1.0),
-                              time.perf_counter() - t0, 0.0, "; ".join(why))
+        return _unsolved(problem, t, "infeasible", name, time.perf_counter() - t0, 0.0,
+                         "; ".join(why))
     model = build_model(problem, t=t)
     opts = dict(SOLVER_OPTIONS.get(name, {}) if options is None else options)
     t1 = time.perf_counter()
@@ -254,12 +251,9 @@ def solve_centralized(problem: Problem, *, t: float = 0.0, solver: str = "CLARAB
     status = model.cvx.status
     n, m = problem.n, problem.m
     if status not in ("optimal", "optimal_inaccurate"):
-        nan_n, nan_m = np.full(n, np.nan), np.full(m, np.nan)
-        kkt = KKT(*([np.nan] * 5), 1.0, 1.0)
         msg = ("the limits on P_M and on the UG outputs are jointly infeasible with the DG limits"
                if status.startswith("infeasible") else f"solver status {status}")
-        return DispatchResult(problem, t, status, name, np.nan, nan_n, nan_m, nan_m,
-                              nan_n, nan_n, kkt, t1 - t0, solve_time, msg)
+        return _unsolved(problem, t, status, name, t1 - t0, solve_time, msg)
     P = np.asarray(model.P.value, float)
     P_M = np.asarray(model.P_M.value, float)
     gamma = np.asarray(model.balance.dual_value, float).reshape(m)
@@ -278,6 +272,13 @@ def solve_centralized(problem: Problem, *, t: float = 0.0, solver: str = "CLARAB
     kkt = kkt_residuals(problem, t, P, P_M, gamma, mu_lo, mu_hi, nu)
     return DispatchResult(problem, t, status, name, float(model.cvx.value), P, P_M, gamma,
                           mu_lo, mu_hi, kkt, t1 - t0, solve_time, "", nu)
+
+
+def _unsolved(problem, t, status, solver, build_time, solve_time, message) -> DispatchResult:
+    """A result without a solution (NaN arrays), carrying the status and why."""
+    nan_n, nan_m = np.full(problem.n, np.nan), np.full(problem.m, np.nan)
+    return DispatchResult(problem, t, status, solver, np.nan, nan_n, nan_m, nan_m, nan_n,
+                          nan_n, KKT(*([np.nan] * 5), 1.0, 1.0), build_time, solve_time, message)
 
 
 def infeasibility(problem: Problem, *, t: float = 0.0) -> list[str]:

@@ -124,7 +124,8 @@ class Problem:
     """A cluster ED problem with its communication structure (validated on construction).
 
     Arrays are in file order: DGs grouped by subgrid, subgrids, UGs.  Construct through
-    :func:`edopt.load_problem` or :meth:`Problem.build`; the raw constructor validates too.
+    :func:`edopt.load_problem`, :func:`edopt.synth.random_problem`, or the constructor
+    itself, which validates every field and raises one :class:`ProblemError` listing all.
     """
 
     name: str

@@ -50,20 +50,23 @@ OBJECTIVES = {"min-norm": "QP", "lp": "LP", "min-total": "LP", "min-max": "LP",
 USED_TOL = 1e-9
 #: Largest m for dense eigenvalue checks (Perron vector, spectral abscissa).
 EIG_CHECK_MAX = 2000
+#: Largest m for which ρ(𝒜) comes from a dense eigen-decomposition (else power iteration,
+#: whose Collatz–Wielandt bracket certifies it to 1e-13 relative).
+DENSE_RHO_MAX = 200
 
 
 # ------------------------------------------------------------------ spectra
 def spectral_radius(A, *, tol: float = 1e-13, max_iter: int = 100_000) -> tuple[float, np.ndarray]:
     """ρ(𝒜) and its positive Perron vector, for a nonnegative irreducible 𝒜.
 
-    Dense eigen-decomposition for m <= :data:`EIG_CHECK_MAX`; otherwise power iteration on
+    Dense eigen-decomposition for m <= :data:`DENSE_RHO_MAX`; otherwise power iteration on
     the primitive 𝒜 + I with the Collatz–Wielandt bracket
     min_i (𝒜x)_i/x_i <= ρ <= max_i (𝒜x)_i/x_i as a rigorous stopping rule (relative
     width <= tol); ARPACK as a fallback.
     """
     A = sp.csr_array(A, dtype=float)
     m = A.shape[0]
-    if m <= EIG_CHECK_MAX:
+    if m <= DENSE_RHO_MAX:
         w, V = np.linalg.eig(A.toarray())
         k = int(np.argmax(w.real))
         x = np.abs(V[:, k].real)
@@ -470,10 +473,7 @@ def _cvxpy_design(rows, cols, m, v_cols, c, objective, lo, hi, f, w0, solver):
 
     from .centralized import SOLVER_OPTIONS, _solver_name
 
-    kind = OBJECTIVES[objective]
-    name = _solver_name(solver or "CLARABEL")
-    if name == "OSQP" and kind == "LP":
-        pass  # OSQP solves LPs too (as QPs with P = 0)
+    name = _solver_name(solver or "CLARABEL")  # OSQP also takes the LPs (a QP with P = 0)
     w = cp.Variable(len(rows), name="omega")
     Mhat = sp.csr_array((v_cols, (rows, np.arange(len(rows)))), shape=(m, len(rows)))
     cons = [Mhat @ w == c, w >= lo]
