@@ -173,8 +173,10 @@ def _blocks(ver: Verification) -> list:
                        "H pins UG 1 only, Case 3's load steps, the initial state. The verdicts below "
                        "depend on them only through magnitudes; the failures of `fixed` weights after "
                        "a price or load change do not depend on them."))
-    B.append(("p", f"Simulation: method {tr.method}, {len(tr.time)} output times, "
-                   f"{tr.wall_time:.3f} s; ground truth: cvxpy + {ver.solver} per segment."))
+    B.append(("p", f"Simulation: method {tr.method}, {len(tr.time)} output times"
+                   + (f", {tr.switches} saturation switches ({tr.saturated} DGs reach a limit)"
+                      if tr.switches else "")
+                   + f"; ground truth: cvxpy + {ver.solver} per segment."))
     for w in tr.warnings:
         B.append(("p", f"**Warning:** {w}"))
     B.append(("h2", "Communication weights in force"))
