@@ -164,6 +164,10 @@ def _cmd_validate(args) -> int:
           f"{len(p.flex_edges)} inter-cluster edges, {len(p.ug_edges)} UG edges")
     print(f"  {len(p.intra_edges)} intra-cluster edges ({bal}); "
           f"{int(p.pinned.sum())} pinned subgrid(s), {int(p.ug_pinned.sum())} pinned UG(s)")
+    import numpy as np
+    lim = int(np.count_nonzero(np.isfinite(p.p_min) | np.isfinite(p.p_max)))
+    coupled = "; coupled limits on P_M/UG outputs (no closed-form optimum)" if p.has_coupled_limits else ""
+    print(f"  {lim} DG(s) with output limits{coupled}")
     print(f"  horizon {p.horizon:g} s, {len(p.events)} event(s): "
           + (", ".join(f"t={e.time:g} s ({e.weights})" for e in p.events) or "none"))
     return 0

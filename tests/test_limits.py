@@ -123,3 +123,28 @@ def test_coupled_limit_bad_input(write):
 
 def test_limit_files_match_generator(tmp_path, monkeypatch):
     assert_generator_output_matches(LIM / "generate.py", tmp_path, monkeypatch)
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=8, deadline=None)
+@given(m=st.integers(2, 6), seed=st.integers(0, 10**6), pscale=st.floats(0.6, 2.0))
+def test_random_limited_problems_reach_the_constrained_optimum(m, seed, pscale):
+    from edopt.synth import random_problem
+    from edopt.weights import design_weights
+    p = random_problem(m, seed=seed, limits=True, n_pinned=m)
+    p = replace(p, prices=p.prices * pscale, initial=None)
+    from hypothesis import assume
+    # the Lemma cannot design R when a UG's target Wᵀ P_M* is <= 0 (tested elsewhere)
+    assume(np.all(analytic_optimum(p).P_UG > 0))
+    d = design_weights(p)
+    rate = min(d.omega.certificate.rate, d.R.certificate.rate, 0.5)
+    p = replace(p, horizon=max(600.0, 40.0 / rate), initial=None)
+    tr = simulate(p, dt=p.horizon / 400)
+    a = analytic_optimum(p)
+    np.testing.assert_allclose(tr.P[:, -1], a.P, atol=1e-6)
+    np.testing.assert_allclose(tr.P_M[:, -1], a.P_M, atol=1e-6)
+    np.testing.assert_allclose(tr.P_UG[:, -1], a.P_UG, atol=1e-6 * m)
+    np.testing.assert_allclose(tr.balance[:, -1], 0.0, atol=1e-6)
+    assert tr.invariant_drift <= 1e-8
