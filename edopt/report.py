@@ -173,6 +173,19 @@ def _blocks(ver: Verification) -> list:
                        "H pins UG 1 only, Case 3's load steps, the initial state. The verdicts below "
                        "depend on them only through magnitudes; the failures of `fixed` weights after "
                        "a price or load change do not depend on them."))
+    choices = ["R is designed for the UG targets Wᵀ P_M* of the optimum the scheme can reach "
+               "(the paper publishes neither its targets nor how it chose them)"]
+    if any(e.loads is not None for e in p.events):
+        choices.append("a load step reaches the estimator by edopt's local injection (each agent "
+                       "adds its bus's step to χ_i, the flexible agent to P_M,j); eq. (pm1) has no "
+                       "load term")
+    if p.has_dg_limits:
+        choices.append("DG outputs are clipped to [p_min, p_max] and a saturated DG reports Ṗ_i = 0 "
+                       "to the estimator (the paper leaves limits out)")
+    if any(e.weights == "fixed" for e in p.events):
+        choices.append("weights marked `fixed` keep the previous segment's Ω and R (for the paper's "
+                       "Cases 2 and 3 this is what the paper states)")
+    B.append(("p", "Choices of edopt's that these results depend on: " + "; ".join(choices) + "."))
     B.append(("p", f"Simulation: method {tr.method}, {len(tr.time)} output times"
                    + (f", {tr.switches} saturation switches ({tr.saturated} DGs reach a limit)"
                       if tr.switches else "")
