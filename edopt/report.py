@@ -193,7 +193,7 @@ def _blocks(ver: Verification) -> list:
     for w in tr.warnings:
         B.append(("p", f"**Warning:** {w}"))
     B.append(("h2", "Communication weights in force"))
-    for run, sv in zip(tr.segments, ver.segments):
+    for run in tr.segments:
         s = run.segment
         c = run.cert_omega
         B.append(("h3", f"Segment [{s.t_start:g}, {s.t_end:g}) s — weights: {s.weights}"))

@@ -1,5 +1,4 @@
 """edopt bench: the structure of its output (never a time)."""
-import numpy as np
 
 from edopt.bench import Row, run_bench, write_markdown
 from edopt.cli import main

@@ -4,7 +4,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from edopt import DesignError, analytic_optimum, load_problem, parse_problem
-from edopt.simulate import closed_loop, integrate_ivp, simulate
+from edopt.simulate import closed_loop, simulate
 from edopt.synth import random_problem
 
 from conftest import PAPER

@@ -1,7 +1,6 @@
 """Verification verdicts, codes, the report files, the committed reports, the CLI."""
 import json
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
