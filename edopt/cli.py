@@ -310,12 +310,15 @@ def _cmd_report(args) -> int:
     files = _problem_files(args.paths)
     problems = [(f, load_problem(f)) for f in files]  # all inputs valid before any output
     out = Path(args.out)
+    stems = [f.stem for f, _ in problems]
     entries = []
     for f, p in problems:
+        # one folder per problem: its stem, or parent-stem where two files share a stem
+        name = f.stem if stems.count(f.stem) == 1 else f"{f.parent.name}-{f.stem}"
         ver = verify(p, tolerances=tol, ignore=args.ignore)
-        write_report(ver, out / f.stem)
-        entries.append((str(f), ver, f.stem))
-        print(f"{f}: {'PASSED' if ver.passed else 'FAILED'} -> {out / f.stem}/report.html")
+        write_report(ver, out / name)
+        entries.append((str(f), ver, name))
+        print(f"{f}: {'PASSED' if ver.passed else 'FAILED'} -> {out / name}/report.html")
     write_index(entries, out)
     print(f"wrote {out}/index.html and index.md")
     return 0 if all(v.passed for _, v, _ in entries) else 1

@@ -137,3 +137,15 @@ def test_verify_cli_exit_statuses(tmp_path, capsys):
     assert main(["verify", str(PAPER / "case1.toml"), "--tol", "bogus=1"]) == 2
     assert "unknown check 'bogus'" in capsys.readouterr().err
     assert main(["verify", str(tmp_path / "nope.toml")]) == 2
+
+
+def test_report_keeps_same_stem_problems_apart(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    for d in (a, b):
+        (d / "case1.toml").write_text((PAPER / "case1.toml").read_text())
+    assert main(["report", str(a), str(b), "--out", str(tmp_path / "out")]) == 0
+    assert (tmp_path / "out" / "a-case1" / "verification.json").exists()
+    assert (tmp_path / "out" / "b-case1" / "verification.json").exists()
+    index = (tmp_path / "out" / "index.md").read_text()
+    assert "(a-case1/report.md)" in index and "(b-case1/report.md)" in index
