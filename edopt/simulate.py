@@ -36,7 +36,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from scipy.sparse.linalg import expm_multiply
 
-from .errors import OptionError
+from .errors import DesignError, OptionError
 from .problem import Problem, Segment
 from .weights import Certificate, GraphDesign, certify, design_weights
 
@@ -536,7 +536,16 @@ def simulate(problem: Problem, *, times=(), dt: float | None = None,
                 x[p.n:2 * p.n] += np.where(p.is_flexible, 0.0, dd)
                 x[2 * p.n:2 * p.n + p.m] += p.subgrid_sum(np.where(p.is_flexible, dd, 0.0))
             if seg.weights == "redesign":
-                d = design_weights(p, t=seg.t_start, objective=objective, eig_check=eig)
+                try:
+                    d = design_weights(p, t=seg.t_start, objective=objective, eig_check=eig)
+                except DesignError as exc:
+                    if not str(exc).startswith("R:"):
+                        raise
+                    # the Lemma cannot give R a non-positive target: Ω is redesigned, R kept
+                    warnings.append(f"t = {seg.t_start:g} s: {exc}; R is kept from the previous "
+                                    "segment, so the UG allocation cannot follow the new targets")
+                    d = design_weights(p, t=seg.t_start, objective=objective, eig_check=eig,
+                                       ug_target=R.v)
                 om, R = d.omega, d.R
             elif seg.weights == "explicit":
                 if seg.omega is not None:

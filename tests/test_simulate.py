@@ -255,3 +255,23 @@ def test_mode_matrices_equal_closed_loop_with_active_set():
     np.testing.assert_allclose((Mp + C).toarray(), (D @ Ma @ Di).toarray(), atol=1e-12)
     cg = np.concatenate([np.zeros(p.n), fol * sat * gp[:p.n], Qflx @ (sat * gp[:p.n]), np.zeros(p.mu)])
     np.testing.assert_allclose(gp + cg, scale * (Ma @ shift + ga), atol=1e-12)
+
+
+def test_redesign_with_a_nonpositive_ug_target_keeps_R_and_says_so(write):
+    """Prices so high that every subgrid exports: Wᵀ P_M* < 0, the Lemma cannot give R."""
+    text = (PAPER / "case1.toml").read_text() + """
+[[event]]
+time = 600.0
+prices = [1.5, 1.6, 1.7]
+weights = "redesign"
+"""
+    p = load_problem(write(text))
+    assert np.all(analytic_optimum(p, t=700).P_UG < 0)
+    tr = simulate(p, dt=10.0)
+    assert any("t = 600 s: R: desired output of UG" in w and "R is kept" in w for w in tr.warnings)
+    run = tr.segments[1]
+    assert not run.cert_R.perron and run.cert_omega.ok
+    from edopt.verify import verify
+    v = verify(p, trajectory=tr)
+    s = v.segments[1]
+    assert s.check("VF01").passed and not s.check("VF10").passed
