@@ -6,7 +6,8 @@ b̄ the flexible indicator and c = Wρ:
 
 - MCs, eqs. (MC), (ci1) / (lam1), (ci) for flexible agents and (MC0) / (lam0) for the
   followers:  λ̇ = Λλ + K1·E B c,  Λ = K1 (E S Eᵀ − L̃);
-- DG outputs P = N(λ − β) (unclipped here; limits are the constrained extension's);
+- DG outputs P = clip(N(λ − β), p_min, p_max); while a DG is saturated its Ṗ_i = 0
+  in the estimator and in P_M (see :func:`_propagate_switched`);
 - estimator, eq. (pm2):  χ̇ = −K2 L̃ χ + (1 − b̄)∘ΔṖ,
 - exchange power, eq. (ER1):  Ṗ_M = −K2 𝒬ᵀ B̃ χ + 𝒬ᵀ(b̄∘ΔṖ),
   with the local mismatch rate ΔṖ = ḋ − Ṗ = ḋ − N λ̇ (the paper's −(1/2α)∘λ̇ when the
