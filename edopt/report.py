@@ -152,6 +152,14 @@ def _matrix_rows(M, names, digits=4):
     return [[names[i]] + [("0" if x == 0 else f"{x:.{digits}f}") for x in row] for i, row in enumerate(M)]
 
 
+def _weight_tables(label, M, printed, names) -> list:
+    """edopt's matrix, and the paper's printed one beside it when there is one."""
+    out = [("table", [f"{label} (edopt)"] + list(names), _matrix_rows(M, names))]
+    if printed is not None and printed.shape == M.shape:
+        out.append(("table", [f"{label} (paper, printed)"] + list(names), _matrix_rows(printed, names)))
+    return out
+
+
 def _blocks(ver: Verification) -> list:
     p, tr = ver.problem, ver.trajectory
     B = []
@@ -204,22 +212,19 @@ def _blocks(ver: Verification) -> list:
                        f"certificate {'ok' if run.cert_R.ok else 'FAILS'}."))
         if p.m <= 12:
             Om = run.omega.weights.toarray()
-            B.append(("table", ["Ω (edopt)"] + list(p.subgrid_names), _matrix_rows(Om, p.subgrid_names)))
             pr = printed_omega(p.name, s.index)
+            B += _weight_tables("Ω", Om, pr, p.subgrid_names)
             if pr is not None and pr.shape == Om.shape:
                 dev = np.abs(Om - pr)
                 i, j = np.unravel_index(dev.argmax(), dev.shape)
-                B.append(("table", ["Ω (paper, printed)"] + list(p.subgrid_names),
-                          _matrix_rows(pr, p.subgrid_names)))
                 B.append(("p", f"Largest deviation from the paper's printed Ω: {dev.max():.2e} at "
                                f"({p.subgrid_names[i]}, {p.subgrid_names[j]}) "
                                f"({'within' if dev.max() <= 0.5e-4 + 1e-12 else 'beyond'} its 4-decimal rounding)."))
         if p.mu <= 12:
             R = run.R.weights.toarray()
-            B.append(("table", ["R (edopt)"] + list(p.ug_names), _matrix_rows(R, p.ug_names)))
             pr = printed_R(p.name, s.index)
+            B += _weight_tables("R", R, pr, p.ug_names)
             if pr is not None and pr.shape == R.shape:
-                B.append(("table", ["R (paper, printed)"] + list(p.ug_names), _matrix_rows(pr, p.ug_names)))
                 B.append(("p", "The paper's R implies UG targets in the ratio 3 : 5 : 2 (W's last row), "
                                "not Wᵀ P_M* at this segment's optimum; edopt designs R from Wᵀ P_M*."))
     B.append(("h2", "Checks"))
