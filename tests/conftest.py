@@ -22,7 +22,7 @@ settings.load_profile(HYPOTHESIS_PROFILE)
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "problems" / "paper"
-# every problem file; the sweep specs of problems/sweeps/ are not problems (edopt.sweep)
+# every problem file; the sweep specs of problems/sweeps/ are not problems (edopt.studies.sweep)
 ALL_PROBLEMS = sorted(f for f in (ROOT / "problems").rglob("*.toml") if f.parent.name != "sweeps")
 
 

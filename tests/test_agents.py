@@ -1,6 +1,6 @@
-"""The scheme as mango agents (edopt.agents) against its specification, the sampled model.
+"""The scheme as mango agents (edopt.run.agents.run) against its specification, the sampled model.
 
-:func:`edopt.sampled.simulate_sampled` (tested in tests/test_sampled.py against
+:func:`edopt.run.sampled.simulate_sampled` (tested in tests/test_sampled.py against
 x[k+1] = (I + hM)x[k] + hg and the delayed iteration) defines what the agents compute:
 with the same sample, delay, loss and seed the agents' trajectory must equal it to 1e-9
 (same columns, same labels), in mango's simulation world and over TCP.
@@ -23,11 +23,11 @@ import pytest
 pytest.importorskip("mango")
 
 import edopt  # noqa: E402
-from edopt.agents import links, loss_mask, make_schedule, run_agents  # noqa: E402
+from edopt.run.agents.run import links, loss_mask, make_schedule, run_agents  # noqa: E402
 from edopt.errors import OptionError  # noqa: E402
-from edopt.io import write_problem  # noqa: E402
-from edopt.plan import plan  # noqa: E402
-from edopt.sampled import _Channels, full_state, simulate_sampled  # noqa: E402
+from edopt.model.io import write_problem  # noqa: E402
+from edopt.design.plan import plan  # noqa: E402
+from edopt.run.sampled import _Channels, full_state, simulate_sampled  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "problems" / "paper"

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from edopt import Event, Problem, ProblemError, WeightSpec, load_problem, write_problem
-from edopt.synth import random_problem
+from edopt.model.synth import random_problem
 
 from conftest import ALL_PROBLEMS, PAPER, ROOT
 from test_problem import A_PAPER, G_PAPER

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from edopt import OptionError, analytic_optimum, build_model, load_problem, solve_centralized
-from edopt.synth import random_problem
+from edopt.model.synth import random_problem
 
 WRHO = [0.195, 0.195, 0.585, 0.585, 0.78, 0.78, 0.39, 0.39]
 

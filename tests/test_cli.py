@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from edopt.cli import main
+from edopt.cli.commands import main
 
 from conftest import PAPER, ROOT
 
@@ -121,11 +121,3 @@ def test_simulate_out_writes_documented_files(tmp_path, capsys):
     np.testing.assert_allclose(final["subgrids"][0]["P_M"], 356.25, atol=1e-6)
     assert not list(out.glob(".*"))  # no temporary files left behind
 
-
-def test_a_script_beside_a_clone_imports_the_installed_package(tmp_path):
-    """src layout: a folder named ``edopt`` in the working directory (a clone) is not
-    picked up as an empty namespace package in place of the installed edopt."""
-    (tmp_path / "edopt").mkdir()
-    r = subprocess.run([sys.executable, "-c", "import edopt; print(edopt.load_problem.__name__)"],
-                       cwd=tmp_path, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0 and r.stdout.strip() == "load_problem", r.stderr

@@ -1,6 +1,6 @@
 """A newcomer's day with the CLI: every Quickstart command, and each error a user meets.
 
-Every command goes through ``edopt.cli.main`` into ``tmp_path``; each test checks the exit
+Every command goes through ``edopt.cli.commands`` into ``tmp_path``; each test checks the exit
 status as documented (README "Output, errors and exit statuses"), the message, that no
 traceback reaches stderr, and that ``--json`` stdout is exactly one JSON document.  Runs
 that only need *a* verification reuse one (module fixture) through monkeypatch, so the
@@ -21,16 +21,16 @@ import warnings
 import numpy as np
 import pytest
 
-import edopt.cli as cli
+import edopt.cli.commands as cli
 from edopt import load_problem
-from edopt.checks import parse_tolerances
-from edopt.cli import main
-from edopt.export import DISPATCH_CSV_COLUMNS, WEIGHTS_CSV_COLUMNS, atomic_dir
+from edopt.verify.checks import parse_tolerances
+from edopt.cli.commands import main
+from edopt.report.export import DISPATCH_CSV_COLUMNS, WEIGHTS_CSV_COLUMNS, atomic_dir
 from edopt.errors import OptionError
-from edopt.plan import plan
-from edopt.progress import Progress
-from edopt.simulate import simulate
-from edopt.verify import verify
+from edopt.design.plan import plan
+from edopt.util.progress import Progress
+from edopt.run.simulate import simulate
+from edopt.verify.verification import verify
 
 from conftest import PAPER, ROOT
 
@@ -67,7 +67,7 @@ def _light_report(ver, out, **_):
     """write_report's files, in its order, each through write_atomic, without rendering."""
     from pathlib import Path
 
-    from edopt.io import write_atomic
+    from edopt.model.io import write_atomic
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     for name in REPORT_FILES:
@@ -81,10 +81,10 @@ def cached(monkeypatch, case1):
     :func:`_light_report` (the CLI paths stay real; the Quickstart renders for real)."""
     pl, tr, good, bad = case1
     state = {"ver": good}
-    monkeypatch.setattr("edopt.report.write_report", _light_report)
+    monkeypatch.setattr("edopt.report.verification.write_report", _light_report)
     monkeypatch.setattr(cli, "_verification", lambda p, args, progress=None: state["ver"])
-    monkeypatch.setattr("edopt.simulate.simulate", lambda *a, **k: tr)
-    monkeypatch.setattr("edopt.plan.plan", lambda *a, **k: pl)
+    monkeypatch.setattr("edopt.run.simulate.simulate", lambda *a, **k: tr)
+    monkeypatch.setattr("edopt.design.plan.plan", lambda *a, **k: pl)
     return state
 
 
@@ -93,7 +93,8 @@ def no_compute(monkeypatch):
     """Fail the test if a command starts computing (output checks come first)."""
     def boom(*a, **k):
         raise AssertionError("computed before checking the output location / options")
-    for target in ("edopt.plan.plan", "edopt.simulate.simulate", "edopt.centralized.solve_centralized"):
+    for target in ("edopt.design.plan.plan", "edopt.run.simulate.simulate",
+                   "edopt.optimum.centralized.solve_centralized"):
         monkeypatch.setattr(target, boom)
     monkeypatch.setattr(cli, "_verification", boom)
 
@@ -115,8 +116,8 @@ def test_quickstart_as_a_newcomer(tmp_path, monkeypatch, capfd):
     assert len(cmds) >= 9 and all(c[0] == "edopt" for c, _ in cmds)
     (tmp_path / "problems").symlink_to(ROOT / "problems")
     monkeypatch.chdir(tmp_path)
-    import edopt.bench
-    monkeypatch.setitem(edopt.bench.SIZES, "quick", TINY_BENCH)  # structure, not timings
+    import edopt.studies.bench
+    monkeypatch.setitem(edopt.studies.bench.SIZES, "quick", TINY_BENCH)  # structure, not timings
     for argv, expected in cmds:
         rc, out, err = run(capfd, argv[1:])
         assert rc == expected, (argv, rc, err)
@@ -254,7 +255,7 @@ def test_qp_solvers_are_the_ones_that_solve_a_qp():
     """solvers_for('QP') against cvxpy itself: each installed solver on a 2-variable QP."""
     import cvxpy as cp
 
-    from edopt.centralized import solvers_for
+    from edopt.optimum.centralized import solvers_for
 
     x = cp.Variable(2)
     qp = cp.Problem(cp.Minimize(cp.sum_squares(x - np.array([1.0, -2.0]))), [x >= 0])
@@ -272,7 +273,7 @@ def test_qp_solvers_are_the_ones_that_solve_a_qp():
 
 
 def test_solver_that_cannot_solve_a_qp(capfd, no_compute):
-    from edopt.centralized import solvers_for
+    from edopt.optimum.centralized import solvers_for
     qp = ", ".join(solvers_for("QP"))
     if "SCIPY" in solvers_for("QP") or "SCIPY" not in solvers_for("LP"):
         pytest.skip("needs cvxpy's SCIPY interface (LP only)")
@@ -388,8 +389,8 @@ def test_json_pipeline_commands(tmp_path, capfd, cached, argv):
 
 
 def test_bench_prints_and_writes_only_when_asked(tmp_path, monkeypatch, capfd):
-    import edopt.bench
-    monkeypatch.setitem(edopt.bench.SIZES, "quick", TINY_BENCH)
+    import edopt.studies.bench
+    monkeypatch.setitem(edopt.studies.bench.SIZES, "quick", TINY_BENCH)
     monkeypatch.chdir(tmp_path)
     committed = (ROOT / "reports" / "benchmarks.md").read_bytes()
     rc, out, err = run(capfd, ["bench", "--quick", "--repeat", "1", "--json"])
@@ -563,7 +564,7 @@ def test_simulate_reports_progress_per_segment():
     p = load_problem(PAPER / "case3.toml")
     calls = []
     pl = plan(p, ground_truth=False)
-    from edopt.simulate import simulate as real_simulate
+    from edopt.run.simulate import simulate as real_simulate
     real_simulate(p, pl, dt=100.0, method="RK45", progress=lambda *a: calls.append(a))
     assert calls == [(k, 3, "simulate: segments") for k in range(4)]
 
@@ -579,7 +580,7 @@ def test_cli_progress_on_stderr_off_with_quiet_and_json(capfd, cached, monkeypat
 
 
 def test_library_warnings_are_one_edopt_line(capfd, monkeypatch):
-    import edopt.centralized as cen
+    import edopt.optimum.centralized as cen
     real = cen.solve_centralized
 
     def noisy(*a, **k):

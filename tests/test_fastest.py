@@ -6,10 +6,10 @@ import pytest
 import scipy.sparse as sp
 
 from edopt import load_problem
-from edopt.fastest import GAP_ATOL, GAP_RTOL
-from edopt.rows import row_vertices
-from edopt.synth import random_problem
-from edopt.weights import REGISTRY, design_graph, design_weights
+from edopt.design.fastest import GAP_ATOL, GAP_RTOL
+from edopt.design.rows import row_vertices
+from edopt.model.synth import random_problem
+from edopt.design.weights import REGISTRY, design_graph, design_weights
 
 from conftest import PAPER
 
@@ -140,7 +140,7 @@ def test_fastest_R_on_G():
 
 
 def test_rate_never_decreases_over_iterations():
-    from edopt.synth import random_strong_digraph
+    from edopt.model.synth import random_strong_digraph
     long_runs = 0
     for seed in range(6):
         rng = np.random.default_rng(seed)
@@ -165,7 +165,7 @@ def test_fastest_is_in_the_registry_with_its_description():
 
 
 def _dense_rate(A, Om, rho, pinned, K):
-    """K·(−max Re λ) of (𝒜∘Ω)/ρ − I − B by dense LAPACK: independent of edopt.spectra."""
+    """K·(−max Re λ) of (𝒜∘Ω)/ρ − I − B by dense LAPACK: independent of edopt.design.spectra."""
     m = A.shape[0]
     S = A * Om / rho - np.eye(m) - np.diag(np.asarray(pinned, float))
     return -K * float(np.linalg.eigvals(S).real.max())
@@ -174,7 +174,7 @@ def _dense_rate(A, Om, rho, pinned, K):
 def test_compare_shows_fastest_with_its_bound_and_the_fastest_settling(capsys):
     import json
 
-    from edopt.cli import main
+    from edopt.cli.commands import main
     p = load_problem(PAPER / "case1.toml")
     assert main(["weights", str(PAPER / "case1.toml"), "--compare", "--json"]) == 0
     rows = {d["objective"]: d for d in json.loads(capsys.readouterr().out)}
@@ -198,10 +198,10 @@ def test_compare_shows_fastest_with_its_bound_and_the_fastest_settling(capsys):
 
 def test_shipped_case1_fastest_settles_faster_than_min_norm_and_the_printed_omega():
     from edopt.paper import WT1
-    from edopt.plan import plan
-    from edopt.simulate import simulate
-    from edopt.verify import verify
-    from edopt.weights import certify
+    from edopt.design.plan import plan
+    from edopt.run.simulate import simulate
+    from edopt.verify.verification import verify
+    from edopt.design.weights import certify
 
     runs = {}
     for stem in ("case1", "case1-fastest"):
@@ -227,7 +227,7 @@ def test_shipped_case1_fastest_settles_faster_than_min_norm_and_the_printed_omeg
 
 
 def test_bench_fastest_against_slsqp_stays_under_the_bound():
-    from edopt.bench import _bench_fastest
+    from edopt.studies.bench import _bench_fastest
     rows = []
     _bench_fastest({"fastest": [300], "fastest_slsqp": [8]}, 1, rows, lambda r: None)
     assert [r.group for r in rows] == ["fastest (selective greedy)", "fastest vs SLSQP",

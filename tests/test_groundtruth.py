@@ -12,11 +12,11 @@ import pytest
 from conftest import PAPER
 
 from edopt import load_problem, solve_centralized
-from edopt.centralized import SOLVER_OPTIONS, analytic_optimum, infeasibility
-from edopt.cli import main
+from edopt.optimum.centralized import SOLVER_OPTIONS, analytic_optimum, infeasibility
+from edopt.cli.commands import main
 from edopt.errors import SolverError
-from edopt.kkt import kkt_residuals, polish
-from edopt.problem import Problem
+from edopt.optimum.kkt import kkt_residuals, polish
+from edopt.model.problem import Problem
 
 
 def _problem(seed, *, m=None, **coupled):
@@ -220,7 +220,7 @@ def test_infeasible_coupled_problems_are_named_and_certified():
 
 
 def test_a_failing_solver_falls_through_to_the_next_route(monkeypatch):
-    import edopt.centralized as C
+    import edopt.optimum.centralized as C
     p = _problem(0)
     a = analytic_optimum(p)
     real = C._cvxpy_point
@@ -276,7 +276,7 @@ def test_a_nan_residual_is_never_within_tolerance():
     """Regression (review): Python's max dropped a NaN that was not first, so a point with
     NaN in P_M had worst_scaled 0 and was accepted."""
     from edopt import analytic_optimum, load_problem
-    from edopt.kkt import KKT, kkt_residuals
+    from edopt.optimum.kkt import KKT, kkt_residuals
 
     assert not KKT(0.0, 0.0, np.nan, 0.0, 0.0, 1.0, 1.0, 0.0).within()
     assert np.isnan(KKT(0.0, 0.0, np.nan, 0.0, 0.0, 1.0, 1.0, 0.0).worst)

@@ -144,7 +144,7 @@ def test_explicit_initial_state(write, case1_text):
 def test_schema_document_names_every_field():
     """problems/README.md documents every field the loader accepts (and no stale one)."""
     import re
-    from edopt.io import _SCHEMA
+    from edopt.model.io import _SCHEMA
     doc = (PAPER.parent / "README.md").read_text()
     documented = set(re.findall(r"^\| `(\w+)`(?:, `(\w+)`)? \|", doc, flags=re.M))
     names = {n for pair in documented for n in pair if n}

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from edopt import OptionError, analytic_optimum, load_problem, solve_centralized
-from edopt.cli import main
-from edopt.simulate import simulate
-from edopt.verify import verify
+from edopt.cli.commands import main
+from edopt.run.simulate import simulate
+from edopt.verify.verification import verify
 
 from conftest import ROOT, assert_generator_output_matches
 
@@ -131,8 +131,8 @@ from hypothesis import given, settings, strategies as st  # noqa: E402
 @settings(max_examples=8, deadline=None)
 @given(m=st.integers(2, 6), seed=st.integers(0, 10**6), pscale=st.floats(0.6, 2.0))
 def test_random_limited_problems_reach_the_constrained_optimum(m, seed, pscale):
-    from edopt.synth import random_problem
-    from edopt.weights import design_weights
+    from edopt.model.synth import random_problem
+    from edopt.design.weights import design_weights
     p = random_problem(m, seed=seed, limits=True, n_pinned=m)
     p = replace(p, prices=p.prices * pscale, initial=None)
     from hypothesis import assume
@@ -154,8 +154,8 @@ def test_random_problems_reach_the_optimum_m2_dgs2_mu3_seed662():
     """The example that made test_simulate's property test fail at random (issue 11,
     class 8): subgrid S1 exported and UG U2's target Wᵀ P_M* was −17.1 kW.  The generator
     now keeps its promise, so the Lemma designs R and the scheme reaches the optimum."""
-    from edopt.synth import MIN_IMPORT, random_problem
-    from edopt.weights import design_weights
+    from edopt.model.synth import MIN_IMPORT, random_problem
+    from edopt.design.weights import design_weights
     p = random_problem(2, dgs=2, mu=3, seed=662, n_pinned=2)
     a = analytic_optimum(p)
     # independent check of the promise: P_M* = D − Σ clip((W_jρ − β)/2α) per subgrid

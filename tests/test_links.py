@@ -19,12 +19,12 @@ import pytest
 from conftest import PAPER, ROOT, assert_generator_output_matches
 from edopt import load_problem
 from edopt.errors import DesignError, ProblemError
-from edopt.io import problem_to_toml
-from edopt.plan import plan
-from edopt.problem import Event, Problem
-from edopt.sampled import simulate_sampled
-from edopt.simulate import simulate
-from edopt.verify import verify
+from edopt.model.io import problem_to_toml
+from edopt.design.plan import plan
+from edopt.model.problem import Event, Problem
+from edopt.run.sampled import simulate_sampled
+from edopt.run.simulate import simulate
+from edopt.verify.verification import verify
 
 LINKS = ROOT / "problems" / "links"
 CASE1 = load_problem(PAPER / "case1.toml")
@@ -241,7 +241,7 @@ def test_table_form_and_shared_names_round_trip(write, case1_text, tmp_path):
 
 
 def test_closed_loop_uses_the_graph_in_force():
-    from edopt.dynamics import closed_loop
+    from edopt.run.dynamics import closed_loop
 
     p = load_problem(LINKS / "case1-link-fixed.toml")
     pl = plan(p, ground_truth=False)
@@ -258,7 +258,7 @@ def test_generator_output_matches(tmp_path, monkeypatch):
 
 
 def test_report_link_table_matches_the_shipped_variants(runs):
-    from edopt.commreport import CommStudy, _link_table, failing_link, link_study
+    from edopt.studies.comm import CommStudy, _link_table, failing_link, link_study
 
     pair = failing_link(CASE1)
     assert pair == (SG("SG2"), SG("SG1"))
@@ -320,10 +320,10 @@ def test_a_later_redesign_designs_on_the_graph_still_in_force():
     import tomllib
 
     from edopt import parse_problem
-    from edopt.plan import plan
-    from edopt.simulate import simulate
-    from edopt.verify import verify
-    from edopt.weights import spectral_radius
+    from edopt.design.plan import plan
+    from edopt.run.simulate import simulate
+    from edopt.verify.verification import verify
+    from edopt.design.weights import spectral_radius
 
     text = (ROOT / "problems" / "links" / "case1-link-fixed.toml").read_text() + """
 [[event]]

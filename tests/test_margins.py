@@ -10,13 +10,13 @@ import pytest
 import scipy.sparse as sp
 
 from edopt import OptionError, load_problem
-from edopt.cli import main
-from edopt.dynamics import closed_loop
-from edopt.margins import (Block, companion, frequency_sweep, full_companion, loop_blocks,
+from edopt.cli.commands import main
+from edopt.run.dynamics import closed_loop
+from edopt.verify.margins import (Block, companion, frequency_sweep, full_companion, loop_blocks,
                            margins, spectral_radius_delayed)
-from edopt.plan import plan
-from edopt.sampled import split_loop
-from edopt.synth import random_problem
+from edopt.design.plan import plan
+from edopt.run.sampled import split_loop
+from edopt.model.synth import random_problem
 
 from conftest import PAPER
 
@@ -120,7 +120,7 @@ def test_frequency_sweep_decides_what_the_scan_cannot():
     h = 0.75
     assert ring.certificate(h) > 1 and frequency_sweep(ring, h) < 1
     assert spectral_radius_delayed(ring, h, 60) < 1
-    from edopt.margins import _delay_margin
+    from edopt.verify.margins import _delay_margin
     assert _delay_margin(ring, h, 10)[0] == math.inf
     h = 0.84
     assert frequency_sweep(ring, h) > 1
@@ -182,7 +182,7 @@ def test_cli_sampled_simulate_and_verify(capsys):
 
 def test_communication_report_renders_the_computed_study(tmp_path):
     """The report's numbers are the margins' and the verification's (rendering only)."""
-    from edopt.commreport import comm_study, render_comm_report
+    from edopt.studies.comm import comm_study, render_comm_report
 
     p = load_problem(PAPER / "case1.toml")
     pl = plan(p)

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 
 from edopt import load_problem, parse_problem
-from edopt.cli import main
+from edopt.cli.commands import main
 from edopt.paper import R_WT1, WT1, WT2, WT3, paper_case, perron_ratio, rounding_bounds
-from edopt.plan import plan
-from edopt.report import write_index, write_report
-from edopt.simulate import simulate
-from edopt.verify import Check, SegmentVerification, Verification, verify
+from edopt.design.plan import plan
+from edopt.report.verification import write_index, write_report
+from edopt.run.simulate import simulate
+from edopt.verify.verification import Check, SegmentVerification, Verification, verify
 
 from conftest import PAPER, ROOT
 
@@ -161,7 +161,7 @@ def test_worst_breaks_ties_by_code_then_segment():
 
 @pytest.mark.parametrize("fmt", ["svg", "pdf"])  # PNG: the committed reports' test
 def test_figure_formats_without_dates_or_versions(tmp_path, fmt, printed1):
-    from edopt.figures import figures
+    from edopt.report.figures import figures
     a = write_report(printed1, tmp_path / "a", fmt=fmt)
     again = figures(printed1, fmt)
     for key in ("fig_a_mc", "fig_g_error"):

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from edopt import OptionError, load_problem
-from edopt.cli import main
-from edopt.io import dumps
-from edopt.plan import plan, with_ground_truth
-from edopt.simulate import simulate
-from edopt.verify import verify
+from edopt.cli.commands import main
+from edopt.model.io import dumps
+from edopt.design.plan import plan, with_ground_truth
+from edopt.run.simulate import simulate
+from edopt.verify.verification import verify
 
 from conftest import PAPER
 
@@ -61,9 +61,9 @@ weights = "redesign"
 def test_nothing_downstream_resolves_or_redesigns(monkeypatch):
     """simulate and verify read the plan: with the solver and the design disabled after
     the plan is built, the whole walk still runs."""
-    import edopt.centralized as c
-    import edopt.plan as plan_mod
-    import edopt.weights as w
+    import edopt.optimum.centralized as c
+    import edopt.design.plan as plan_mod
+    import edopt.design.weights as w
 
     p = load_problem(PAPER / "case4.toml")
     pl = plan(p)

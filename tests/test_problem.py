@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from edopt import load_problem
-from edopt.synth import random_problem, random_strong_digraph
+from edopt.model.synth import random_problem, random_strong_digraph
 
 from conftest import PAPER
 

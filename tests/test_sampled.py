@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from edopt import OptionError, analytic_optimum, load_problem
-from edopt.dynamics import closed_loop
-from edopt.margins import margins
-from edopt.plan import plan
-from edopt.sampled import full_state, owners, simulate_sampled, split_loop
-from edopt.verify import verify
+from edopt.run.dynamics import closed_loop
+from edopt.verify.margins import margins
+from edopt.design.plan import plan
+from edopt.run.sampled import full_state, owners, simulate_sampled, split_loop
+from edopt.verify.verification import verify
 
 from conftest import PAPER
 

@@ -1,4 +1,4 @@
-"""The clipped loop propagated exactly (edopt.saturate) against independent answers."""
+"""The clipped loop propagated exactly (edopt.run.saturate) against independent answers."""
 from dataclasses import replace
 
 import numpy as np
@@ -8,10 +8,10 @@ import scipy.sparse as sp
 from scipy.optimize import brentq
 
 from edopt import OptionError
-from edopt.saturate import SwitchLog, _sign_pieces, propagate_saturated
-from edopt.dynamics import _propagate, _propagate_switched, closed_loop, integrate_ivp
-from edopt.synth import random_problem
-from edopt.weights import design_weights
+from edopt.run.saturate import SwitchLog, _sign_pieces, propagate_saturated
+from edopt.run.dynamics import _propagate, _propagate_switched, closed_loop, integrate_ivp
+from edopt.model.synth import random_problem
+from edopt.design.weights import design_weights
 
 
 def power_loop(p):
@@ -189,7 +189,7 @@ def test_a_late_crossing_is_found_after_a_quiet_stretch(monkeypatch):
     """DG 0 reaches a limit only at ~400 s on its slow approach (3.8 kW from its final value):
     the switch-free tail is certified only once no DG can reach a limit, so the switch is
     found exactly and the tail starts after it."""
-    from edopt import saturate
+    from edopt.run import saturate
     p0 = random_problem(20, seed=2)
     Mp, gp, x0 = power_loop(p0)
     Ph, aug = _mc_path(p0, Mp, gp, x0, 1.0, p0.horizon)
@@ -224,7 +224,7 @@ def test_a_late_crossing_is_found_after_a_quiet_stretch(monkeypatch):
 def test_shared_and_per_subgrid_propagators_agree(monkeypatch):
     """Identical subgrids share one propagator (GEMM, UG through μ templates); the
     per-subgrid stacks (einsum) must give the same states and switches."""
-    from edopt import saturate
+    from edopt.run import saturate
     p = limited(12, 3, 40.0)
     Mp, gp, x0 = power_loop(p)
     rel = np.linspace(0.0, 60.0, 61)
@@ -243,7 +243,7 @@ def test_shared_and_per_subgrid_propagators_agree(monkeypatch):
 def test_tail_krylov_from_a_nearly_stationary_state():
     """The tail's Krylov propagation from a state close to equilibrium (where an augmented
     start vector [x; 1] looks like an invariant subspace) against dense expm."""
-    from edopt.saturate import _krylov_rows
+    from edopt.run.saturate import _krylov_rows
     p = random_problem(40, seed=1)
     Mp, gp, x0 = power_loop(p)
     x = _propagate(Mp, gp, x0, np.array([400.0]), "dense")[:, 0]
@@ -273,8 +273,8 @@ def test_long_steps_with_a_large_log_norm_do_not_overflow():
     """Regression (edopt selftest --count 1000 --seed 7, problem 306: 8 subgrids on a
     star, ring clusters, binding limits): the Taylor remainder bound e^{μh} overflowed
     (math range error) on a long output step; it now fails the bound and halves the step."""
-    from edopt.plan import plan
-    from edopt.selftest import _Run, _steady_state, generate
+    from edopt.design.plan import plan
+    from edopt.studies.selftest import _Run, _steady_state, generate
 
     ss = np.random.SeedSequence(7).spawn(1000)[306]
     p = generate(np.random.default_rng(ss), 306)

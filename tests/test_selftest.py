@@ -1,8 +1,8 @@
 """The random-problem campaign (issue 11): it passes at a fixed seed, and it can fail."""
 import numpy as np
 
-from edopt.cli import main
-from edopt.selftest import campaign, generate
+from edopt.cli.commands import main
+from edopt.studies.selftest import campaign, generate
 
 
 def test_campaign_passes_at_the_ci_seed(capsys):
@@ -22,7 +22,7 @@ def test_campaign_is_reproducible():
 
 def test_campaign_catches_a_wrong_ground_truth(monkeypatch):
     """With the analytic optimum shifted by 1 kW on one DG the ground-truth class fails."""
-    import edopt.centralized as c
+    import edopt.optimum.centralized as c
     real = c.analytic_optimum
 
     def shifted(p, **kw):
@@ -40,7 +40,7 @@ def test_campaign_catches_a_wrong_ground_truth(monkeypatch):
 def test_campaign_catches_a_wrong_certificate(monkeypatch):
     from dataclasses import replace
 
-    import edopt.plan as plan_mod
+    import edopt.design.plan as plan_mod
     real = plan_mod.design_weights
 
     def lying(*a, **k):

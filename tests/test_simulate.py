@@ -4,8 +4,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from edopt import DesignError, analytic_optimum, load_problem, parse_problem
-from edopt.simulate import closed_loop, simulate
-from edopt.synth import random_problem
+from edopt.run.simulate import closed_loop, simulate
+from edopt.model.synth import random_problem
 
 from conftest import PAPER
 
@@ -122,7 +122,7 @@ def test_krylov_sparse_dense_agree():
 def test_closed_loop_is_solvable_by_hand_structure():
     """M's λ block is K1(E S Eᵀ − L̃): flexible rows hold S, follower rows hold −L̃."""
     p = load_problem(PAPER / "case1.toml")
-    from edopt.weights import design_weights
+    from edopt.design.weights import design_weights
     d = design_weights(p)
     M, g = closed_loop(p, p.segments[0], d.omega, d.R)
     Md = M.toarray()
@@ -137,7 +137,7 @@ def test_closed_loop_is_solvable_by_hand_structure():
 def test_random_problems_reach_the_optimum(m, dgs, mu, seed):
     p = random_problem(m, dgs=dgs, mu=mu, seed=seed, n_pinned=m)
     from dataclasses import replace
-    from edopt.weights import design_weights
+    from edopt.design.weights import design_weights
     d = design_weights(p)
     rate = min(d.omega.certificate.rate, d.R.certificate.rate, 0.5)  # slowest certified mode
     p = replace(p, horizon=max(600.0, 40.0 / rate), initial=None)  # e^{-40}: converged
@@ -233,8 +233,8 @@ def test_single_subgrid_cannot_be_designed():
 def test_mode_matrices_equal_closed_loop_with_active_set():
     """The switched route's cheap per-mode update equals closed_loop(..., active) transformed."""
     import scipy.sparse as sp
-    from edopt.dynamics import mode_matrices, power_coordinates
-    from edopt.weights import design_weights
+    from edopt.run.dynamics import mode_matrices, power_coordinates
+    from edopt.design.weights import design_weights
     p = load_problem(PAPER / "case1.toml")
     d = design_weights(p)
     seg = p.segments[0]
@@ -264,7 +264,7 @@ weights = "redesign"
     assert any("t = 600 s: R: desired output of UG" in w and "R is kept" in w for w in tr.warnings)
     run = tr.segments[1]
     assert not run.cert_R.perron and run.cert_omega.ok
-    from edopt.verify import verify
+    from edopt.verify.verification import verify
     v = verify(p, trajectory=tr)
     s = v.segments[1]
     assert s.check("VF01").passed and not s.check("VF10").passed
@@ -276,7 +276,7 @@ def test_krylov_from_a_large_nearly_stationary_state_does_not_freeze():
     declared an invariant subspace at once and froze the UG modes (5 kW off at the end)."""
     from dataclasses import replace
 
-    from edopt.plan import plan
+    from edopt.design.plan import plan
     p = random_problem(400, seed=1, horizon=300.0)  # N = 3603 > DENSE_MAX: Krylov
     p = replace(p, load=p.load * 1e4)
     a = analytic_optimum(p)

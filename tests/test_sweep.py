@@ -1,4 +1,4 @@
-"""Scenario sweeps (edopt.sweep): the spec, the scenarios' draws and changes, the executors
+"""Scenario sweeps (edopt.studies.sweep): the spec, the scenarios' draws and changes, the executors
 (serial, process, Dask LocalCluster, Dask scheduler + worker as separate OS processes give
 byte-identical results.csv), error rows and --resume."""
 from __future__ import annotations
@@ -16,15 +16,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edopt.checks import CHECKS
-from edopt.cli import main
+from edopt.verify.checks import CHECKS
+from edopt.cli.commands import main
 from edopt.errors import OptionError, ProblemError
-from edopt.io import load_problem
-from edopt.plan import plan
-from edopt.simulate import simulate
-from edopt.sweep import (AXES, format_csv, load_spec, parse_spec, result_columns, run_sweep,
+from edopt.model.io import load_problem
+from edopt.design.plan import plan
+from edopt.run.simulate import simulate
+from edopt.studies.sweep import (AXES, format_csv, load_spec, parse_spec, result_columns, run_sweep,
                          run_task, scenario, scenario_problem, scenario_seed)
-from edopt.verify import verify
+from edopt.verify.verification import verify
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "problems" / "sweeps" / "tiny.toml"
@@ -270,7 +270,7 @@ def test_dask_external_scheduler_identical(serial_run, tmp_path):
 def test_resume_after_interruption(serial_run, tmp_path, monkeypatch):
     # serial in this process (the fixture ran the spawned route): faster, and it checks that
     # the in-process rows equal the spawned ones byte for byte too
-    import edopt.sweep as sw
+    import edopt.studies.sweep as sw
     monkeypatch.setattr(sw, "_env_is_single_threaded", lambda: True)
     spec = load_spec(TINY)
     s = run_sweep(spec, tmp_path, executor="serial", limit=3, report=False)
@@ -300,7 +300,7 @@ def test_cli_exit_status_and_bad_spec(tmp_path, capsys):
 
 
 def test_specs_are_not_problems(capsys):
-    from edopt.sweep import is_sweep_spec
+    from edopt.studies.sweep import is_sweep_spec
     assert is_sweep_spec(TINY) and not is_sweep_spec(PAPER / "case1.toml")
     assert main(["validate", str(ROOT / "problems" / "sweeps"), "--quiet"]) == 2
     assert "no problem files" in capsys.readouterr().out

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from edopt.synth import MIN_IMPORT, random_problem
+from edopt.model.synth import MIN_IMPORT, random_problem
 
 
 def _free_optimum_P_M(p):

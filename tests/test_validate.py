@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from edopt import ProblemError, analytic_optimum, load_problem
-from edopt.cli import main
-from edopt.problem import OBJECTIVE_NAMES
-from edopt.synth import random_problem
+from edopt.cli.commands import main
+from edopt.model.problem import OBJECTIVE_NAMES
+from edopt.model.synth import random_problem
 
 from conftest import ALL_PROBLEMS, PAPER, ROOT
 
@@ -21,7 +21,7 @@ def _err(write, text) -> str:
 
 
 def test_objective_names_match_the_design_registry():
-    from edopt.weights import REGISTRY
+    from edopt.design.weights import REGISTRY
     assert set(OBJECTIVE_NAMES) == set(REGISTRY)
 
 

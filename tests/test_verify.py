@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from edopt import load_problem
-from edopt.cli import main
-from edopt.report import FIGURES, write_report
-from edopt.verify import CHECKS, verify
+from edopt.cli.commands import main
+from edopt.report.verification import FIGURES, write_report
+from edopt.verify.verification import CHECKS, verify
 
 from conftest import PAPER, ROOT
 
@@ -71,7 +71,7 @@ def test_containment_holds_wherever_the_weights_fit(verifications):
 def test_containment_check_detects_an_mc_below_the_lowest_price():
     """VF14 on a hand-made state: one MC 0.05 below min ρ."""
     from types import SimpleNamespace
-    from edopt.checks import CHECKS as REG
+    from edopt.verify.checks import CHECKS as REG
     p = load_problem(PAPER / "case1.toml")
     lam = np.full(p.n, 0.3)
     lam[5] = 0.1 - 0.05
@@ -95,7 +95,7 @@ def test_broken_design_fails_the_right_check():
     """Weights of the max-min objective are fine; weights for another target are not:
     here Case 1 with Case 4's second-period Ω supplied explicitly."""
     text = (PAPER / "case1.toml").read_text()
-    from edopt.weights import design_weights
+    from edopt.design.weights import design_weights
     om = design_weights(load_problem(PAPER / "case4.toml"), t=500).omega.weights.toarray()
     rows = ",\n".join("[" + ", ".join(repr(float(x)) for x in r) + "]" for r in om)
     bad = text.replace('objective = "min-norm"  # eq. (opti1), solved by eq. (Wm)',

@@ -5,9 +5,9 @@ import scipy.sparse as sp
 from hypothesis import given, settings, strategies as st
 
 from edopt import DesignError, OptionError, load_problem
-from edopt import lemma
-from edopt.synth import random_strong_digraph
-from edopt.weights import OBJECTIVES, certify, design_graph, design_weights, spectral_radius
+from edopt.design import lemma
+from edopt.model.synth import random_strong_digraph
+from edopt.design.weights import OBJECTIVES, certify, design_graph, design_weights, spectral_radius
 
 from conftest import PAPER
 
@@ -360,7 +360,7 @@ def _cycle_chord_root(m, k):
 
 
 def test_long_cycle_with_chord_against_dense_eig():
-    from edopt.spectra import perron_root
+    from edopt.design.spectra import perron_root
     A = _cycle_chord(300, 100)
     r = perron_root(A)
     assert r.converged and r.route in ("shift-invert", "dense")
@@ -374,7 +374,7 @@ def test_long_cycle_with_chord_against_dense_eig():
 
 def test_5000_cycle_with_chord_is_fast_and_certified():
     import time
-    from edopt.spectra import perron_root
+    from edopt.design.spectra import perron_root
     A = _cycle_chord(5000, 1234)
     t0 = time.perf_counter()
     r = perron_root(A)
@@ -387,7 +387,7 @@ def test_5000_cycle_with_chord_is_fast_and_certified():
 
 
 def test_perron_root_always_answers_on_reducible_input():
-    from edopt.spectra import perron_root
+    from edopt.design.spectra import perron_root
     N = sp.diags_array([np.ones(49)], offsets=[1]).tocsr()  # nilpotent: ρ = 0, no positive x
     r = perron_root(N)
     assert r.lower <= 0.0 <= r.upper and np.isfinite(r.rho)
@@ -455,11 +455,11 @@ def test_hurwitz_eigenvalue_route_when_the_target_is_wrong():
 
 # ------------------------------------------------------------ issue 10: the objective registry
 def test_registry_is_the_one_list_of_objectives():
-    from edopt.weights import REGISTRY
+    from edopt.design.weights import REGISTRY
     assert set(OBJECTIVES) == {n for n, o in REGISTRY.items() if o.cvxpy_form is not None}
     assert all(OBJECTIVES[n] == REGISTRY[n].kind in ("LP", "QP") for n in OBJECTIVES)
     assert REGISTRY["fastest"].kind == "spectral" and "fastest" not in OBJECTIVES
-    src = (PAPER.parents[1] / "src" / "edopt" / "weights.py").read_text()
+    src = (PAPER.parents[1] / "edopt" / "design" / "weights.py").read_text()
     assert src.count('"CLARABEL"') == 1  # DEFAULT_SOLVER
 
 
@@ -468,8 +468,8 @@ def test_a_new_objective_is_one_registry_entry(monkeypatch):
     checks, the certificate and the cvxpy route; its closed form is checked by hand."""
     import cvxpy as cp
 
-    from edopt import weights as wmod
-    from edopt.rows import waterfill
+    from edopt.design import weights as wmod
+    from edopt.design.rows import waterfill
 
     def closed(rp):
         return waterfill(rp.rows, rp.m, 2 * rp.v_cols, rp.v_cols, rp.v_cols, rp.c, rp.lo, rp.hi)

@@ -1,0 +1,38 @@
+"""edopt: design and verify distributed cluster economic dispatch schemes for VPPs.
+
+The pipeline, one stage per subpackage, each taking the previous stage's frozen result::
+
+    load_problem(path)          Problem        edopt.model
+    solve_centralized(problem)  DispatchResult edopt.optimum   (the ground truth)
+    plan(problem)               Plan           edopt.design    (optimum, targets, Ω, R per segment)
+    simulate(problem, plan)     Trajectory     edopt.run       (or simulate_sampled, run_agents)
+    verify(plan, trajectory)    Verification   edopt.verify    (``from edopt.verify import verify``)
+    write_report(ver, dir)      files          edopt.report
+
+``edopt.pipeline`` chains them for callers that start from a problem.  Names are imported
+lazily: ``import edopt`` is cheap until a name that needs cvxpy is used.
+"""
+from .errors import DesignError, EdoptError, OptionError, ProblemError, SimulationError, SolverError
+from .util.lazy import lazy_exports
+
+__version__ = "0.1.0"
+
+_API = {
+    "load_problem": "model.io", "parse_problem": "model.io", "write_problem": "model.io",
+    "Problem": "model.problem", "Event": "model.problem", "Segment": "model.problem",
+    "WeightSpec": "model.problem",
+    "DispatchResult": "optimum.centralized", "solve_centralized": "optimum.centralized",
+    "analytic_optimum": "optimum.centralized", "build_model": "optimum.centralized",
+    "kkt_residuals": "optimum.centralized",
+    "Certificate": "design.weights", "WeightDesign": "design.weights", "design_weights": "design.weights",
+    "design_graph": "design.weights", "certify": "design.weights", "spectral_radius": "design.weights",
+    "Plan": "design.plan", "SegmentPlan": "design.plan", "Decision": "design.plan", "plan": "design.plan",
+    "Trajectory": "run.simulate", "simulate": "run.simulate", "simulate_sampled": "run.sampled",
+    "run_agents": "run.agents.run",
+    "Verification": "verify.verification", "margins": "verify.margins",
+    "write_report": "report.verification",
+}
+__getattr__, __dir__ = lazy_exports(__name__, _API)
+
+__all__ = ["__version__", "EdoptError", "ProblemError", "OptionError", "SolverError", "DesignError",
+           "SimulationError", *_API]

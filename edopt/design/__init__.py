@@ -1,0 +1,20 @@
+"""Communication-weight design, the third stage: the objective registry, the Lemma's LP/QP
+(closed forms and cvxpy), certificates, row kernels, Perron spectra, ``fastest``, the literal
+Lemma, and :func:`plan`, which gathers per segment the optimum, targets, Ω and R chosen by the
+event's weight rule, with their certificates.  Imports ``edopt.model`` and ``edopt.optimum``.
+"""
+from ..util.lazy import lazy_exports
+
+# public name → submodule; a name equal to a submodule's is not re-exported (it would
+# turn into the module once that is imported)
+_API = {
+    'Plan': 'plan',
+    'SegmentPlan': 'plan',
+    'Decision': 'plan',
+    'design_weights': 'weights',
+    'design_graph': 'weights',
+    'certify': 'weights',
+    'Certificate': 'weights',
+    'WeightDesign': 'weights'}
+__getattr__, __dir__ = lazy_exports(__name__, _API)
+__all__ = list(_API)

@@ -1,0 +1,185 @@
+"""Fastest-convergence weights: maximise the rate itself (issue 17), with a certificate.
+
+The error dynamics (lame) of the flexible agents are ẋ = K·S(Ω)x with
+
+    S(Ω) = (𝒜∘Ω)/c − I − B,     c = ρ(𝒜) the constant of eq. (sle),
+
+and the certificate's ``rate`` is K·(−abscissa(S)).  With bounds lo <= ω <= hi the
+feasible Ω form a *product* of per-row polytopes
+
+    P_i = {ω_i : Σ_j ω_ij v_j = c v_i,  lo <= ω_ij <= hi},
+
+and T(Ω) = S(Ω) + 2I = (𝒜∘Ω)/c + I − B is a nonnegative matrix whose off-diagonal rows
+vary independently (its diagonal 1 − b_i is fixed).  S is Metzler, so abscissa(S) =
+ρ(T) − 2: **maximising the rate is minimising ρ(T) over a product family**, the problem of
+Protasov's spectral simplex method (Math. Program. 156, 2016) and of the (selective) greedy
+method of Cvetković & Protasov (arXiv:1807.05099; Math. Program. 2021).
+
+Algorithm (selective greedy for the minimum).  From a feasible Ω⁰ (the bounded min-norm
+design), repeat: compute the Perron vector x > 0 of T(Ωᵏ) (:func:`~edopt.spectra.perron_root`,
+warm-started); in each row minimise ω_i·x over P_i — a fractional knapsack by the ratio
+x_j / v_j, O(deg log deg), :func:`~edopt.rows.knapsack` — and replace row i only when this
+lowers ω_i·x by more than a relative 1e-12 (the *selective* rule: a row that is already a
+minimiser is kept, so ties never make the iteration oscillate).
+
+Why it is monotone and cannot cycle.  With lo > 0 every Ω in the family has the full
+support of 𝒜 (strongly connected), so every T(Ω) is irreducible with a unique positive
+Perron vector.  If Ωᵏ⁺¹ differs from Ωᵏ only in rows where ω_i·x decreased, then
+T(Ωᵏ⁺¹)x <= T(Ωᵏ)x = ρ_k x with strict inequality in a row, and for an irreducible
+nonnegative matrix this gives ρ_{k+1} < ρ_k (Collatz–Wielandt, strict form: Horn &
+Johnson, *Matrix Analysis*, Thm. 8.1.26 and 8.4.5).  The rate strictly increases; every
+row is either its starting value or a vertex of P_i, so there are finitely many designs
+the iteration can visit, none twice, and it stops; the tolerance only guards rounding.  With
+lo = 0 rows can drop edges, T can become
+reducible with a Perron vector that has zeros, and the minimising greedy can cycle or stop
+far from the minimum (Cvetković & Protasov, Sect. 3): hence ``fastest`` requires lo > 0
+(default :data:`LO_FRACTION` of the largest feasible uniform lower bound).
+
+Certificate (the minimum has one, by Collatz–Wielandt).  For *any* positive x and any
+feasible Ω', ρ(T(Ω')) >= min_i (T(Ω')x)_i / x_i >= min_i min_{ω∈P_i} (T(ω)x)_i / x_i, so
+
+    rate(Ω') <= rate_bound = K · max_i [ 1 + b_i − min_{ω∈P_i} (ω·x) / (c x_i) ]
+
+for every feasible design with these bounds (not only vertices).  The bound uses only
+x > 0, not x's accuracy.  At the greedy's fixed point every row is a minimiser for the
+design's own Perron vector, and the bound equals the rate: ``optimality_gap`` =
+``rate_bound`` − ``rate`` is then rounding only.  A design is called ``optimal`` when the
+certified gap ``rate_bound`` − ``rate_lower`` (the rate's Collatz–Wielandt lower end) is at
+most GAP_RTOL·rate_bound + GAP_ATOL·K.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..errors import OptionError
+from .rows import RowProblem, knapsack, waterfill
+from .spectra import perron_root
+
+__all__ = ["FastestResult", "fastest", "default_lo", "LO_FRACTION", "GAP_RTOL", "GAP_ATOL"]
+
+#: Default lo = LO_FRACTION × the largest lower bound every row can meet,
+#: min_i c v_i / Σ_{j∈N_i} v_j (the ``max-min`` optimum): well inside every row's range.
+LO_FRACTION = 0.1
+#: ``optimal`` when optimality_gap <= GAP_RTOL·rate_bound + GAP_ATOL·K.
+GAP_RTOL = 1e-8
+GAP_ATOL = 1e-12
+#: Relative decrease of ω_i·x below which a row is kept (the selective rule).
+SELECT_RTOL = 1e-12
+
+
+@dataclass(frozen=True, eq=False)
+class FastestResult:
+    """The ``fastest`` design on one graph and its optimality certificate.
+
+    ``rate`` is K·(−abscissa) of S(Ω) from the certified Perron root of T(Ω) (the bracket
+    is [``rate_lower``, ``rate_upper``]); ``rate_bound`` bounds the rate of every feasible
+    design with these bounds; ``history`` holds the rate after each accepted iteration,
+    non-decreasing up to the brackets' widths (~1e-13·K: the last steps may raise the
+    rate by less, while they still tighten the bound); ``iterations`` counts
+    Perron-vector computations.
+    """
+
+    weights: np.ndarray  # one per edge, CSR order
+    rate: float
+    rate_lower: float
+    rate_upper: float
+    rate_bound: float
+    optimality_gap: float
+    optimal: bool
+    iterations: int
+    history: tuple[float, ...]
+    perron: np.ndarray
+    lo: float
+    hi: float
+
+    def certificate_fields(self) -> dict:
+        """The fields this design adds to (or sets in) its :class:`~edopt.weights.Certificate`."""
+        return {"rate": self.rate, "rate_bound": self.rate_bound,
+                "optimality_gap": self.optimality_gap, "iterations": self.iterations,
+                "optimal": self.optimal}
+
+
+def default_lo(rp: RowProblem) -> float:
+    """LO_FRACTION × min_i c v_i / Σ_{j∈N_i} v_j (capped by hi): lo > 0 that every row meets."""
+    den = np.bincount(rp.rows, weights=rp.v_cols, minlength=rp.m)
+    s_star = float(np.min(rp.c / den))
+    lo = LO_FRACTION * s_star
+    return min(lo, 0.5 * rp.hi) if np.isfinite(rp.hi) else lo
+
+
+def _rate_at(rp: RowProblem, w: np.ndarray, x: np.ndarray, b: np.ndarray):
+    """Collatz–Wielandt bracket of the rate at positive x: K·[min g, max g],
+    g_i = 1 + b_i − (N x)_i / x_i, N = (𝒜∘Ω)/c (written without the shift, so the
+    rate's absolute accuracy is that of (N x)_i / x_i ~ 1e-16, not of ρ(T) ~ 2)."""
+    Nx = np.bincount(rp.rows, weights=w * x[rp.cols], minlength=rp.m) / rp.rho
+    g = 1.0 + b - Nx / x
+    return rp.K * float(g.min()), rp.K * float(g.max())
+
+
+def fastest(rp: RowProblem, *, max_iter: int = 200, tol: float = 1e-13) -> FastestResult:
+    """Maximise K·(−abscissa(S(Ω))) over lo <= ω <= hi, (sle) by the selective greedy.
+
+    Parameters
+    ----------
+    rp : RowProblem
+        The graph's rows; ``rp.lo`` must be > 0 (see the module docstring for why).
+    max_iter : int
+        Perron-vector computations at most.
+    tol : float
+        Relative width of each Perron root's Collatz–Wielandt bracket.
+
+    Returns
+    -------
+    FastestResult
+    """
+    if not rp.lo > 0:
+        raise OptionError(f"--lo: objective 'fastest' needs lo > 0 (found {rp.lo!r}): a row "
+                          "vertex with ω = 0 can break strong connectivity, and then the "
+                          "greedy has no certificate")
+    m, rows, cols = rp.m, rp.rows, rp.cols
+    v_cols, c = rp.v_cols, rp.c
+    b = np.zeros(m) if rp.pinned is None else np.asarray(rp.pinned, float)
+    # feasible start: the bounded min-norm design
+    w = waterfill(rows, m, np.zeros(len(rows)), v_cols, v_cols, c, rp.lo, rp.hi)
+    eye = sp.diags_array(1.0 - b).tocsr()
+    # T is primitive when some diagonal entry 1 − b_i is positive: iterate T itself, whose
+    # second eigenvalue is relatively farther from ρ(T) than in T + I (35 % fewer steps)
+    shift = 0.0 if np.any(b < 1.0) else 1.0
+    x = None
+    history: list[float] = []
+    best = None
+    it = 0
+    while it < max_iter:
+        T = sp.csr_array((w / rp.rho, (rows, cols)), shape=(m, m)) + eye
+        pr = perron_root(T, tol=tol, x0=x, shift=shift)  # warm-started at the last x
+        it += 1
+        r_lo, r_hi = _rate_at(rp, w, pr.x, b)
+        rate = 0.5 * (r_lo + r_hi)
+        noise = 2.0 * (r_hi - r_lo) + 1e-15 * rp.K
+        if best is not None and rate < best[1] - noise - 2.0 * (best[3] - best[2]):
+            # in exact arithmetic the step raised the rate (module docstring); a fall
+            # beyond the brackets' widths would be a failure: keep the last design
+            break
+        x = pr.x
+        # row minimisers for this Perron vector: a knapsack with cost x_j per edge
+        w_star = knapsack(rows, m, x[cols], v_cols, c, rp.lo, rp.hi)
+        cur = np.bincount(rows, weights=w * x[cols], minlength=m)
+        new = np.bincount(rows, weights=w_star * x[cols], minlength=m)
+        bound = rp.K * float(np.max(1.0 + b - new / (rp.rho * x)))
+        best = (w, rate, r_lo, r_hi, bound, x)
+        history.append(rate)
+        if bound - r_lo <= GAP_RTOL * abs(bound) + GAP_ATOL * rp.K:  # certified gap
+            break
+        improve = (cur - new) > SELECT_RTOL * np.abs(cur)
+        if not improve.any():
+            break
+        w = np.where(improve[rows], w_star, w)
+    w, rate, r_lo, r_hi, bound, x = best
+    return FastestResult(
+        weights=w, rate=float(rate), rate_lower=float(r_lo), rate_upper=float(r_hi),
+        rate_bound=float(bound), optimality_gap=float(bound - rate),
+        optimal=bool(bound - r_lo <= GAP_RTOL * abs(bound) + GAP_ATOL * rp.K), iterations=it,
+        history=tuple(history), perron=x, lo=float(rp.lo), hi=float(rp.hi))

@@ -1,0 +1,376 @@
+"""Exact stability margins of the sampled, delayed scheme (:mod:`edopt.sampled`).
+
+For each segment the linear loop (no DG limits) split as in :func:`edopt.sampled.split_loop`
+is x[k+1] = x[k] + h(M_loc x[k] + M_nb x[k−d] + g).
+
+**Structure.**  In the state order [λ_F, λ of the followers, χ_f, χ of the followers, P_M,
+P_UG] both M_loc and M_nb are block lower triangular (the MCs drive the estimator, the
+estimator drives P_M, P_M drives the UGs; nothing feeds back), so the characteristic
+polynomial det(z^{d+1} I − z^d (I + hM_loc) − hM_nb) factors over the diagonal blocks.  Every
+non-trivial block has the form x[k+1] = x[k] + hK(−D∘x[k] + A x[k−d]) with D > 0 diagonal (the
+local part) and A >= 0 (the messages):
+
+=================  ====  ==================  ============================================
+block              K     D                   A
+=================  ====  ==================  ============================================
+``mc``             K1    1 + b_j             (𝒜∘Ω)/ρ(𝒜)  (eqs. (MC), (ci1))
+``mc-followers:j`` K1    followers' in-deg.  follower-to-follower adjacency (eq. (MC0))
+``est-followers:j`` K2   the same            the same  (eq. (pm2))
+``ug``             K2    1 + h_k             (G∘R)/ρ(G)  (eqs. (agg), (ci2))
+=================  ====  ==================  ============================================
+
+(identical subgrid blocks are computed once).  The remaining 2m diagonal entries are zero:
+each flexible agent's χ_f (no equation changes it) and each P_M,j (an integrator).  They are
+the **marginal modes**: eigenvalue 0 of M, eigenvalue 1 of I + hM and of every delayed
+iteration, for every h and d.  They are semisimple (the kernel of M has dimension 2m: χ
+constant per subgrid and any P_M), so they neither grow nor decay: they carry the
+conserved quantities (χ_f and the estimator invariant 𝒬ᵀ(χ − ΔP) + P_M of Theorem TH21),
+which select *which* equilibrium the loop reaches (the power deficit).  Hence
+ρ(I + hM) = 1 always; convergence is decided by the other modes, and ``rate`` is their
+spectral radius.
+
+**Undelayed: max_step.**  |1 + hμ| < 1 ⇔ 0 < h < 2|Re μ|/|μ|² for Re μ < 0, so the largest
+stable step is min over non-marginal modes of 2|Re μ|/|μ|² (0 if a mode has Re μ >= 0).
+
+**Delayed: delay_margin_steps.**  The largest d such that the delayed iteration is stable
+for every delay 0..d: the spectral radius of each block's companion matrix
+[[I − hKD, 0, …, hKA], [I, 0, …], …] (size b(d+1)) is computed for d = 0, 1, … until it
+reaches 1 (dense eigenvalues below :data:`DENSE_MAX`, ARPACK above).  If it reaches
+``max_delay`` still stable, :func:`frequency_sweep` decides between "stable for every
+delay" (margin inf) and "unknown beyond max_delay" (``None``).  The scan is skipped
+when a block carries the delay-independent certificate
+γ = ρ(diag(hK/(1 − |1 − hK D_i|)) A) < 1 (with hK D_i < 2): a root |z| >= 1 of
+z^d(zI − A0)x = hKA x would need ρ(z^{−d}(zI − A0)^{−1}hKA) >= 1, but entrywise
+|z − a_i| >= 1 − |a_i| and Wielandt's theorem bound that spectral radius by γ.  For
+h <= 1/(K max D) (``positive_step``) the iteration is a positive system and γ = ρ(D⁻¹A),
+< 1 exactly when the block is Hurwitz, so the margin is infinite.
+
+**Continuous time (h → 0).**  ẋ = −KD x + KA x(t − τ) with A >= 0: a root with Re s >= 0
+of det(sI + KD − KA e^{−sτ}) needs ρ((sI + KD)^{−1}KA e^{−sτ}) >= 1, but
+|e^{−sτ}| <= 1, |s + KD_i| >= KD_i, and Wielandt bound it by ρ(D⁻¹A) < 1 (the Metzler
+block −D + A is Hurwitz iff ρ(D⁻¹A) < 1).  So the continuous-time delay margin of this
+split is **infinite** whenever the undelayed loop is Hurwitz (delay-independent
+stability of positive delay systems, cf. Haddad & Chellaboina, Syst. Control Lett. 51,
+2004), and 0 otherwise; ``continuous_gain`` = max over blocks of ρ(D⁻¹A).  The discrete
+margin agrees at small h: below ``positive_step`` it is infinite too (a test cross-checks
+by the dense companion of the whole loop).  A finite delay margin is therefore a
+*sampling* effect: it appears only for h between ``positive_step`` and ``max_step``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import ArpackNoConvergence, eigs
+
+from ..errors import OptionError
+from ..model.problem import Problem
+
+__all__ = ["Block", "SegmentMargins", "Margins", "loop_blocks", "margins", "companion",
+           "spectral_radius_delayed", "frequency_sweep", "stability_map", "full_companion",
+           "DENSE_MAX", "MAX_DELAY", "STABLE_TOL"]
+
+#: Largest companion size solved with dense eigenvalues; above it ARPACK.
+DENSE_MAX = 1500
+#: Default largest delay [steps] the margin scan tries.
+MAX_DELAY = 64
+#: ρ < 1 − STABLE_TOL counts as stable (a mode at modulus 1 is not asymptotically stable).
+STABLE_TOL = 1e-12
+
+
+@dataclass(frozen=True, eq=False)
+class Block:
+    """One diagonal block x[k+1] = x[k] + hK(−D∘x[k] + A x[k−d]) (module docstring).
+
+    ``count`` is how many subgrids share it (identical blocks are computed once).
+    """
+
+    name: str
+    K: float
+    D: np.ndarray
+    A: sp.csr_array
+    count: int = 1
+
+    @property
+    def size(self) -> int:
+        return len(self.D)
+
+    def modes(self) -> np.ndarray:
+        """Eigenvalues of K(A − diag D) (the undelayed continuous modes)."""
+        Ad = self.A.toarray() if sp.issparse(self.A) else np.asarray(self.A)
+        return np.linalg.eigvals(self.K * (Ad - np.diag(self.D)))
+
+    def gain(self) -> float:
+        """ρ(D⁻¹A): < 1 iff the block is Hurwitz (delay-independent in continuous time)."""
+        return _rho_dense((sp.diags_array(1.0 / self.D) @ self.A).toarray())
+
+    def certificate(self, h: float) -> float:
+        """γ(h) of the module docstring (inf when some hK D_i >= 2)."""
+        a = 1.0 - h * self.K * self.D
+        if np.any(np.abs(a) >= 1):
+            return math.inf
+        return _rho_dense((sp.diags_array(h * self.K / (1 - np.abs(a))) @ self.A).toarray())
+
+
+def _rho_dense(X) -> float:
+    if X.size == 0:
+        return 0.0
+    return float(np.max(np.abs(np.linalg.eigvals(X))))
+
+
+def loop_blocks(problem: Problem, omega, R) -> list[Block]:
+    """The non-trivial diagonal blocks of the split loop (module docstring)."""
+    p = problem
+    fol = ~p.is_flexible
+    blocks = [Block("mc", p.K1, 1.0 + p.pinned.astype(float),
+                    sp.csr_array(p.A.multiply(omega.weights)) / omega.rho)]
+    L = p.L.tocsr()
+    seen: dict[bytes, int] = {}
+    sub_blocks: list[list] = []
+    starts = np.searchsorted(p.dg_subgrid, np.arange(p.m + 1))
+    for j in range(p.m):
+        idx = np.arange(starts[j], starts[j + 1])
+        f_idx = idx[fol[idx]]
+        if len(f_idx) == 0:
+            continue
+        Lj = L[f_idx][:, f_idx].toarray()
+        D = Lj.diagonal().astype(float)  # in-degree (edges from the flexible agent too)
+        A = np.diag(D) - Lj
+        key = D.tobytes() + A.tobytes()
+        if key in seen:
+            sub_blocks[seen[key]][2] += 1
+            continue
+        seen[key] = len(sub_blocks)
+        sub_blocks.append([p.subgrid_names[j], (D, A), 1])
+    for name, (D, A), cnt in sub_blocks:
+        for tag, K in (("mc-followers", p.K1), ("est-followers", p.K2)):
+            blocks.append(Block(f"{tag}:{name}", K, D, sp.csr_array(A), cnt))
+    blocks.append(Block("ug", p.K2, 1.0 + p.ug_pinned.astype(float),
+                        sp.csr_array(p.G.multiply(R.weights)) / R.rho))
+    return blocks
+
+
+def companion(block: Block, h: float, d: int) -> sp.csr_array:
+    """Companion matrix of the block's delayed iteration, size b(d + 1), acting on
+    [x[k], x[k−1], …, x[k−d]]."""
+    b = block.size
+    A0 = sp.diags_array(1.0 - h * block.K * block.D)
+    Ad = h * block.K * block.A
+    if d == 0:
+        return (A0 + Ad).tocsr()
+    top = sp.hstack([A0] + [sp.csr_array((b, b))] * (d - 1) + [Ad])
+    shift = sp.hstack([sp.eye_array(b * d), sp.csr_array((b * d, b))])
+    return sp.vstack([top, shift]).tocsr()
+
+
+def spectral_radius_delayed(block: Block, h: float, d: int) -> float:
+    """ρ of the block's companion matrix at step h and delay d (dense or ARPACK)."""
+    C = companion(block, h, d)
+    if C.shape[0] <= DENSE_MAX:
+        return _rho_dense(C.toarray())
+    try:
+        vals = eigs(C, k=6, which="LM", tol=1e-10, maxiter=20 * C.shape[0],
+                    return_eigenvectors=False)
+    except ArpackNoConvergence as exc:  # pragma: no cover - reported, not hidden
+        vals = exc.eigenvalues
+        if len(vals) == 0:
+            return math.nan
+    return float(np.max(np.abs(vals)))
+
+
+def _delay_margin(block: Block, h: float, max_delay: int):
+    """(margin steps or inf or None, ρ at the margin, ρ one past it, certificate γ,
+    how it was decided: ``certificate``, ``scan`` or ``sweep``)."""
+    gam = block.certificate(h)
+    r0 = spectral_radius_delayed(block, h, 0)
+    if not r0 < 1 - STABLE_TOL:
+        return -1, None, r0, gam, "scan"  # unstable without delay
+    if gam < 1:
+        return math.inf, None, None, gam, "certificate"
+    prev = r0
+    for d in range(1, max_delay + 1):
+        r = spectral_radius_delayed(block, h, d)
+        if not r < 1 - STABLE_TOL:
+            return d - 1, prev, r, gam, "scan"
+        prev = r
+    if block.size <= SWEEP_MAX and frequency_sweep(block, h) < 1 - SWEEP_TOL:
+        return math.inf, None, None, gam, "sweep"
+    return None, prev, None, gam, "scan"
+
+
+#: Largest block for the unit-circle sweep; points of the sweep; its safety margin.
+SWEEP_MAX = 400
+SWEEP_POINTS = 4096
+SWEEP_TOL = 1e-6
+
+
+def frequency_sweep(block: Block, h: float, points: int = SWEEP_POINTS) -> float:
+    """max over θ ∈ [0, π] (a uniform grid) of ρ((e^{iθ}I − A0)^{−1} hKA).
+
+    A root z = e^{iθ} of the delayed iteration needs z^d to be an eigenvalue of that
+    matrix, so a value < 1 means no root reaches the unit circle for any d (scaling hKA
+    by ε ∈ [0, 1] moves the roots continuously from inside): stable for every delay.  A
+    value > 1 means some large delay is unstable.  Grid-based, hence the safety margin
+    :data:`SWEEP_TOL`; used only after the exact scan found every d <= max_delay stable.
+    """
+    a = 1.0 - h * block.K * block.D
+    Ad = h * block.K * (block.A.toarray() if sp.issparse(block.A) else np.asarray(block.A))
+    th = np.linspace(0.0, np.pi, points)
+    F = Ad[None, :, :] / (np.exp(1j * th)[:, None, None] - a[None, :, None])
+    return float(np.max(np.abs(np.linalg.eigvals(F))))
+
+
+@dataclass(frozen=True, eq=False)
+class SegmentMargins:
+    """Margins of one segment's linear loop (module docstring for every number)."""
+
+    index: int
+    t_start: float
+    t_end: float
+    n_modes: int
+    marginal: int  # modes at 0 (modulus 1 for I + hM): the conserved quantities
+    max_step: float  # [s]
+    limiting_block: str
+    limiting_mode: complex
+    positive_step: float  # [s] below it: stable for every delay
+    continuous_gain: float  # max ρ(D⁻¹A); < 1 ⇒ continuous delay margin inf
+    continuous_delay_margin: float  # [s]
+    sample: float | None = None
+    rate: float | None = None  # max |1 + hμ| over the non-marginal modes
+    delay_margin_steps: float | None = None  # inf, a whole number, -1 (unstable at d = 0)
+    delay_margin_s: float | None = None
+    rho_at_margin: float | None = None
+    rho_past_margin: float | None = None
+    delay_block: str = ""
+    delay_method: str = ""  # certificate (γ < 1), scan (companion ρ), sweep (unit circle)
+    certificate: float | None = None  # max γ(h) over the blocks
+    max_delay: int = MAX_DELAY
+
+    def to_dict(self) -> dict:
+        d = {k: getattr(self, k) for k in (
+            "index", "t_start", "t_end", "n_modes", "marginal", "max_step", "limiting_block",
+            "positive_step", "continuous_gain", "continuous_delay_margin", "sample", "rate",
+            "delay_margin_steps", "delay_margin_s", "rho_at_margin", "rho_past_margin",
+            "delay_block", "delay_method", "certificate", "max_delay")}
+        mu = self.limiting_mode
+        d["limiting_mode"] = [float(mu.real), float(mu.imag)]
+        return d
+
+
+@dataclass(frozen=True, eq=False)
+class Margins:
+    problem: Problem
+    segments: tuple[SegmentMargins, ...]
+
+    def to_dict(self) -> dict:
+        return {"problem": self.problem.name, "segments": [s.to_dict() for s in self.segments]}
+
+
+def _segment_margins(p, sp_, h, max_delay) -> SegmentMargins:
+    seg = sp_.segment
+    blocks = loop_blocks(p, sp_.omega, sp_.R)
+    best = (math.inf, "", 0j)
+    rate = 0.0
+    n_modes = 2 * p.m
+    for b in blocks:
+        mu = b.modes()
+        n_modes += len(mu) * b.count
+        for z in mu:
+            if z.real >= 0:
+                hz = 0.0
+            else:
+                hz = 2 * abs(z.real) / abs(z) ** 2
+            if hz < best[0]:
+                best = (hz, b.name, complex(z))
+        if h is not None and len(mu):
+            rate = max(rate, float(np.max(np.abs(1 + h * mu))))
+    gains = [b.gain() for b in blocks]
+    cg = max(gains)
+    pos = min(1.0 / (b.K * float(np.max(b.D))) for b in blocks if b.size)
+    out = dict(index=seg.index, t_start=seg.t_start, t_end=seg.t_end, n_modes=n_modes,
+               marginal=2 * p.m, max_step=best[0], limiting_block=best[1],
+               limiting_mode=best[2], positive_step=pos, continuous_gain=cg,
+               continuous_delay_margin=math.inf if cg < 1 else 0.0, max_delay=max_delay)
+    if h is not None:
+        res = [(b.name,) + _delay_margin(b, h, max_delay) for b in blocks]
+        finite = [r for r in res if r[1] is not None and r[1] != math.inf]
+        unknown = [r for r in res if r[1] is None]
+        if finite:  # the block that loses stability first decides
+            name, steps, r_at, r_past, _, how = min(finite, key=lambda r: r[1])
+        elif unknown:
+            name, steps, r_at, r_past, _, how = unknown[0]
+        else:
+            name, steps, r_at, r_past = "", math.inf, None, None
+            how = "sweep" if any(r[5] == "sweep" for r in res) else "certificate"
+        if steps is not None and steps != math.inf:  # the whole loop's ρ, not one block's
+            r_past = max(spectral_radius_delayed(b, h, int(steps) + 1) for b in blocks)
+            r_at = None if steps < 0 else max(spectral_radius_delayed(b, h, int(steps))
+                                              for b in blocks)
+        out.update(sample=h, rate=rate, delay_margin_steps=steps,
+                   delay_margin_s=None if steps is None else (steps * h if steps >= 0 else -1.0),
+                   rho_at_margin=r_at, rho_past_margin=r_past, delay_block=name, delay_method=how,
+                   certificate=max(r[4] for r in res))
+    return SegmentMargins(**out)
+
+
+def margins(problem: Problem, plan=None, *, sample: float | None = None, at: float | None = None,
+            max_delay: int = MAX_DELAY) -> Margins:
+    """Stability margins of every segment's loop (or of the segment in force at ``at``).
+
+    Parameters
+    ----------
+    problem : Problem
+    plan : Plan, optional
+        The designed scheme (built without ground truth when omitted).
+    sample : float, optional
+        Step h [s] at which to compute the convergence factor and the delay margin.
+    at : float, optional
+        Only the segment in force at this time [s].
+    max_delay : int
+        Largest delay [steps] the scan tries before reporting ``None`` (unknown beyond).
+
+    Returns
+    -------
+    Margins
+    """
+    if sample is not None and not (math.isfinite(float(sample)) and float(sample) > 0):
+        raise OptionError(f"sample: must be a finite number > 0 [s], found {sample!r}")
+    if isinstance(max_delay, bool) or not isinstance(max_delay, (int, np.integer)) or max_delay < 0:
+        raise OptionError(f"max_delay: must be a whole number >= 0, found {max_delay!r}")
+    if plan is None:
+        from ..design.plan import plan as make_plan
+        plan = make_plan(problem, ground_truth=False)
+    segs = plan.segments
+    if at is not None:
+        idx = problem.segment_at(float(at)).index
+        segs = [plan.segments[idx]]
+    h = None if sample is None else float(sample)
+    return Margins(problem, tuple(_segment_margins(problem, s, h, int(max_delay)) for s in segs))
+
+
+def stability_map(problem: Problem, seg_plan, hs, ds) -> np.ndarray:
+    """(len(hs), len(ds)) spectral radius of the delayed iteration (max over the blocks,
+    marginal modes excluded) for each step h and delay d."""
+    blocks = loop_blocks(problem, seg_plan.omega, seg_plan.R)
+    out = np.empty((len(hs), len(ds)))
+    for i, h in enumerate(hs):
+        for j, d in enumerate(ds):
+            out[i, j] = max(spectral_radius_delayed(b, float(h), int(d)) for b in blocks)
+    return out
+
+
+def full_companion(M_loc, M_nb, h: float, d: int) -> np.ndarray:
+    """Dense companion of the whole split loop (for cross-checks on small cases)."""
+    N = M_loc.shape[0]
+    A0 = np.eye(N) + h * M_loc.toarray()
+    Ad = h * M_nb.toarray()
+    if d == 0:
+        return A0 + Ad
+    C = np.zeros((N * (d + 1), N * (d + 1)))
+    C[:N, :N] = A0
+    C[:N, N * d:] = Ad
+    C[N:, :N * d] = np.eye(N * d)
+    return C
+

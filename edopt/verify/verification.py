@@ -1,0 +1,189 @@
+"""Verification: a run of the scheme against the plan's ground truth, segment by segment.
+
+``verify(plan, trajectory)`` runs every check of :mod:`edopt.checks` on every segment:
+the plan's centralized optimum of that segment's data against the run's state at the
+segment's end (just before the next event).  Every check has a stable code, a value, a
+tolerance and a verdict; a failed check is a finding, never an exception.
+
+With limits on P_M or on the UG outputs (the coupled constraints) the optimum's γ_j is
+no longer W_jρ where a limit binds, while the scheme's MC targets are W_jρ by
+construction (eq. (ci)) and it has no input for those limits: it converges to the
+optimum *without* them.  VF01/VF03/VF13 then fail by exactly that distance, and
+:attr:`Verification.unreachable` (from the plan) quantifies it.  That is a limitation of
+the scheme.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .checks import (CHECKS, DEFAULT_TOLERANCES, PHYSICAL, SETTLING_BAND, SegmentContext,
+                     check_code, parse_tolerances)
+from ..errors import OptionError
+from ..model.problem import Problem
+from ..run.simulate import Trajectory, simulate
+
+__all__ = ["CHECKS", "DEFAULT_TOLERANCES", "SETTLING_BAND", "Check", "SegmentVerification",
+           "Verification", "verify", "parse_tolerances"]
+
+
+@dataclass(frozen=True)
+class Check:
+    code: str
+    name: str
+    value: float
+    tolerance: float
+    passed: bool
+    ignored: bool = False
+    where: str = ""  # the agent/subgrid/UG where the worst value occurs, or why it fails
+
+    def to_dict(self) -> dict:
+        return {"code": self.code, "name": self.name, "value": self.value,
+                "tolerance": self.tolerance, "passed": self.passed, "ignored": self.ignored,
+                "where": self.where}
+
+
+@dataclass(frozen=True, eq=False)
+class SegmentVerification:
+    index: int
+    t_start: float
+    t_end: float
+    weights: str
+    checks: tuple[Check, ...]
+    optimum: object = field(repr=False)  # the plan's DispatchResult
+
+    @property
+    def passed(self) -> bool:
+        return all(c.passed or c.ignored for c in self.checks)
+
+    def check(self, code: str) -> Check:
+        return next(c for c in self.checks if c.code == code)
+
+    def to_dict(self) -> dict:
+        return {"index": self.index, "t_start": self.t_start, "t_end": self.t_end,
+                "weights": self.weights, "passed": self.passed,
+                "checks": [c.to_dict() for c in self.checks]}
+
+
+@dataclass(frozen=True, eq=False)
+class Verification:
+    problem: Problem = field(repr=False)
+    segments: tuple[SegmentVerification, ...]
+    trajectory: Trajectory = field(repr=False)
+    tolerances: dict
+    ignored: tuple[str, ...]
+    solver: str
+    plan: object = field(default=None, repr=False)
+
+    @property
+    def passed(self) -> bool:
+        return all(s.passed for s in self.segments)
+
+    @property
+    def failures(self) -> list[tuple[SegmentVerification, Check]]:
+        return [(s, c) for s in self.segments for c in s.checks if not c.passed and not c.ignored]
+
+    def worst(self) -> tuple[SegmentVerification, Check]:
+        """The most telling check: the failed one furthest over its tolerance (value /
+        tolerance), preferring the physical errors (VF01–VF07, VF11–VF14) to settling and
+        certificates; when all pass, the physical check closest to its tolerance.
+
+        Ties (ratios within 1e-6 of the largest, e.g. VF05 and VF06 when the UG outputs
+        miss both references by the same amount) go to the lowest code, then the earliest
+        segment, so the choice does not flip on arithmetic noise."""
+        def ratio(c: Check) -> float:
+            if not np.isfinite(c.value):
+                return np.inf
+            return c.value / c.tolerance if c.tolerance > 0 else (np.inf if c.value > 0 else 0.0)
+        pairs = [(s, c) for s in self.segments for c in s.checks if not c.ignored]
+        for pool in ([sc for sc in pairs if not sc[1].passed and sc[1].code in PHYSICAL],
+                     [sc for sc in pairs if not sc[1].passed],
+                     [sc for sc in pairs if sc[1].code in PHYSICAL], pairs):
+            if pool:
+                top = max(ratio(c) for _, c in pool)
+                near = [sc for sc in pool if ratio(sc[1]) >= (top * (1 - 1e-6) if np.isfinite(top) else top)]
+                return min(near, key=lambda sc: (sc[1].code, sc[0].index))
+        return self.segments[0], self.segments[0].checks[0]
+
+    @property
+    def unreachable(self) -> list[dict]:
+        """Per segment where coupled limits bind: how far the optimum is from what the
+        scheme can reach (the optimum without those limits).  Empty when none bind."""
+        return self.plan.unreachable
+
+    @property
+    def settling_time(self) -> float:
+        """The largest VF08 value over the segments [s]."""
+        return max(s.check("VF08").value for s in self.segments)
+
+    def to_dict(self) -> dict:
+        return {"problem": self.problem.name, "passed": self.passed, "solver": self.solver,
+                "tolerances": self.tolerances, "ignored": list(self.ignored),
+                "warnings": list(self.trajectory.warnings),
+                "unreachable": self.unreachable,
+                "segments": [s.to_dict() for s in self.segments]}
+
+
+def verify(subject, trajectory: Trajectory | None = None, *, tolerances: dict | None = None,
+           ignore=(), solver: str | None = None, objective: str | None = None) -> Verification:
+    """Check a run of the scheme against the plan's ground truth (see the module doc).
+
+    Parameters
+    ----------
+    subject : Plan or Problem
+        The plan that was run.  A Problem is a shortcut: its plan is built here (with
+        ``solver`` and ``objective``), or taken from ``trajectory.plan``.
+    trajectory : Trajectory, optional
+        The run; the continuous-time simulation of the plan when omitted.
+    tolerances : dict, optional
+        Overrides, keyed by code or name (``{"VF01": 1e-8}``).
+    ignore : iterable of str
+        Checks kept in the report but out of the verdict.
+    """
+    from ..design.plan import Plan, plan as make_plan, with_ground_truth
+
+    if isinstance(subject, Plan):
+        if objective is not None and objective != subject.objective:
+            raise OptionError("the objective belongs to the plan; pass a Problem to build "
+                              "a plan with it")
+        pl = subject
+        ran = getattr(trajectory, "plan", None)
+        if ran is not None and ran is not pl and not all(
+                a.omega is b.omega and a.R is b.R
+                for a, b in zip(ran.segments, pl.segments, strict=True)):
+            raise OptionError("verify: the trajectory ran another plan (other weights) than the "
+                              "one given; verify the plan it ran (trajectory.plan)")
+    elif isinstance(subject, Problem):
+        pl = trajectory.plan if trajectory is not None else None
+        if pl is None:
+            pl = make_plan(subject, objective=objective, solver=solver)
+        elif objective is not None and objective != pl.objective:
+            raise OptionError(f"objective {objective!r}: the trajectory ran a plan designed "
+                              f"for {pl.objective!r}")
+    else:
+        raise OptionError(f"verify: expected a Plan or a Problem, found {type(subject).__name__}")
+    if not pl.has_ground_truth or (solver is not None and solver.upper() != pl.solver):
+        pl = with_ground_truth(pl, solver=solver)  # the same weights, the optimum added
+    p = pl.problem
+    tol = dict(DEFAULT_TOLERANCES)
+    tol.update({check_code(k): float(v) for k, v in (tolerances or {}).items()})
+    ignored = tuple(sorted({check_code(c) for c in ignore}))
+    tr = trajectory if trajectory is not None else simulate(p, pl)
+    seg_of_col = tr.segment_of_column()
+    segs = []
+    for sp_, run in zip(pl.segments, tr.segments, strict=True):
+        seg = sp_.segment
+        ctx = SegmentContext(p, sp_, run, tr, np.flatnonzero(seg_of_col == seg.index))
+        checks = []
+        for code, spec in CHECKS.items():
+            t = tol.get(code, spec.tolerance)
+            if callable(t):
+                t = t(ctx)
+            value, ok, where = spec.fn(ctx, t)
+            checks.append(Check(code, spec.name, float(value), float(t), bool(ok),
+                                code in ignored, where))
+        segs.append(SegmentVerification(seg.index, seg.t_start, seg.t_end, seg.weights,
+                                        tuple(checks), sp_.optimum))
+    return Verification(p, tuple(segs), tr, tol, ignored, pl.solver, pl)
+
