@@ -270,7 +270,7 @@ def plan(problem: Problem, *, objective: str | None = None, solver: str | None =
         seg_warn: list[str] = []
         A_seg, G_seg = p.adjacency(seg)
         if seg.links_changed:
-            seg_warn += [f"t = {seg.t_start:g} s: {d.message}" for d in p._diagnose_links(seg)
+            seg_warn += [f"t = {seg.t_start:g} s: {d.message}" for d in p.diagnose_links(seg)
                          if d.severity == "warning"]
         if seg.links_changed and seg.weights in ("fixed", "renormalize", "local"):
             om, d_om, w_om = _follow_links(seg.weights, A_prev, A_seg, om, mem_om,
@@ -384,7 +384,7 @@ def _follow_links(rule: str, adj_before, adj, prev: GraphDesign, mem, v, pinned,
                               "changed"), []
     listed = ", ".join(repr(names[i]) for i in rows[:10]) + (" ..." if len(rows) > 10 else "")
     deg = np.diff(sp.csr_array(adj).indptr)
-    warns = []  # a receiver with no in-edge left: Problem._diagnose_links says it
+    warns = []  # a receiver with no in-edge left: Problem.diagnose_links says it
     A_csr = sp.csr_array(adj, dtype=float)
     A_csr.sum_duplicates()
     r_all = np.repeat(np.arange(adj.shape[0]), np.diff(A_csr.indptr))

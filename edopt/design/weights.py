@@ -43,8 +43,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import breadth_first_order, connected_components
+from scipy.sparse.csgraph import connected_components
 
+from ..model.graphs import reached_from, strong_connectivity
 from ..errors import DesignError, OptionError
 from ..model.problem import Problem
 from .rows import RowProblem, knapsack, min_norm_edges, waterfill
@@ -204,7 +205,7 @@ def _certify_edges(m, rows, cols, w, v, rho, pinned, *, K, residual_tol, eig_che
     support = sp.csr_array((np.ones(int(used.sum())), (rows[used], cols[used])), shape=(m, m))
     irreducible = m == 1 or connected_components(support, directed=True, connection="strong")[0] == 1
     # information flows sender -> receiver: BFS from pinned agents on the transpose graph
-    reach = _reached_from(support.T.tocsr(), np.flatnonzero(pinned))
+    reach = reached_from(support.T.tocsr(), np.flatnonzero(pinned))
     reachable = bool(reach.all())
     rows_with_edge = int(np.count_nonzero(np.bincount(rows, minlength=m)))
     nonneg = bool(np.all(w >= 0))
@@ -252,20 +253,6 @@ def _edges_of(A: sp.csr_array) -> tuple[np.ndarray, np.ndarray]:
     return rows[keep].astype(np.int64), A.indices[keep].astype(np.int64)
 
 
-def _reached_from(Gout: sp.csr_array, sources: np.ndarray) -> np.ndarray:
-    m = Gout.shape[0]
-    seen = np.zeros(m, bool)
-    if len(sources) == 0:
-        return seen
-    # one BFS from a virtual super-source linked to every source
-    aug = sp.vstack([sp.hstack([Gout, sp.csr_array((m, 1))]),
-                     sp.csr_array((np.ones(len(sources)), (np.zeros(len(sources), int), sources)),
-                                  shape=(1, m + 1))]).tocsr()
-    order = breadth_first_order(aug, m, directed=True, return_predecessors=False)
-    seen[order[order < m]] = True
-    return seen
-
-
 # ---------------------------------------------------------------- the design
 @dataclass(frozen=True, eq=False)
 class GraphDesign:
@@ -306,23 +293,7 @@ def _check_graph(A: sp.csr_array, v: np.ndarray, names, what: str) -> None:
     for i in np.flatnonzero(~(v > 0)):
         issues.append(f"{what}: target of {names[i]!r} is {v[i]:.6g}; the Lemma needs a positive "
                       "Perron vector (every entry > 0)")
-    if m > 1:
-        ncomp, lab = connected_components(A, directed=True, connection="strong")
-        if ncomp > 1:
-            root = int(np.flatnonzero(lab == np.bincount(lab).argmax())[0])
-            # information flows sender -> receiver, i.e. along Aᵀ
-            unreached = np.flatnonzero(~_reached_from(A.T.tocsr(), np.array([root])))
-            unheard = np.flatnonzero(~_reached_from(A.tocsr(), np.array([root])))
-
-            def listed(ix):
-                return ", ".join(repr(names[i]) for i in ix[:10]) + (" ..." if len(ix) > 10 else "")
-            parts = []
-            if len(unreached):
-                parts.append(f"cannot be reached from {names[root]!r}: {listed(unreached)}")
-            if len(unheard):
-                parts.append(f"cannot reach {names[root]!r}: {listed(unheard)}")
-            issues.append(f"{what}: graph is not strongly connected ({ncomp} strong components; "
-                          f"the Lemma needs an irreducible 𝒜); agents that " + "; agents that ".join(parts))
+    issues += strong_connectivity(A, names, f"{what}: the graph")
     if issues:
         raise DesignError("; ".join(issues))
 

@@ -21,6 +21,7 @@ from typing import Literal
 import numpy as np
 import scipy.sparse as sp
 
+from .graphs import adjacency, cut_off, keep_rows, laplacian, listed, strong_connectivity
 from ..errors import ProblemError
 
 __all__ = [
@@ -485,7 +486,7 @@ class Problem:
         n, m = self.n, self.m
         if n <= m:  # one DG per subgrid at most: nothing to connect
             return []
-        _, lab = connected_components(_adjacency(self.intra_edges, n), directed=True,
+        _, lab = connected_components(adjacency(self.intra_edges, n), directed=True,
                                       connection="strong")
         # number of strong components inside each subgrid (no edge joins two subgrids)
         per = np.zeros(m, np.int64)
@@ -498,10 +499,10 @@ class Problem:
             members = np.flatnonzero(self.dg_subgrid == j)
             e = self.intra_edges[np.isin(self.intra_edges[:, 0], members)]
             f = int(self.flexible[j])
-            unheard, deaf = _reach(e, n, f, members)
-            parts = [f"{_listed(self.dg_names, unheard)} cannot hear the flexible agent "
+            unheard, deaf = cut_off(adjacency(e, n), f, members)
+            parts = [f"{listed(self.dg_names, unheard)} cannot hear the flexible agent "
                      f"{self.dg_names[f]!r}"] if len(unheard) else []
-            parts += [f"the flexible agent cannot hear {_listed(self.dg_names, deaf)}"] \
+            parts += [f"the flexible agent cannot hear {listed(self.dg_names, deaf)}"] \
                 if len(deaf) else []
             out.append(f"subgrid {self.subgrid_names[j]!r}: intra-cluster digraph is not "
                        f"strongly connected ({int(per[j])} strong components; Assumption "
@@ -534,8 +535,8 @@ class Problem:
                 (self.flex_edges, self.m, self.subgrid_names, "flexible_edges", "𝒜"),
                 (self.ug_edges, self.mu, self.ug_names, "ug_edges", "G")):
             bad = _check_edges(edges, size, names, label)
-            out += bad or _strong_connectivity(edges, size, names,
-                                               f"communication.{label}", f"digraph {sym}")
+            out += bad or strong_connectivity(adjacency(edges, size), names, f"digraph {sym}",
+                                              field=f"communication.{label}")
         return out
 
     def _check_gains(self) -> list[str]:
@@ -733,7 +734,7 @@ class Problem:
     @cached_property
     def L(self) -> sp.csr_array:
         """Block-diagonal intra-cluster Laplacian L = D − Ã (in-degree, receivers' rows)."""
-        return _laplacian(self.intra_edges, self.n)
+        return laplacian(self.intra_edges, self.n)
 
     @cached_property
     def is_flexible(self) -> np.ndarray:
@@ -746,22 +747,22 @@ class Problem:
     @cached_property
     def L_tilde(self) -> sp.csr_array:
         """L̃: L with each flexible agent's row set to zero (eqs. (lam0), (pm2), (matr))."""
-        return _rows(self.L, ~self.is_flexible)
+        return keep_rows(self.L, ~self.is_flexible)
 
     @cached_property
     def B_tilde(self) -> sp.csr_array:
         """B̃: the flexible agents' rows of L alone, so L̃ + B̃ = L (eqs. (ER1), (matr))."""
-        return _rows(self.L, self.is_flexible)
+        return keep_rows(self.L, self.is_flexible)
 
     @cached_property
     def A(self) -> sp.csr_array:
         """Binary adjacency 𝒜 among flexible agents (m × m), a_{j1 j2} = 1 if j1 hears j2."""
-        return _adjacency(self.flex_edges, self.m)
+        return adjacency(self.flex_edges, self.m)
 
     @cached_property
     def G(self) -> sp.csr_array:
         """Binary adjacency G among UG agents (μ × μ)."""
-        return _adjacency(self.ug_edges, self.mu)
+        return adjacency(self.ug_edges, self.mu)
 
     @cached_property
     def cluster_balanced(self) -> np.ndarray:
@@ -811,8 +812,8 @@ class Problem:
 
     @cached_property
     def _segment_adjacency(self) -> tuple:
-        return tuple((self.A if s.flex_edges is None else _adjacency(s.flex_edges, self.m),
-                      self.G if s.ug_edges is None else _adjacency(s.ug_edges, self.mu))
+        return tuple((self.A if s.flex_edges is None else adjacency(s.flex_edges, self.m),
+                      self.G if s.ug_edges is None else adjacency(s.ug_edges, self.mu))
                      for s in self.segments)
 
     def adjacency(self, seg: Segment) -> tuple[sp.csr_array, sp.csr_array]:
@@ -828,8 +829,8 @@ class Problem:
         if 0 <= seg.index < len(segs) and segs[seg.index] is seg:
             return self._segment_adjacency[seg.index]
         # a segment built elsewhere: its own edges (the sizes are this problem's)
-        return (self.A if seg.flex_edges is None else _adjacency(seg.flex_edges, self.m),
-                self.G if seg.ug_edges is None else _adjacency(seg.ug_edges, self.mu))
+        return (self.A if seg.flex_edges is None else adjacency(seg.flex_edges, self.m),
+                self.G if seg.ug_edges is None else adjacency(seg.ug_edges, self.mu))
 
     def segment_at(self, t: float) -> Segment:
         """The segment whose data is in force at time t (an event at t is in force at t)."""
@@ -894,14 +895,14 @@ class Problem:
         for seg in self.segments:
             # a link event, or a later redesign on a graph that still has links down
             if seg.links_changed or (seg.weights == "redesign" and seg.graph_in_force_differs):
-                out += self._diagnose_links(seg)
+                out += self.diagnose_links(seg)
         for j in np.flatnonzero(~self.cluster_balanced)[:10]:
             out.append(Diagnostic("warning", f"subgrid {self.subgrid_names[j]!r}",
                                   "intra-cluster digraph is not balanced (1ᵀL_j ≠ 0): the "
                                   "estimator's invariant (Theorem TH21) does not hold"))
         return tuple(out)
 
-    def _diagnose_links(self, seg: Segment) -> list[Diagnostic]:
+    def diagnose_links(self, seg: Segment) -> list[Diagnostic]:
         """The graphs in force after a link event: what the event's weight rule meets.
 
         A receiver with no in-edge left cannot satisfy its row of eq. (sle) (its left side
@@ -919,19 +920,18 @@ class Problem:
                 (G, self.ug_edges, self.ug_names, "ug_edges", "G", "UG")):
             if adj is (self.A if sym == "𝒜" else self.G):
                 continue
-            e = np.column_stack(adj.nonzero()) if adj.nnz else np.zeros((0, 2), np.int64)
             orphan = np.flatnonzero(np.diff(adj.indptr) == 0)
             msgs = []  # (message, what follows with a non-redesign rule)
             if len(orphan):
-                msgs.append((f"{kind} {_listed(names, orphan)} has no in-edge left in {sym}: "
+                msgs.append((f"{kind} {listed(names, orphan)} has no in-edge left in {sym}: "
                              "its row of eq. (sle) cannot hold (no in-neighbour's target to "
                              "weigh)", "the scheme cannot reach the optimum until a link "
                              "into it is repaired"))
             msgs += [(m_, "the Lemma's Perron certificate (irreducible support) fails; the "
                       "MCs reach W_jρ only where (sle) holds and every agent still hears a "
                       "pinned one (VF01)")
-                     for m_ in _strong_connectivity(e, adj.shape[0], names,
-                                                    f"{label} in force", f"digraph {sym}")]
+                     for m_ in strong_connectivity(adj, names, f"digraph {sym}",
+                                                   field=f"{label} in force")]
             for m_, then in msgs:
                 if seg.weights == "redesign":
                     out.append(Diagnostic("error", where, f"{m_}; weights = 'redesign' cannot "
@@ -1032,60 +1032,3 @@ def _graph_edges(g, index, label, kind, issues) -> list[tuple[int, int]]:
         if x not in index:
             issues.append(f"{label}: node {x!r} is not a known {kind}")
     return out
-
-
-def _listed(names, ix, k: int = 10) -> str:
-    return ", ".join(repr(names[i]) for i in ix[:k]) + (" ..." if len(ix) > k else "")
-
-
-def _reach(edges, size, root, members=None):
-    """Agents (of ``members``) that do not hear ``root`` and that ``root`` does not hear,
-    directly or indirectly; edges are (receiver, sender), information flows sender ->
-    receiver."""
-    from scipy.sparse.csgraph import breadth_first_order
-
-    A = _adjacency(edges, size)
-    members = np.arange(size) if members is None else members
-    hear = np.zeros(size, bool)
-    hear[breadth_first_order(A.T.tocsr(), root, directed=True, return_predecessors=False)] = True
-    heard = np.zeros(size, bool)
-    heard[breadth_first_order(A, root, directed=True, return_predecessors=False)] = True
-    return members[~hear[members]], members[~heard[members]]
-
-
-def _strong_connectivity(edges, size, names, field_, what) -> list[str]:
-    """A message naming the strong components and the agents cut off, or nothing."""
-    from scipy.sparse.csgraph import connected_components
-
-    if size <= 1:
-        return []
-    ncomp, lab = connected_components(_adjacency(edges, size), directed=True,
-                                      connection="strong")
-    if ncomp == 1:
-        return []
-    sizes = np.bincount(lab)
-    comps = [np.flatnonzero(lab == c) for c in np.argsort(-sizes, kind="stable")[:6]]
-    listed = "; ".join("{" + _listed(names, c, 6) + "}" for c in comps)
-    listed += " ..." if ncomp > 6 else ""
-    root = int(comps[0][0])
-    unheard, deaf = _reach(edges, size, root)
-    parts = [f"{_listed(names, unheard)} cannot hear {names[root]!r}"] if len(unheard) else []
-    parts += [f"{names[root]!r} cannot hear {_listed(names, deaf)}"] if len(deaf) else []
-    return [f"{field_}: {what} is not strongly connected ({ncomp} strong components: "
-            f"{listed}); " + "; ".join(parts) + " (Assumption assu0; the Lemma needs an "
-            "irreducible adjacency)"]
-
-
-def _adjacency(edges, size) -> sp.csr_array:
-    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
-    return sp.csr_array((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(size, size))
-
-
-def _laplacian(edges, size) -> sp.csr_array:
-    Adj = _adjacency(edges, size)
-    deg = np.asarray(Adj.sum(axis=1)).ravel()
-    return (sp.diags_array(deg) - Adj).tocsr()
-
-
-def _rows(M: sp.csr_array, keep: np.ndarray) -> sp.csr_array:
-    return (sp.diags_array(keep.astype(float)) @ M).tocsr()
