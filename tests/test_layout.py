@@ -16,8 +16,13 @@ BASE = ("errors", "paper", "util")
 MAX_LINES = 600
 # what the layout move left to its seam commits; each entry goes when its seam lands
 KNOWN_CYCLES = [["edopt.run.saturate", "edopt.run.dynamics"]]
-KNOWN_PRIVATE = ["edopt.cli.commands imports _assemble from edopt.run.agents.run",
-                 "edopt.run.agents.run imports _Channels from edopt.run.sampled"]
+KNOWN_PRIVATE = {"edopt.cli.commands imports _assemble from edopt.run.agents.run",
+                 "edopt.run.agents.run imports _Channels from edopt.run.sampled",
+                 "edopt.run.agents.run imports _Segment from edopt.run.sampled",
+                 "edopt.run.agents.run imports _check_options from edopt.run.sampled",
+                 "edopt.run.agents.run imports _columns from edopt.run.sampled",
+                 "edopt.run.agents.run imports _sample_step from edopt.run.sampled",
+                 "edopt.studies.bench imports _propagate from edopt.run.dynamics"}
 KNOWN_LONG = {"edopt.model.problem", "edopt.model.io", "edopt.design.weights", "edopt.report.verification",
               "edopt.optimum.centralized", "edopt.run.saturate", "edopt.run.agents.run", "edopt.studies.sweep",
               "edopt.cli.commands"}
@@ -73,7 +78,10 @@ def _graph():
         for mod, names in _imports(name, path):
             for target in _resolve(mod, names, modules):
                 if target != name and not name.startswith(target + "."):  # a package's own parent
-                    g.add_edge(name, target, names=names)
+                    if g.has_edge(name, target):
+                        g.edges[name, target]["names"] += names
+                    else:
+                        g.add_edge(name, target, names=list(names))
     return modules, g
 
 
@@ -105,9 +113,9 @@ def test_no_import_circles():
 
 def test_no_private_name_imported_across_modules():
     _, g = _graph()
-    bad = [f"{a} imports {n} from {b}" for a, b, d in g.edges(data=True)
-           for n in d["names"] if n.startswith("_") and not n.startswith("__")]
-    assert sorted(bad) == sorted(KNOWN_PRIVATE), bad
+    bad = {f"{a} imports {n} from {b}" for a, b, d in g.edges(data=True)
+           for n in d["names"] if n.startswith("_") and not n.startswith("__")}
+    assert bad == KNOWN_PRIVATE, sorted(bad ^ KNOWN_PRIVATE)
 
 
 def test_no_module_over_the_size_limit():
