@@ -7,7 +7,8 @@ import pytest
 from edopt import OptionError, analytic_optimum, load_problem, solve_centralized
 from edopt.cli.commands import main
 from edopt.run.simulate import simulate
-from edopt.verify.verification import verify
+import edopt
+from edopt.pipeline import verify_problem
 
 from conftest import ROOT, assert_generator_output_matches
 
@@ -37,7 +38,7 @@ def test_simulated_steady_state_is_the_constrained_optimum_with_dgs_at_both_boun
     p = _both_bounds()
     a = analytic_optimum(p)
     assert (a.P == 30).sum() >= 8 and (a.P == 60).sum() >= 8
-    tr = simulate(p)
+    tr = simulate(p, edopt.plan(p, ground_truth=False))
     assert tr.switches > 0 and tr.saturated >= 16
     np.testing.assert_allclose(tr.P[:, -1], a.P, atol=1e-6)
     np.testing.assert_allclose(tr.lam[:, -1], a.gamma[p.dg_subgrid], atol=1e-9)  # agents' MC → W_jρ
@@ -48,7 +49,7 @@ def test_simulated_steady_state_is_the_constrained_optimum_with_dgs_at_both_boun
 
 def test_balance_invariant_holds_through_saturation():
     p = _both_bounds()
-    tr = simulate(p)
+    tr = simulate(p, edopt.plan(p, ground_truth=False))
     Qchi = np.stack([p.subgrid_sum(c) for c in tr.chi.T], axis=1)
     np.testing.assert_allclose(tr.balance + Qchi, 0.0, atol=1e-8)
     assert tr.invariant_drift <= 1e-8
@@ -58,8 +59,8 @@ def test_balance_invariant_holds_through_saturation():
 
 def test_switched_propagation_matches_solve_ivp_of_the_clipped_loop():
     p = _both_bounds()
-    ex = simulate(p, dt=5.0)
-    iv = simulate(p, dt=5.0, method="RK45")
+    ex = simulate(p, edopt.plan(p, ground_truth=False), dt=5.0)
+    iv = simulate(p, edopt.plan(p, ground_truth=False), dt=5.0, method="RK45")
     assert ex.switches > 0
     np.testing.assert_allclose(ex.P, iv.P, atol=1e-4)
     np.testing.assert_allclose(ex.P_M, iv.P_M, atol=1e-4)
@@ -68,7 +69,7 @@ def test_switched_propagation_matches_solve_ivp_of_the_clipped_loop():
 
 def test_limit_problems_verify_against_the_constrained_optimum():
     for stem in ("case1-pmax60", "case1-pmin30"):
-        v = verify(load_problem(LIM / f"{stem}.toml"))
+        v = verify_problem(load_problem(LIM / f"{stem}.toml"))
         assert v.passed, stem
 
 
@@ -85,7 +86,7 @@ def test_coupled_constraints_are_reported_unreachable_with_the_right_numbers():
     np.testing.assert_allclose(r.gamma[0], gamma1, atol=1e-7)
     np.testing.assert_allclose([r.P_M[0], r.P_UG[0]], [300.0, 600.0], atol=1e-6)
     assert r.nu["pm_max"][0] > 0 and r.nu["ug_max"][0] > 0
-    v = verify(p)
+    v = verify_problem(p)
     assert not v.passed
     s = v.segments[0]
     np.testing.assert_allclose(s.check("VF01").value, gamma1 - 0.195, atol=1e-6)
@@ -141,7 +142,7 @@ def test_random_limited_problems_reach_the_constrained_optimum(m, seed, pscale):
     d = design_weights(p)
     rate = min(d.omega.certificate.rate, d.R.certificate.rate, 0.5)
     p = replace(p, horizon=max(600.0, 40.0 / rate), initial=None)
-    tr = simulate(p, dt=p.horizon / 400)
+    tr = simulate(p, edopt.plan(p, ground_truth=False), dt=p.horizon / 400)
     a = analytic_optimum(p)
     np.testing.assert_allclose(tr.P[:, -1], a.P, atol=1e-6)
     np.testing.assert_allclose(tr.P_M[:, -1], a.P_M, atol=1e-6)
@@ -167,7 +168,7 @@ def test_random_problems_reach_the_optimum_m2_dgs2_mu3_seed662():
     d = design_weights(p)
     rate = min(d.omega.certificate.rate, d.R.certificate.rate, 0.5)
     p = replace(p, horizon=max(600.0, 40.0 / rate), initial=None)
-    tr = simulate(p, dt=p.horizon / 10)
+    tr = simulate(p, edopt.plan(p, ground_truth=False), dt=p.horizon / 10)
     np.testing.assert_allclose(tr.lam[:, -1], a.lam, atol=1e-9)
     np.testing.assert_allclose(tr.P_M[:, -1], a.P_M, atol=1e-6)
     np.testing.assert_allclose(tr.P_UG[:, -1], a.P_UG, atol=2e-6)

@@ -24,6 +24,7 @@ from edopt.design.plan import plan
 from edopt.model.problem import Event, Problem
 from edopt.run.sampled import simulate_sampled
 from edopt.run.simulate import simulate
+from edopt.pipeline import verify_problem
 from edopt.verify.verification import verify
 
 LINKS = ROOT / "problems" / "links"
@@ -61,7 +62,7 @@ def runs():
     for rule in ("fixed", "renormalize", "local", "redesign"):
         p = load_problem(LINKS / f"case1-link-{rule}.toml")
         pl = plan(p)
-        out[rule] = (p, pl, verify(pl))
+        out[rule] = (p, pl, verify(pl, simulate(pl.problem, pl)))
     return out
 
 
@@ -133,7 +134,7 @@ def test_repair_with_local_passes_and_restores_the_design():
     p = _with_events(Event(400.0, weights="local", link_down=down),
                      Event(800.0, weights="local", link_up=down))
     pl = plan(p)
-    ver = verify(pl)
+    ver = verify(pl, simulate(pl.problem, pl))
     assert ver.passed and len(ver.segments) == 3
     assert all(s.check("VF09").value < 1e-14 for s in ver.segments)
     assert p.adjacency(p.segments[2])[0] is p.A  # the file's graph is back
@@ -146,7 +147,7 @@ def test_fixed_repair_gets_the_remembered_weight_back():
     down = _flex(("SG2", "SG1"))
     p = _with_events(Event(400.0, weights="fixed", link_down=down),
                      Event(800.0, weights="fixed", link_up=down))
-    ver = verify(plan(p))
+    ver = verify_problem(p)
     assert [s.passed for s in ver.segments] == [True, False, True]
 
 
@@ -158,7 +159,7 @@ def test_receiver_without_in_edge_is_reported():
     assert any("not strongly connected" in w and "'SG2' cannot hear 'SG1'" in w for w in warn)
     pl = plan(p)
     assert any("'SG2' has no in-edge left" in w for w in pl.warnings)
-    s = verify(pl).segments[1]
+    s = verify(pl, simulate(pl.problem, pl)).segments[1]
     assert not s.passed and not s.check("VF09").passed
     assert "an agent hears no pinned agent" in s.check("VF09").where
     # with no in-neighbour and no pin, SG2's MC decays to 0: VF01 = its target
@@ -307,7 +308,7 @@ def test_local_when_the_graph_loses_strong_connectivity():
     pl = plan(p)
     c = pl.segments[1].cert_omega
     assert c.residual < 1e-15 and not c.irreducible and c.reachable and c.hurwitz
-    s = verify(pl).segments[1]
+    s = verify(pl, simulate(pl.problem, pl)).segments[1]
     assert s.check("VF01").passed and s.check("VF06").passed
     assert not s.check("VF09").passed and "support not strongly connected" in s.check("VF09").where
     np.testing.assert_allclose(_steady_mc(pl, 1), _v(), rtol=1e-12)

@@ -146,9 +146,9 @@ def test_companion_shape_and_bad_options():
     assert companion(b, 0.1, 3).shape == (8, 8)
     p = load_problem(PAPER / "case1.toml")
     with pytest.raises(OptionError, match="sample: must be a finite number > 0"):
-        margins(p, sample=-1.0)
+        margins(p, plan(p, ground_truth=False), sample=-1.0)
     with pytest.raises(OptionError, match="max_delay: must be a whole number >= 0"):
-        margins(p, sample=0.1, max_delay=-3)
+        margins(p, plan(p, ground_truth=False), sample=0.1, max_delay=-3)
 
 
 def test_cli_margins_json_and_text(capsys):

@@ -10,6 +10,7 @@ from edopt.model.io import dumps
 from edopt.design.plan import plan, with_ground_truth
 from edopt.run.simulate import simulate
 from edopt.verify.verification import verify
+from edopt.pipeline import verify_problem
 
 from conftest import PAPER
 
@@ -107,11 +108,18 @@ def test_tolerance_reaches_the_certificate_checks():
     assert c9.passed and c9.tolerance == 10.0 and c9.where == "" and c10.passed
 
 
-def test_objective_conflicts_with_a_given_plan():
+def test_stages_are_strict_and_never_build_the_stage_before():
+    """simulate needs the plan, verify needs the plan with its ground truth and the run."""
     p = load_problem(PAPER / "case1.toml")
     pl = plan(p, ground_truth=False)
-    with pytest.raises(OptionError, match="the plan decides the weights"):
-        simulate(p, pl, objective="max-min")
+    with pytest.raises(OptionError, match="plan: expected the Plan to run .* found NoneType"):
+        simulate(p, None)
+    with pytest.raises(OptionError, match="verify: expected the Plan that was run, found Problem"):
+        verify(p, simulate(p, pl))
+    with pytest.raises(OptionError, match="verify: expected the Trajectory of the run, found NoneType"):
+        verify(with_ground_truth(pl), None)
+    with pytest.raises(OptionError, match="the plan has no ground truth"):
+        verify(pl, simulate(p, pl))
     with pytest.raises(OptionError, match="unknown propagation method 'nosuch'"):
         simulate(p, pl, method="nosuch")
 
@@ -127,7 +135,7 @@ def test_cli_at_repeated_means_every_time(capsys):
 
 def test_invariant_drift_tolerance_scales_with_the_loads(write, case1_text):
     """VF11: 1e-6 kW on the paper's 400 kW subgrids; 1e-10 of the largest load above 10^4 kW."""
-    v = verify(load_problem(PAPER / "case1.toml"))
+    v = verify_problem(load_problem(PAPER / "case1.toml"))
     assert v.segments[0].check("VF11").tolerance == 1e-6
     big = write(case1_text.replace("load = 40.0", "load = 4.0e7"))
     p = load_problem(big)

@@ -247,4 +247,4 @@ def test_bad_options_name_the_option(kw, msg):
     p = load_problem(PAPER / "case2.toml")
     with pytest.raises(OptionError, match=msg.replace("[", r"\[").replace("(", r"\(")
                        .replace(")", r"\)")):
-        simulate_sampled(p, **kw)
+        simulate_sampled(p, plan(p, ground_truth=False), **kw)

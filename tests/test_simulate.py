@@ -6,6 +6,7 @@ from hypothesis import given, settings, strategies as st
 from edopt import DesignError, analytic_optimum, load_problem, parse_problem
 from edopt.run.simulate import closed_loop, simulate
 from edopt.model.synth import random_problem
+import edopt
 
 from conftest import PAPER
 
@@ -21,7 +22,7 @@ def _end_state(run, p):
 
 def test_case1_steady_state_is_the_optimum():
     p = load_problem(PAPER / "case1.toml")
-    tr = simulate(p)
+    tr = simulate(p, edopt.plan(p, ground_truth=False))
     a = analytic_optimum(p)
     np.testing.assert_allclose(tr.lam[:, -1], a.lam, atol=ATOL_MC)
     np.testing.assert_allclose(tr.P[:, -1], a.P, atol=ATOL_P)
@@ -82,7 +83,7 @@ lambda = [{c}, {beta}, {c}, {beta}]
 """
     p = parse_problem(__import__("tomllib").loads(text))
     ts = np.linspace(0, 20, 41)
-    tr = simulate(p, times=ts, dt=0.5)
+    tr = simulate(p, edopt.plan(p, ground_truth=False), times=ts, dt=0.5)
     delta = beta - c
     lam2 = c + delta * np.exp(-K1 * ts)
     chi2 = K1 * delta / (2 * alpha) * (np.exp(-K1 * ts) - np.exp(-K2 * ts)) / (K2 - K1)
@@ -100,8 +101,8 @@ lambda = [{c}, {beta}, {c}, {beta}]
 @pytest.mark.parametrize("case", ["case1", "case3", "case4"])
 def test_exact_equals_solve_ivp(case):
     p = load_problem(PAPER / f"{case}.toml")
-    ex = simulate(p, dt=10.0)
-    iv = simulate(p, dt=10.0, method="RK45")
+    ex = simulate(p, edopt.plan(p, ground_truth=False), dt=10.0)
+    iv = simulate(p, edopt.plan(p, ground_truth=False), dt=10.0, method="RK45")
     scale = np.abs(ex.P_UG).max()
     for a, b in ((ex.lam, iv.lam), (ex.chi, iv.chi), (ex.P_M, iv.P_M), (ex.P_UG, iv.P_UG)):
         np.testing.assert_allclose(a, b, atol=1e-6 * scale)
@@ -109,9 +110,9 @@ def test_exact_equals_solve_ivp(case):
 
 def test_krylov_sparse_dense_agree():
     p = random_problem(150, seed=4, n_pinned=15, horizon=300.0)
-    d = simulate(p, dt=10.0, method="dense")
-    k = simulate(p, dt=10.0, method="krylov")
-    s = simulate(p, dt=10.0, method="sparse")
+    d = simulate(p, edopt.plan(p, ground_truth=False), dt=10.0, method="dense")
+    k = simulate(p, edopt.plan(p, ground_truth=False), dt=10.0, method="krylov")
+    s = simulate(p, edopt.plan(p, ground_truth=False), dt=10.0, method="sparse")
     scale = np.abs(d.P_UG).max()
     for other in (k, s):
         np.testing.assert_allclose(other.lam, d.lam, atol=1e-10)
@@ -141,7 +142,7 @@ def test_random_problems_reach_the_optimum(m, dgs, mu, seed):
     d = design_weights(p)
     rate = min(d.omega.certificate.rate, d.R.certificate.rate, 0.5)  # slowest certified mode
     p = replace(p, horizon=max(600.0, 40.0 / rate), initial=None)  # e^{-40}: converged
-    tr = simulate(p, dt=p.horizon / 10)
+    tr = simulate(p, edopt.plan(p, ground_truth=False), dt=p.horizon / 10)
     a = analytic_optimum(p)
     np.testing.assert_allclose(tr.lam[:, -1], a.lam, atol=ATOL_MC)
     np.testing.assert_allclose(tr.P_M[:, -1], a.P_M, atol=ATOL_P)
@@ -152,7 +153,7 @@ def test_random_problems_reach_the_optimum(m, dgs, mu, seed):
 
 def test_events_take_effect_at_their_times():
     p = load_problem(PAPER / "case3-redesign.toml")
-    tr = simulate(p, times=[400.0, 800.0])
+    tr = simulate(p, edopt.plan(p, ground_truth=False), times=[400.0, 800.0])
     k = np.flatnonzero(tr.time == 400.0)
     assert len(k) == 2  # pre- and post-event columns
     pre, post = k
@@ -179,7 +180,7 @@ loads = {{ "{bus}" = 95.0 }}
 weights = "redesign"
 """
     p = load_problem(write(text))
-    tr = simulate(p, times=[300.0])
+    tr = simulate(p, edopt.plan(p, ground_truth=False), times=[300.0])
     Qchi = np.stack([p.subgrid_sum(c) for c in tr.chi.T], axis=1)
     np.testing.assert_allclose(tr.balance + Qchi, 0.0, atol=1e-8)  # invariant through the step
     np.testing.assert_allclose(tr.balance[:, -1], 0.0, atol=ATOL_P)  # back to balance
@@ -195,7 +196,7 @@ def test_fixed_weights_after_price_change_miss_the_optimum():
     """Case 2 as the paper states it (Case 1's weights kept): λ_F converges to the old
     Perron direction scaled by the pinned target, not to the new Wρ."""
     p = load_problem(PAPER.parent / "limits" / "case2-limited.toml")  # with DG limits 0-120 kW
-    tr = simulate(p)
+    tr = simulate(p, edopt.plan(p, ground_truth=False))
     run = tr.segments[1]
     lam, *_ = _end_state(run, p)
     v_old = p.W @ p.prices
@@ -218,7 +219,7 @@ def test_unbalanced_cluster_is_flagged_and_breaks_the_estimator(write, case1_tex
                                   for b in range(1, 5) if a != b and (a, b) != (1, 2)]).replace("'", '"'))
     p = load_problem(write(text))
     assert not p.cluster_balanced[0] and p.cluster_balanced[1:].all()
-    tr = simulate(p)
+    tr = simulate(p, edopt.plan(p, ground_truth=False))
     assert any("not balanced" in w and "'SG1'" in w for w in tr.warnings)
     assert tr.invariant_drift > 1.0  # kW
     assert abs(tr.balance[0, -1]) > 1.0 and np.abs(tr.balance[1:, -1]).max() < 1e-6
@@ -227,7 +228,7 @@ def test_unbalanced_cluster_is_flagged_and_breaks_the_estimator(write, case1_tex
 def test_single_subgrid_cannot_be_designed():
     p = random_problem(1, mu=2, seed=0)
     with pytest.raises(DesignError, match="the Lemma needs at least 2 subgrids"):
-        simulate(p)
+        simulate(p, edopt.plan(p, ground_truth=False))
 
 
 def test_mode_matrices_equal_closed_loop_with_active_set():
@@ -260,12 +261,12 @@ weights = "redesign"
 """
     p = load_problem(write(text))
     assert np.all(analytic_optimum(p, t=700).P_UG < 0)
-    tr = simulate(p, dt=10.0)
+    tr = simulate(p, edopt.plan(p, ground_truth=False), dt=10.0)
     assert any("t = 600 s: R: desired output of UG" in w and "R is kept" in w for w in tr.warnings)
     run = tr.segments[1]
     assert not run.cert_R.perron and run.cert_omega.ok
-    from edopt.verify.verification import verify
-    v = verify(p, trajectory=tr)
+    from edopt.pipeline import verify_run
+    v = verify_run(tr.plan, tr)
     s = v.segments[1]
     assert s.check("VF01").passed and not s.check("VF10").passed
 

@@ -8,7 +8,8 @@ import pytest
 from edopt import load_problem
 from edopt.cli.commands import main
 from edopt.report.verification import FIGURES, write_report
-from edopt.verify.verification import CHECKS, verify
+from edopt.verify.verification import CHECKS
+from edopt.pipeline import verify_problem
 
 from conftest import PAPER, ROOT
 
@@ -20,7 +21,7 @@ EXPECTED = {  # verdicts for every shipped paper case
 
 @pytest.fixture(scope="module")
 def verifications():
-    return {c: verify(load_problem(PAPER / f"{c}.toml")) for c in EXPECTED}
+    return {c: verify_problem(load_problem(PAPER / f"{c}.toml")) for c in EXPECTED}
 
 
 def test_verdicts_of_every_paper_case(verifications):
@@ -102,7 +103,7 @@ def test_broken_design_fails_the_right_check():
                        f"omega = [\n{rows}\n]")
     from edopt import parse_problem
     import tomllib
-    v = verify(parse_problem(tomllib.loads(bad)))
+    v = verify_problem(parse_problem(tomllib.loads(bad)))
     s = v.segments[0]
     assert not v.passed and not s.check("VF09").passed and not s.check("VF01").passed
     assert s.check("VF09").where == "target is not the Perron vector"
@@ -111,9 +112,9 @@ def test_broken_design_fails_the_right_check():
 
 def test_tolerance_override_and_ignore():
     p = load_problem(PAPER / "case3.toml")
-    v = verify(p, ignore=["VF05", "ug_optimum", "VF08", "R_certificate"])
+    v = verify_problem(p, ignore=["VF05", "ug_optimum", "VF08", "R_certificate"])
     assert v.passed and {"VF05", "VF06", "VF08", "VF10"} == set(v.ignored)
-    v = verify(load_problem(PAPER / "case1.toml"), tolerances={"mc_consensus": 0.0})
+    v = verify_problem(load_problem(PAPER / "case1.toml"), tolerances={"mc_consensus": 0.0})
     assert not v.segments[0].check("VF01").passed
 
 

@@ -379,17 +379,14 @@ def _settling(p, obj, args):
     from dataclasses import replace
 
     from ..errors import EdoptError
-    from ..design.plan import plan
-    from ..run.simulate import simulate
-    from ..verify.verification import verify
+    from ..pipeline import verify_problem
 
     w = p.weights
     q = replace(p, weights=replace(w, lo=w.lo if args.lo is None else args.lo,
                                    hi=w.hi if args.hi is None else args.hi))
     try:
         with solver_output_off():
-            pl = plan(q, objective=obj)
-            ver = verify(pl, simulate(q, pl))
+            ver = verify_problem(q, objective=obj)
     except EdoptError:
         return None
     seg = next((s for s in reversed(ver.segments) if s.t_start <= args.at), ver.segments[0])
@@ -555,18 +552,15 @@ def _cmd_simulate(args) -> int:
 
 
 def _verification(p, args, progress=None):
-    """plan → simulate → verify, once each."""
+    """plan → run → verify, once each (edopt.pipeline)."""
+    from ..pipeline import verify_problem
     from ..verify.checks import parse_tolerances
-    from ..design.plan import plan
-    from ..verify.verification import verify
 
     tol = parse_tolerances(args.tol)
-    progress = progress or (lambda done, total, what: None)
-    progress(0, 0, "planning (weights, optimum per segment)")
-    pl = plan(p, objective=getattr(args, "objective", None), solver=getattr(args, "solver", None))
-    tr = _run(p, pl, args, progress=progress)  # continuous, or sampled (issue 13)
-    progress(0, 0, "verifying")
-    return verify(pl, tr, tolerances=tol, ignore=args.ignore)
+    model, options = _model(args)
+    return verify_problem(p, objective=getattr(args, "objective", None),
+                          solver=getattr(args, "solver", None), model=model, options=options,
+                          tolerances=tol, ignore=args.ignore, progress=progress)
 
 
 def _cmd_verify(args) -> int:
@@ -952,23 +946,29 @@ def _add_sampled_options(s):
                    help="with --sample: seed of the loss draws (default: fresh, reported)")
 
 
-def _run(p, pl, args, *, progress=None, **opts):
-    """The continuous run, or the sampled one when --sample is given."""
-    from ..run.simulate import simulate
-
+def _model(args, **opts) -> tuple[str, dict]:
+    """The execution model and its options: continuous, or sampled when --sample is given."""
     if getattr(args, "sample", None) is None:
         if getattr(args, "delay", 0) or getattr(args, "loss", 0.0) or \
                 getattr(args, "seed", None) is not None:
             raise OptionError("--delay, --loss and --seed need --sample H")
-        return simulate(p, pl, progress=progress, **opts)
-    from ..run.sampled import simulate_sampled
-
+        return "continuous", opts
     if opts.pop("method", "auto") != "auto":
         raise OptionError("--method applies to the continuous loop, not to --sample")
-    if progress is not None:
+    return "sampled", {"sample": args.sample, "delay": args.delay, "loss": args.loss,
+                       "seed": args.seed, **opts}
+
+
+def _run(p, pl, args, *, progress=None, **opts):
+    """The continuous run, or the sampled one when --sample is given."""
+    from ..run.models import run_plan
+
+    model, options = _model(args, **opts)
+    if model == "continuous":
+        options["progress"] = progress
+    elif progress is not None:
         progress(0, 0, "sampled agents")
-    return simulate_sampled(p, pl, sample=args.sample, delay=args.delay, loss=args.loss,
-                            seed=args.seed, **opts)
+    return run_plan(p, pl, model=model, options=options)
 
 
 def _sampled_lines(tr) -> list[str]:

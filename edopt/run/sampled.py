@@ -258,16 +258,15 @@ def _sample_step(t: float, h: float) -> int:
     return int(math.ceil(t / h - _GRID_TOL * max(1.0, t / h)))
 
 
-def simulate_sampled(problem: Problem, plan=None, *, sample: float, delay: int = 0,
-                     loss: float = 0.0, seed=None, times=(), dt: float | None = None,
-                     objective: str | None = None) -> SampledTrajectory:
+def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
+                     loss: float = 0.0, seed=None, times=(), dt: float | None = None) -> SampledTrajectory:
     """Run the plan's scheme as sampled agents with delayed, lossy links (module doc).
 
     Parameters
     ----------
     problem : Problem
-    plan : Plan, optional
-        The designed scheme; built here (without ground truth) when omitted.
+    plan : Plan
+        The designed scheme (:func:`edopt.plan`; ``ground_truth=False`` is enough to run).
     sample : float
         The sampling period h [s] of every agent.
     delay : int
@@ -281,8 +280,6 @@ def simulate_sampled(problem: Problem, plan=None, *, sample: float, delay: int =
         Extra output times [s] (holding the last sample's state).
     dt : float, optional
         Output grid step [s], rounded to whole steps (default as :func:`simulate`).
-    objective : str, optional
-        Only when ``plan`` is omitted.
 
     Returns
     -------
@@ -298,7 +295,7 @@ def simulate_sampled(problem: Problem, plan=None, *, sample: float, delay: int =
     h = _check_options(sample, delay, loss, seed)
     d = int(delay)
     loss = float(loss)
-    plan, times, dt = run_inputs(p, plan, objective=objective, times=times, dt=dt)
+    plan, times, dt = run_inputs(p, plan, times=times, dt=dt)
     stride = max(int(round(dt / h)), 1)
     ss = np.random.SeedSequence(seed)
     rng = np.random.Generator(np.random.PCG64(ss))

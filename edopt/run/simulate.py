@@ -158,22 +158,25 @@ def _grid(t0: float, t1: float, dt: float, extra) -> np.ndarray:
     return np.unique(np.concatenate([base, ex]))
 
 
-def run_inputs(problem: Problem, plan, *, objective, times, dt):
-    """The checked inputs every execution model starts from: the plan (built here without
-    ground truth when omitted), the sorted output times and the output step [s].
+def run_inputs(problem: Problem, plan, *, times, dt):
+    """The checked inputs every execution model starts from: the plan, the sorted output
+    times and the output step [s].
 
-    Raises OptionError for an objective that contradicts the plan, a plan of another
-    problem, a time outside [0, horizon] or a step that is not a finite number > 0.
+    An execution model never builds the plan it runs (``edopt.plan(problem)`` does, or
+    :func:`edopt.pipeline.run` for the whole chain).
+
+    Raises OptionError for a plan that is not a :class:`~edopt.design.plan.Plan`, a plan of
+    another problem, a time outside [0, horizon] or a step that is not a finite number > 0.
     """
     import math
 
+    from ..design.plan import Plan
+
     p = problem
-    if plan is None:
-        from ..design.plan import plan as make_plan
-        plan = make_plan(p, objective=objective, ground_truth=False)
-    elif objective is not None and objective != plan.objective:
-        raise OptionError(f"objective {objective!r} given with a plan designed for "
-                          f"{plan.objective!r}: the plan decides the weights")
+    if not isinstance(plan, Plan):
+        raise OptionError(f"plan: expected the Plan to run (edopt.plan(problem)), found "
+                          f"{type(plan).__name__}; an execution model never builds one "
+                          "(edopt.pipeline.run chains plan and run)")
     if plan.problem is not p:
         raise OptionError("the plan was built for another problem")
     times = sorted(float(t) for t in times)
@@ -187,16 +190,15 @@ def run_inputs(problem: Problem, plan, *, objective, times, dt):
     return plan, times, dt
 
 
-def simulate(problem: Problem, plan=None, *, times=(), dt: float | None = None,
-             method: str = "auto", objective: str | None = None, progress=None) -> Trajectory:
+def simulate(problem: Problem, plan, *, times=(), dt: float | None = None,
+             method: str = "auto", progress=None) -> Trajectory:
     """Run the closed-loop scheme of ``plan`` over the horizon (continuous time, exact).
 
     Parameters
     ----------
     problem : Problem
-    plan : Plan, optional
-        The designed scheme (:func:`edopt.plan.plan`); built here (without ground truth)
-        when omitted, with ``objective``.
+    plan : Plan
+        The designed scheme (:func:`edopt.plan`; ``ground_truth=False`` is enough to run).
     times : iterable of float
         Extra output times [s] (each appears exactly in the trajectory).
     dt : float, optional
@@ -206,8 +208,6 @@ def simulate(problem: Problem, plan=None, *, times=(), dt: float | None = None,
         A key of :data:`edopt.dynamics.METHODS`: ``auto`` (dense ``expm`` up to
         :data:`DENSE_MAX` states, else ``krylov``), ``dense``, ``krylov``, ``sparse``, or a
         ``solve_ivp`` method (numerical cross-check).
-    objective : str, optional
-        Only when ``plan`` is omitted: the weight objective of the plan built here.
     progress : callable, optional
         ``progress(done, total, "simulate: segments")`` after each segment
         (:mod:`edopt.progress`).
@@ -215,11 +215,11 @@ def simulate(problem: Problem, plan=None, *, times=(), dt: float | None = None,
     Raises
     ------
     OptionError
-        Bad time, step or method, or ``objective`` given together with a plan.
+        Bad plan, time, step or method.
     """
     t_wall = time.perf_counter()
     p = problem
-    plan, times, dt = run_inputs(p, plan, objective=objective, times=times, dt=dt)
+    plan, times, dt = run_inputs(p, plan, times=times, dt=dt)
     N = 2 * p.n + p.m + p.mu
     method = resolve_method(method, N)
     scale, shift = power_coordinates(p)

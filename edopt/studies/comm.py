@@ -107,8 +107,8 @@ def link_study(problem, link: tuple[int, int], *, time: float, rules=LINK_RULES)
     import dataclasses
 
     from ..errors import DesignError
-    from ..design.plan import plan as make_plan
     from ..model.problem import Event, Problem
+    from ..pipeline import verify_problem
 
     if any(abs(ev.time - time) < 1e-9 for ev in problem.events):
         raise OptionError(f"link study: an event of the problem is already at t = {time:g} s")
@@ -121,11 +121,11 @@ def link_study(problem, link: tuple[int, int], *, time: float, rules=LINK_RULES)
         k = [e.time for e in kw["events"]].index(ev.time) + 1  # the segment after it
         p = Problem(**kw)
         try:
-            pl = make_plan(p)
+            ver = verify_problem(p)
         except DesignError as e:
             out.append({"rule": rule, "error": str(e)})
             continue
-        s = verify(pl).segments[k]
+        pl, s = ver.plan, ver.segments[k]
         dec = [d for d in pl.segments[k].decisions if d.graph == "omega"]
         out.append({"rule": rule, "mc_error": s.check("VF01").value,
                     "ug_error": s.check("VF06").value, "residual": s.check("VF09").value,

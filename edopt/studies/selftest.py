@@ -311,8 +311,7 @@ def _certificate(p: Problem, design, i: int, run: _Run):
 def _steady_state(p: Problem, pl, i: int, run: _Run):
     from dataclasses import replace
 
-    from ..run.simulate import simulate
-    from ..verify.verification import verify
+    from ..pipeline import verify_problem
 
     if p.n > STEADY_N_MAX:
         return
@@ -330,10 +329,8 @@ def _steady_state(p: Problem, pl, i: int, run: _Run):
         run.count("steady-state skipped")  # a very slow mode: too long to simulate here
         return
     q = replace(p, horizon=horizon)
-    from ..design.plan import plan
     run.count("steady-state")
-    qp = plan(q)
-    v = verify(qp, simulate(q, qp, dt=horizon / 200))
+    v = verify_problem(q, options={"dt": horizon / 200})
     bad = [c for c in v.segments[-1].checks if c.code in ("VF01", "VF02", "VF03", "VF04", "VF05",
                                                            "VF06", "VF07") and not c.passed]
     worst = max((c.value / c.tolerance for c in v.segments[-1].checks

@@ -545,13 +545,10 @@ def result_columns(spec: SweepSpec) -> list[str]:
 
 
 def _verify_row(spec: SweepSpec, p, objective) -> dict:
-    from ..design.plan import plan
-    from ..run.simulate import simulate
-    from ..verify.verification import verify
+    from ..pipeline import verify_problem
 
-    pl = plan(p, objective=objective)
-    tr = simulate(p, pl, dt=spec.dt)
-    ver = verify(pl, tr, tolerances=dict(spec.tolerances), ignore=spec.ignore)
+    ver = verify_problem(p, objective=objective, options={"dt": spec.dt},
+                         tolerances=dict(spec.tolerances), ignore=spec.ignore)
     _, worst = ver.worst()
     row = {"passed": bool(ver.passed), "worst_code": worst.code,
            "worst_value": float(worst.value)}

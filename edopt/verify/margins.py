@@ -315,15 +315,15 @@ def _segment_margins(p, sp_, h, max_delay) -> SegmentMargins:
     return SegmentMargins(**out)
 
 
-def margins(problem: Problem, plan=None, *, sample: float | None = None, at: float | None = None,
+def margins(problem: Problem, plan, *, sample: float | None = None, at: float | None = None,
             max_delay: int = MAX_DELAY) -> Margins:
     """Stability margins of every segment's loop (or of the segment in force at ``at``).
 
     Parameters
     ----------
     problem : Problem
-    plan : Plan, optional
-        The designed scheme (built without ground truth when omitted).
+    plan : Plan
+        The designed scheme (``edopt.plan(problem, ground_truth=False)`` is enough).
     sample : float, optional
         Step h [s] at which to compute the convergence factor and the delay margin.
     at : float, optional
@@ -339,9 +339,9 @@ def margins(problem: Problem, plan=None, *, sample: float | None = None, at: flo
         raise OptionError(f"sample: must be a finite number > 0 [s], found {sample!r}")
     if isinstance(max_delay, bool) or not isinstance(max_delay, (int, np.integer)) or max_delay < 0:
         raise OptionError(f"max_delay: must be a whole number >= 0, found {max_delay!r}")
-    if plan is None:
-        from ..design.plan import plan as make_plan
-        plan = make_plan(problem, ground_truth=False)
+    if getattr(plan, "problem", None) is not problem:
+        raise OptionError("plan: expected the Plan of this problem (edopt.plan(problem)); "
+                          "margins never builds one")
     segs = plan.segments
     if at is not None:
         idx = problem.segment_at(float(at)).index

@@ -22,7 +22,7 @@ from .checks import (CHECKS, DEFAULT_TOLERANCES, PHYSICAL, SETTLING_BAND, Segmen
                      check_code, parse_tolerances)
 from ..errors import OptionError
 from ..model.problem import Problem
-from ..run.simulate import Trajectory, simulate
+from ..run.simulate import Trajectory
 
 __all__ = ["CHECKS", "DEFAULT_TOLERANCES", "SETTLING_BAND", "Check", "SegmentVerification",
            "Verification", "verify", "parse_tolerances"]
@@ -125,51 +125,51 @@ class Verification:
                 "segments": [s.to_dict() for s in self.segments]}
 
 
-def verify(subject, trajectory: Trajectory | None = None, *, tolerances: dict | None = None,
-           ignore=(), solver: str | None = None, objective: str | None = None) -> Verification:
+def verify(plan, trajectory: Trajectory, *, tolerances: dict | None = None,
+           ignore=()) -> Verification:
     """Check a run of the scheme against the plan's ground truth (see the module doc).
+
+    A stage that takes the results of the two before it and builds neither:
+    :func:`edopt.pipeline.verify_problem` chains plan → run → verify from a problem.
 
     Parameters
     ----------
-    subject : Plan or Problem
-        The plan that was run.  A Problem is a shortcut: its plan is built here (with
-        ``solver`` and ``objective``), or taken from ``trajectory.plan``.
-    trajectory : Trajectory, optional
-        The run; the continuous-time simulation of the plan when omitted.
+    plan : Plan
+        The plan that was run, with its ground truth (``edopt.plan(problem)``; a plan built
+        with ``ground_truth=False`` gets it from :func:`edopt.design.plan.with_ground_truth`).
+    trajectory : Trajectory
+        The run of that plan (any execution model).
     tolerances : dict, optional
         Overrides, keyed by code or name (``{"VF01": 1e-8}``).
     ignore : iterable of str
         Checks kept in the report but out of the verdict.
-    """
-    from ..design.plan import Plan, plan as make_plan, with_ground_truth
 
-    if isinstance(subject, Plan):
-        if objective is not None and objective != subject.objective:
-            raise OptionError("the objective belongs to the plan; pass a Problem to build "
-                              "a plan with it")
-        pl = subject
-        ran = getattr(trajectory, "plan", None)
-        if ran is not None and ran is not pl and not all(
-                a.omega is b.omega and a.R is b.R
-                for a, b in zip(ran.segments, pl.segments, strict=True)):
-            raise OptionError("verify: the trajectory ran another plan (other weights) than the "
-                              "one given; verify the plan it ran (trajectory.plan)")
-    elif isinstance(subject, Problem):
-        pl = trajectory.plan if trajectory is not None else None
-        if pl is None:
-            pl = make_plan(subject, objective=objective, solver=solver)
-        elif objective is not None and objective != pl.objective:
-            raise OptionError(f"objective {objective!r}: the trajectory ran a plan designed "
-                              f"for {pl.objective!r}")
-    else:
-        raise OptionError(f"verify: expected a Plan or a Problem, found {type(subject).__name__}")
-    if not pl.has_ground_truth or (solver is not None and solver.upper() != pl.solver):
-        pl = with_ground_truth(pl, solver=solver)  # the same weights, the optimum added
+    Raises
+    ------
+    OptionError
+        ``plan`` is not a Plan, has no ground truth, or is not the plan the trajectory ran.
+    """
+    from ..design.plan import Plan
+
+    if not isinstance(plan, Plan):
+        raise OptionError(f"verify: expected the Plan that was run, found {type(plan).__name__} "
+                          "(edopt.pipeline.verify_problem chains plan → run → verify from a problem)")
+    if not isinstance(trajectory, Trajectory):
+        raise OptionError(f"verify: expected the Trajectory of the run, found {type(trajectory).__name__}")
+    if not plan.has_ground_truth:
+        raise OptionError("verify: the plan has no ground truth (built with ground_truth=False); "
+                          "add it with edopt.design.plan.with_ground_truth(plan)")
+    pl = plan
+    ran = getattr(trajectory, "plan", None)
+    if ran is not None and ran is not pl and not all(
+            a.omega is b.omega and a.R is b.R for a, b in zip(ran.segments, pl.segments, strict=True)):
+        raise OptionError("verify: the trajectory ran another plan (other weights) than the "
+                          "one given; verify the plan it ran (trajectory.plan)")
     p = pl.problem
     tol = dict(DEFAULT_TOLERANCES)
     tol.update({check_code(k): float(v) for k, v in (tolerances or {}).items()})
     ignored = tuple(sorted({check_code(c) for c in ignore}))
-    tr = trajectory if trajectory is not None else simulate(p, pl)
+    tr = trajectory
     seg_of_col = tr.segment_of_column()
     segs = []
     for sp_, run in zip(pl.segments, tr.segments, strict=True):

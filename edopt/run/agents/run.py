@@ -1289,7 +1289,7 @@ def _fault_summary(results: dict, exits: dict, placed: dict) -> dict:
 
 
 # ----------------------------------------------------------------------------- entry
-def run_agents(problem: Problem, plan=None, *, sample: float, delay: int = 0, loss: float = 0.0,
+def run_agents(problem: Problem, plan, *, sample: float, delay: int = 0, loss: float = 0.0,
                seed=None, times=(), transport: str = "sim", processes: int = 1,
                timeout: float = DEFAULT_TIMEOUT, problem_file=None, on_start=None,
                inject=None, dt: float | None = None) -> AgentRun:
@@ -1298,8 +1298,8 @@ def run_agents(problem: Problem, plan=None, *, sample: float, delay: int = 0, lo
     Parameters
     ----------
     problem, plan
-        The problem and its :class:`~edopt.plan.Plan` (built without ground truth when
-        omitted).
+        The problem and its :class:`~edopt.design.plan.Plan` (``ground_truth=False`` is
+        enough to run); never built here.
     sample, delay, loss, seed
         The sampled execution model: h [s], d [whole samples], p, the loss draws' seed.
     times, dt
@@ -1319,11 +1319,9 @@ def run_agents(problem: Problem, plan=None, *, sample: float, delay: int = 0, lo
     """
     t0 = time.perf_counter()
     p = problem
-    if plan is None:
-        from ...design.plan import plan as make_plan
-        plan = make_plan(p, ground_truth=False)
-    if plan.problem is not p:
-        raise OptionError("the plan was built for another problem")
+    from ..simulate import run_inputs
+
+    run_inputs(p, plan, times=times, dt=dt)  # the same checks as the other models
     if transport not in ("sim", "tcp"):
         raise OptionError(f"transport: choose sim or tcp, found {transport!r}")
     if isinstance(processes, bool) or int(processes) != processes or processes < 1:
