@@ -18,8 +18,8 @@ from .util.lazy import lazy_exports
 __version__ = "0.1.0"
 
 _API = {
-    "load_problem": "model.io", "parse_problem": "model.io", "write_problem": "model.io",
-    "Problem": "model.problem", "Event": "model.problem", "Segment": "model.problem",
+    "load_problem": "model.read", "parse_problem": "model.read", "write_problem": "model.write",
+    "Problem": "model.problem", "Event": "model.timeline", "Segment": "model.timeline",
     "WeightSpec": "model.problem",
     "DispatchResult": "optimum.centralized", "solve_centralized": "optimum.centralized",
     "analytic_optimum": "optimum.centralized", "build_model": "optimum.centralized",

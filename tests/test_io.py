@@ -144,14 +144,14 @@ def test_explicit_initial_state(write, case1_text):
 def test_schema_document_names_every_field():
     """problems/README.md documents every field the loader accepts (and no stale one)."""
     import re
-    from edopt.model.io import _SCHEMA
+    from edopt.model.schema import SCHEMA
     doc = (PAPER.parent / "README.md").read_text()
     documented = set(re.findall(r"^\| `(\w+)`(?:, `(\w+)`)? \|", doc, flags=re.M))
     names = {n for pair in documented for n in pair if n}
-    for table, fields in _SCHEMA.items():
+    for table, fields in SCHEMA.items():
         for key in fields:
             if table == "" or (table == "subgrid" and key == "dg"):
                 continue  # top-level tables and the DG array have their own headings
             assert key in names, f"{table}.{key} is not documented in problems/README.md"
-    accepted = {k for t, f in _SCHEMA.items() for k in f}
+    accepted = {k for t, f in SCHEMA.items() for k in f}
     assert names <= accepted, f"documented but not accepted: {names - accepted}"

@@ -19,9 +19,10 @@ import pytest
 from conftest import PAPER, ROOT, assert_generator_output_matches
 from edopt import load_problem
 from edopt.errors import DesignError, ProblemError
-from edopt.model.io import problem_to_toml
+from edopt.model.write import problem_to_toml
 from edopt.design.plan import plan
-from edopt.model.problem import Event, Problem
+from edopt.model.problem import Problem
+from edopt.model.timeline import Event
 from edopt.run.sampled import simulate_sampled
 from edopt.run.simulate import simulate
 from edopt.verify.verification import verify

@@ -8,7 +8,7 @@ import pytest
 
 from edopt import ProblemError, analytic_optimum, load_problem
 from edopt.cli.commands import main
-from edopt.model.problem import OBJECTIVE_NAMES
+from edopt.model.rules import OBJECTIVE_NAMES
 from edopt.model.synth import random_problem
 
 from conftest import ALL_PROBLEMS, PAPER, ROOT
