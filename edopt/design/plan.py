@@ -249,9 +249,9 @@ def plan(problem: Problem, *, objective: str | None = None, solver: str | None =
     t0 = time.perf_counter()
     p = problem
     # the same gate as `edopt validate`: what cannot be designed fails here, named
-    errors = [str(d) for d in p.diagnose() if d.severity == "error"]
+    errors = [d for d in p.diagnose() if d.severity == "error"]
     if errors:
-        raise DesignError("; ".join(errors))
+        raise DesignError("; ".join(map(str, errors)), records=[d.issue for d in errors])
     solver = solver or DEFAULT_SOLVER
     objective = objective or p.weights.objective
     eig = p.m <= EIG_CHECK_MAX_PLAN

@@ -284,9 +284,11 @@ def _check_graph(A: sp.csr_array, v: np.ndarray, names, what: str) -> None:
     issues = []
     if m < 2:
         raise DesignError(f"{what}: the Lemma needs at least 2 agents (a single agent has "
-                          "ρ(𝒜) = 0, so (𝒜∘Ω)v = ρ(𝒜)v cannot hold for v > 0)")
+                          "ρ(𝒜) = 0, so (𝒜∘Ω)v = ρ(𝒜)v cannot hold for v > 0)", code="design.size",
+                          field=what)
     if A.shape != (m, m) or v.shape != (m,):
-        raise DesignError(f"{what}: adjacency {A.shape} and target {v.shape} do not match")
+        raise DesignError(f"{what}: adjacency {A.shape} and target {v.shape} do not match",
+                          code="design.shape", field=what)
     d = A.diagonal()
     for i in np.flatnonzero(d):
         issues.append(f"{what}: self-loop at {names[i]!r}")
@@ -295,7 +297,7 @@ def _check_graph(A: sp.csr_array, v: np.ndarray, names, what: str) -> None:
                       "Perron vector (every entry > 0)")
     issues += strong_connectivity(A, names, f"{what}: the graph")
     if issues:
-        raise DesignError("; ".join(issues))
+        raise DesignError("; ".join(issues), code="design.graph", field=what)
 
 
 def _row_bounds(rows, m, lo, hi, v_cols, c, names, what):
@@ -309,7 +311,7 @@ def _row_bounds(rows, m, lo, hi, v_cols, c, names, what):
     issues += [f"{what}: row {names[i]!r} infeasible: hi·Σ_j v_j = {high[i]:.6g} < ρ·v_i = {c[i]:.6g}"
                for i in bad_hi[:10]]
     if issues:
-        raise DesignError("; ".join(issues))
+        raise DesignError("; ".join(issues), code="design.bounds", field=what)
 
 
 def min_norm(A, v, rho: float) -> sp.csr_array:
@@ -572,7 +574,8 @@ def _cvxpy_design(entry: Objective, rp: RowProblem, solver):
     except cp.error.SolverError as exc:
         raise SolverError(f"solver {name} failed on objective {entry.name!r}: {exc}") from exc
     if w.value is None:
-        raise DesignError(f"objective {entry.name!r}: solver {name} returned status {prob.status}")
+        raise DesignError(f"objective {entry.name!r}: solver {name} returned status {prob.status}",
+                          code="design.solver", field=f"weights.objective {entry.name!r}")
     return np.asarray(w.value, float), prob.status, name
 
 
@@ -635,7 +638,8 @@ def design_weights(problem: Problem, *, t: float = 0.0, objective: str | None = 
     for k in np.flatnonzero(~(ug_target > 0)):
         raise DesignError(f"R: desired output of UG {problem.ug_names[k]!r} is {ug_target[k]:.6g} kW; "
                           "the Lemma needs a positive target (a UG that exports or idles at the "
-                          "optimum cannot be a Perron vector entry)")
+                          "optimum cannot be a Perron vector entry)", code="design.ug_target",
+                          field=f"utility_grid {problem.ug_names[k]!r}")
     explicit_om = seg.omega if seg.omega is not None else (spec.omega if seg.index == 0 else None)
     explicit_R = seg.R if seg.R is not None else (spec.R if seg.index == 0 else None)
     om = _given_or_designed(problem.A, v, explicit_om, objective, lo, hi, f, prior, method,

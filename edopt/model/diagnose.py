@@ -45,6 +45,14 @@ class Diagnostic:
         return Issue(self.code, self.where, str(self))
 
 
+# what follows a link event's finding when the rule is not 'redesign'
+_THEN = {"design.orphan": "the scheme cannot reach the optimum until a link into it is "
+                          "repaired",
+         "design.strong": "the Lemma's Perron certificate (irreducible support) fails; the "
+                          "MCs reach W_jρ only where (sle) holds and every agent still hears a "
+                          "pinned one (VF01)"}
+
+
 def diagnose(p) -> tuple[Diagnostic, ...]:
     """What the weight design will meet, for the data in force (validate-time checks).
 
@@ -114,26 +122,24 @@ def diagnose_links(p, seg: Segment) -> list[Diagnostic]:
         if adj is (p.A if sym == "𝒜" else p.G):
             continue
         orphan = np.flatnonzero(np.diff(adj.indptr) == 0)
-        msgs = []  # (code, message, what follows with a non-redesign rule)
+        found = []  # Issue records; their field is the graph in force
         if len(orphan):
-            msgs.append(("design.orphan", f"{kind} {listed(names, orphan)} has no in-edge left "
-                         f"in {sym}: its row of eq. (sle) cannot hold (no in-neighbour's target "
-                         "to weigh)", "the scheme cannot reach the optimum until a link "
-                         "into it is repaired"))
-        msgs += [("design.strong", m_, "the Lemma's Perron certificate (irreducible support) "
-                  "fails; the MCs reach W_jρ only where (sle) holds and every agent still "
-                  "hears a pinned one (VF01)")
-                 for m_ in strong_connectivity(adj, names, f"digraph {sym}",
-                                               field=f"{label} in force")]
-        for code, m_, then in msgs:
+            found.append(Issue("design.orphan", f"{label} in force", f"{kind} "
+                               f"{listed(names, orphan)} has no in-edge left in {sym}: its row "
+                               "of eq. (sle) cannot hold (no in-neighbour's target to weigh)"))
+        found += [Issue("design.strong", f"{label} in force", m_)
+                  for m_ in strong_connectivity(adj, names, f"digraph {sym}",
+                                                field=f"{label} in force")]
+        for issue in found:
             if seg.weights == "redesign":
-                out.append(Diagnostic("error", where, f"{m_}; weights = 'redesign' cannot "
-                                      "design on this graph (the Lemma needs it strongly "
-                                      "connected)", code))
+                out.append(Diagnostic("error", where, f"{issue.message}; weights = 'redesign' "
+                                      "cannot design on this graph (the Lemma needs it strongly "
+                                      "connected)", issue.code))
             else:
-                out.append(Diagnostic("warning", where, f"{m_}; with weights = "
+                out.append(Diagnostic("warning", where, f"{issue.message}; with weights = "
                                       f"{seg.weights!r} the certificate of the weights in "
-                                      f"force fails (VF09/VF10) and {then}", code))
+                                      f"force fails (VF09/VF10) and {_THEN[issue.code]}",
+                                      issue.code))
     return out
 
 

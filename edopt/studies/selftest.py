@@ -365,9 +365,8 @@ def campaign(count: int = 100, seed: int = 0, *, progress=None) -> Campaign:
             except DesignError as exc:
                 run.count("refusal")
                 msg = str(exc)
-                expected = (p.m < 2 or p.mu < 2 or "UG target" in msg or "desired output" in msg
-                            or "at least 2" in msg)
-                if expected:
+                codes = {r.code for r in exc.records}
+                if p.m < 2 or p.mu < 2 or codes & {"design.ug_target", "design.size"}:
                     run.refused += 1
                 else:
                     run.fail("refusal", i, f"unexpected DesignError: {msg[:200]}")
