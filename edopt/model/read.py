@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from .problem import Problem, WeightSpec
+from .rules import duplicate_names
 from .schema import NUM, TOPOLOGIES, Issues, numbers, table
 from .timeline import WEIGHT_RULES, Event
 from ..errors import Issue, ProblemError
@@ -82,12 +83,7 @@ def parse_problem(raw: dict[str, Any], source: str | None = None) -> Problem:
     load = np.array(sg.cols["load"], float)
     events = _parse_events(top["event"] or [], load, sg.dg_index, m, mu, issues,
                            sg.index, ug.index)
-    for label, names in (("dg", sg.dg_names), ("subgrid", sg.names), ("utility_grid", ug.names)):
-        seen: set = set()
-        for nm in names:
-            if nm in seen:
-                issues.at(f"{label} name {nm!r}", "duplicate name", "names.duplicate")
-            seen.add(nm)
+    issues += duplicate_names(sg.dg_names, sg.names, ug.names)
     if issues:  # the structural issues first; semantic checks need a well-formed model
         raise ProblemError(list(issues), source)
 

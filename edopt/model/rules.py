@@ -16,7 +16,7 @@ from .graphs import adjacency, cut_off, listed, strong_connectivity
 from .timeline import LINK_GRAPHS, WEIGHT_RULES
 from ..errors import Issue
 
-__all__ = ["RULES", "W_ROW_TOL", "OBJECTIVE_NAMES", "check", "check_names", "check_shapes",
+__all__ = ["RULES", "W_ROW_TOL", "OBJECTIVE_NAMES", "check", "check_names", "duplicate_names", "check_shapes",
            "check_dgs", "check_subgrids", "check_clusters_strong", "check_utility_grids",
            "check_vpp", "check_graphs", "check_gains", "check_events", "check_links",
            "check_weights", "check_W", "check_matrices", "finite", "check_limits",
@@ -74,9 +74,15 @@ def check_edges(edges, size, names, label) -> list[Issue]:
 
 def check_names(p) -> list[Issue]:
     """No two DGs, subgrids or UGs share a name."""
+    return duplicate_names(p.dg_names, p.subgrid_names, p.ug_names)
+
+
+def duplicate_names(dg_names, subgrid_names, ug_names) -> list[Issue]:
+    """A name used twice among the DGs, the subgrids or the UGs (the file reader checks
+    it before it builds the problem)."""
     out = []
-    for label, names in (("dg", p.dg_names), ("subgrid", p.subgrid_names),
-                         ("utility_grid", p.ug_names)):
+    for label, names in (("dg", dg_names), ("subgrid", subgrid_names),
+                         ("utility_grid", ug_names)):
         seen: set[str] = set()
         for nm in names:
             if nm in seen:
