@@ -63,16 +63,28 @@ def test_every_code_used_is_in_the_table_and_every_entry_is_used():
     assert not stale, f"ISSUE_CODES entries no code emits: {sorted(stale)}"
 
 
-def test_each_rule_emits_codes_of_the_table():
-    """Each rule of rules.RULES (and the helpers they call) names its codes; all listed."""
+def _rule_codes(fn, seen=None) -> set[str]:
+    """The codes a rule emits: those in its source and in the rules helpers it calls."""
     import inspect
     import textwrap
-    for rule in rules.RULES + (rules.check_links, rules.check_W, rules.check_matrices,
-                               rules.check_edges, rules.check_limits, rules.finite,
-                               rules.check_clusters_strong):
-        codes = _codes_in(ast.parse(textwrap.dedent(inspect.getsource(rule))))
-        assert codes, rule.__name__
-        assert codes <= set(ISSUE_CODES), (rule.__name__, codes - set(ISSUE_CODES))
+    seen = set() if seen is None else seen
+    seen.add(fn.__name__)
+    tree = ast.parse(textwrap.dedent(inspect.getsource(fn)))
+    codes = _codes_in(tree)
+    for node in ast.walk(tree):
+        helper = getattr(rules, getattr(node, "id", ""), None)
+        if callable(helper) and getattr(helper, "__module__", "") == rules.__name__ \
+                and helper.__name__ not in seen:
+            codes |= _rule_codes(helper, seen)
+    return codes
+
+
+@pytest.mark.parametrize("rule", rules.RULES, ids=lambda r: r.__name__)
+def test_each_rule_emits_codes_of_the_table(rule):
+    """Each rule of rules.RULES (with the helpers it calls) names its codes; all listed."""
+    codes = _rule_codes(rule)
+    assert codes, rule.__name__
+    assert codes <= set(ISSUE_CODES), codes - set(ISSUE_CODES)
 
 
 def test_code_scheme():
