@@ -61,6 +61,8 @@ ISSUE_CODES: dict[str, str] = {
     "gains.value": "K1, K2 or the horizon not a finite number > 0",
     # events and their links
     "event.time": "an event time outside (0, horizon) or not increasing",
+    "event.gap": "two events (or an event and t = 0 or the horizon) closer than EVENT_GAP_REL of the horizon",
+    "value.range": "a nonzero magnitude outside the range edopt computes soundly (MAGNITUDE_RANGE)",
     "event.rule": "an unknown weight rule",
     "event.prices": "event prices of the wrong size or not finite",
     "event.loads": "event loads of the wrong size, not finite, or naming an unknown DG",

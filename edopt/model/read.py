@@ -327,7 +327,7 @@ def load_problem(path: str | os.PathLike) -> Problem:
     """
     path = Path(path)
     try:
-        text = path.read_bytes().decode("utf-8")
+        text = path.read_bytes().decode("utf-8-sig")  # a byte-order mark is not content
     except FileNotFoundError:
         raise ProblemError(Issue("file.read", "", "file not found"), str(path)) from None
     except (OSError, UnicodeDecodeError) as exc:

@@ -16,7 +16,8 @@ from .graphs import adjacency, cut_off, listed, strong_connectivity
 from .timeline import LINK_GRAPHS, WEIGHT_RULES
 from ..errors import Issue
 
-__all__ = ["RULES", "W_ROW_TOL", "OBJECTIVE_NAMES", "check", "check_names", "duplicate_names", "check_shapes",
+__all__ = ["RULES", "W_ROW_TOL", "EVENT_GAP_REL", "MAGNITUDE_RANGE", "check_magnitudes",
+           "OBJECTIVE_NAMES", "check", "check_names", "duplicate_names", "check_shapes",
            "check_dgs", "check_subgrids", "check_clusters_strong", "check_utility_grids",
            "check_vpp", "check_graphs", "check_gains", "check_events", "check_links",
            "check_weights", "check_W", "check_matrices", "finite", "check_limits",
@@ -24,6 +25,14 @@ __all__ = ["RULES", "W_ROW_TOL", "OBJECTIVE_NAMES", "check", "check_names", "dup
 
 #: Tolerance on each row sum of W (= 1).
 W_ROW_TOL = 1e-9
+#: Shortest segment, relative to the horizon: events closer than this (to each other, to
+#: t = 0 or to the horizon) leave a segment the verification cannot judge (no settling).
+EVENT_GAP_REL = 1e-6
+#: Nonzero magnitudes of the data (costs, loads, limits, prices, gains, horizon) must lie in
+#: this range: outside it the closed loop's matrices (N = diag(1/2α), K1, K2) and the KKT
+#: scales over- or underflow double precision or lose every digit.  Rescale the units
+#: (kW → MW, $ → k$) to bring the data inside.
+MAGNITUDE_RANGE = (1e-12, 1e12)
 #: Names of the weight-design objectives (edopt.design.weights.REGISTRY holds their forms;
 #: a test keeps the two in step, so the model need not import the design code).
 OBJECTIVE_NAMES = ("min-norm", "lp", "min-total", "min-max", "prior", "max-min", "fastest")
@@ -257,6 +266,16 @@ def check_events(p) -> list[Issue]:
             out.append(Issue("event.time", f"{at}.time",
                              f"{where}: event times must be strictly increasing"))
         else:
+            gap = EVENT_GAP_REL * p.horizon
+            before = "t = 0" if k == 0 else f"event[{k - 1}]"
+            if ev.time - last < gap:
+                out.append(Issue("event.gap", f"{at}.time", f"{where}: {ev.time - last:.3g} s after "
+                                 f"{before}; segments must last at least {EVENT_GAP_REL:g} of the "
+                                 f"horizon ({gap:.3g} s)"))
+            elif p.horizon - ev.time < gap:
+                out.append(Issue("event.gap", f"{at}.time", f"{where}: {p.horizon - ev.time:.3g} s "
+                                 f"before the horizon; segments must last at least "
+                                 f"{EVENT_GAP_REL:g} of the horizon ({gap:.3g} s)"))
             last = ev.time
         if ev.weights not in WEIGHT_RULES:
             out.append(Issue("event.rule", f"{at}.weights", f"{where}: weights must be one of "
@@ -402,10 +421,37 @@ def check_matrices(p, omega, R, where) -> list[Issue]:
     return out
 
 
+def check_magnitudes(p) -> list[Issue]:
+    """Every nonzero finite magnitude of the data lies in :data:`MAGNITUDE_RANGE` (one
+    issue per field, naming the worst value and its place)."""
+    lo, hi = MAGNITUDE_RANGE
+    fields = [("alpha", p.alpha, p.dg_names), ("beta", p.beta, p.dg_names),
+              ("load", p.load, p.dg_names), ("p_min", p.p_min, p.dg_names),
+              ("p_max", p.p_max, p.dg_names), ("prices", p.prices, p.ug_names),
+              ("ug_min", p.ug_min, p.ug_names), ("ug_max", p.ug_max, p.ug_names),
+              ("pm_min", p.pm_min, p.subgrid_names), ("pm_max", p.pm_max, p.subgrid_names),
+              ("K1", np.array([p.K1]), ["K1"]), ("K2", np.array([p.K2]), ["K2"]),
+              ("horizon", np.array([p.horizon]), ["horizon"])]
+    for k, ev in enumerate(p.events):
+        for name, val, names in (("loads", ev.loads, p.dg_names), ("prices", ev.prices, p.ug_names)):
+            if val is not None:
+                fields.append((f"event[{k}].{name}", val, names))
+    out = []
+    for label, val, names in fields:
+        a = np.abs(np.asarray(val, float).ravel())
+        bad = np.isfinite(a) & (a != 0) & ((a < lo) | (a > hi))
+        if np.any(bad):
+            i = int(np.flatnonzero(bad)[np.argmax(np.abs(np.log10(a[bad])))])
+            out.append(Issue("value.range", label, f"{label}: {int(bad.sum())} value(s) outside "
+                             f"[{lo:g}, {hi:g}] in magnitude, e.g. {a[i]:.3g} at {names[i]!r}; edopt's "
+                             "numerics are not sound there: rescale the units (kW → MW, $ → k$)"))
+    return out
+
+
 #: The rules in the order they run; the rules after :func:`check_shapes` run only when
 #: every array has its expected shape (they index the arrays by the names).
 RULES = (check_names, check_shapes, check_dgs, check_subgrids, check_utility_grids,
-         check_vpp, check_graphs, check_gains, check_events, check_weights)
+         check_vpp, check_graphs, check_gains, check_magnitudes, check_events, check_weights)
 
 
 def check(p) -> list[Issue]:

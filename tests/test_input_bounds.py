@@ -1,0 +1,67 @@
+"""Inputs the loader accepted but the numerics could not honour (issue 25, items 3, 7, 9):
+magnitudes outside the sound range, events closer than a segment can be judged, a UTF-8
+byte-order mark; and a duplicate UG name (item 1) is an error row, not a traceback."""
+from pathlib import Path
+
+import pytest
+
+from edopt import ProblemError, load_problem
+from edopt.cli import main
+from edopt.model.rules import EVENT_GAP_REL, MAGNITUDE_RANGE
+
+CASE1 = Path(__file__).resolve().parents[1] / "problems" / "paper" / "case1.toml"
+CASE3 = CASE1.with_name("case3.toml")
+
+
+def _write(tmp_path, text, name="p.toml", encoding="utf-8"):
+    f = tmp_path / name
+    f.write_text(text, encoding=encoding)
+    return f
+
+
+def test_byte_order_mark_is_not_content(tmp_path):
+    f = _write(tmp_path, CASE1.read_text(), encoding="utf-8-sig")
+    assert f.read_bytes()[:3] == b"\xef\xbb\xbf"
+    assert load_problem(f).m == load_problem(CASE1).m == 8
+
+
+@pytest.mark.parametrize("old,new,field,worst", [
+    ("load = 40.0", "load = 1e300", "load", "1e+300"),
+    ("alpha = 0.004", "alpha = 1e-300", "alpha", "1e-300"),
+    ("horizon = 1200.0", "horizon = 1e13", "horizon", "1e+13"),
+])
+def test_magnitudes_outside_the_sound_range_are_named(tmp_path, old, new, field, worst):
+    text = CASE1.read_text()
+    assert old in text
+    with pytest.raises(ProblemError) as info:
+        load_problem(_write(tmp_path, text.replace(old, new, 1)))
+    rec = [r for r in info.value.records if r.code == "value.range"]
+    assert [r.field for r in rec] == [field]
+    lo, hi = MAGNITUDE_RANGE
+    assert f"outside [{lo:g}, {hi:g}] in magnitude, e.g. {worst}" in rec[0].message
+    assert "rescale the units" in rec[0].message
+
+
+def test_events_closer_than_a_judgeable_segment(tmp_path, capsys):
+    text = CASE3.read_text()
+    assert "time = 800.0" in text
+    bad = _write(tmp_path, text.replace("time = 800.0", "time = 400.000000001"))
+    with pytest.raises(ProblemError) as info:
+        load_problem(bad)
+    rec = [r for r in info.value.records if r.code == "event.gap"]
+    assert len(rec) == 1 and rec[0].field == "event[1].time"
+    assert f"segments must last at least {EVENT_GAP_REL:g} of the horizon (0.0012 s)" in rec[0].message
+    assert main(["validate", str(bad)]) == 2
+    assert "event.gap" not in capsys.readouterr().err  # codes are data; the message is printed
+    ok = _write(tmp_path, text.replace("time = 800.0", "time = 400.01"), "ok.toml")
+    assert len(load_problem(ok).segments) == 3
+
+
+def test_duplicate_utility_grid_name_is_an_error_not_a_traceback(tmp_path, capsys):
+    text = CASE1.read_text()
+    i = text.index('name = "UG2"')
+    bad = _write(tmp_path, text[:i] + 'name = "UG1"' + text[i + len('name = "UG2"'):])
+    assert main(["validate", str(bad)]) == 2
+    err = capsys.readouterr()
+    assert "utility_grid name 'UG1': duplicate name" in err.out + err.err
+    assert "Traceback" not in err.out + err.err
