@@ -9,7 +9,8 @@ stage, e.g. ``"simulate: segments"``).  A stage calls it once with ``done = 0`` 
 starts and after each unit; ``None`` (the default everywhere) means no reporting.
 :class:`Progress` is the command line's reporter: it stays silent for runs shorter than
 ``delay`` seconds, rewrites one line on a terminal and writes at most one line per
-``interval`` seconds elsewhere (a log file).
+``interval`` seconds elsewhere (a log file); ``line`` and ``rewrite`` give a study (the
+sweep) its own line, rewritten in place on any stream.
 """
 from __future__ import annotations
 
@@ -47,6 +48,13 @@ class Progress:
         :attr:`INTERVAL`, 1 s); the last unit of a stage is always shown.
     clock : callable
         Seconds now (injectable for tests).
+    line : callable, optional
+        ``line(done, total, what, elapsed) -> str``, the text of a line (``elapsed`` [s]
+        since creation); default ``"edopt: {prefix}{what} {done}/{total} ({elapsed} s)"``.
+    rewrite : bool, optional
+        True: every line rewrites the last one with ``"\r"`` on any stream, at most one per
+        ``interval``, and :meth:`close` ends it with a newline (it stays on the screen).
+        None (default): rewrite on a terminal only, and clear the line on :meth:`close`.
     """
 
     #: Defaults of ``delay`` and ``interval`` [s].
@@ -55,7 +63,9 @@ class Progress:
 
     def __init__(self, stream: TextIO | None = None, *, enabled: bool = True,
                  delay: float | None = None, interval: float | None = None,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic,
+                 line: Callable[[int, int, str, float], str] | None = None,
+                 rewrite: bool | None = None):
         self._stream = stream
         self.enabled = enabled
         self.delay = self.DELAY if delay is None else delay
@@ -65,6 +75,8 @@ class Progress:
         self._last = None  # time of the last line written
         self._width = 0  # length of the line on a terminal (to clear it)
         self.prefix = ""  # e.g. the file being processed: "case2.toml: "
+        self._line = line
+        self.rewrite = rewrite
 
     @property
     def stream(self) -> TextIO:
@@ -84,12 +96,14 @@ class Progress:
             return
         tty = self._tty()
         final = total > 0 and done >= total
-        if not tty and self._last is not None and now - self._last < self.interval and not final:
+        throttled = self.rewrite or not tty
+        if throttled and self._last is not None and now - self._last < self.interval and not final:
             return
-        count = f" {done}/{total}" if total > 0 else ""
-        line = f"edopt: {self.prefix}{what}{count} ({now - self._t0:.0f} s)"
+        line = self._text(done, total, what, now - self._t0)
         try:
-            if tty:
+            if self.rewrite:
+                self.stream.write("\r" + line)
+            elif tty:
                 self.stream.write("\r" + line.ljust(self._width))
                 self._width = len(line)
             else:
@@ -99,8 +113,23 @@ class Progress:
             self.enabled = False
         self._last = now
 
+    def _text(self, done: int, total: int, what: str, elapsed: float) -> str:
+        if self._line is not None:
+            return self._line(done, total, what, elapsed)
+        count = f" {done}/{total}" if total > 0 else ""
+        return f"edopt: {self.prefix}{what}{count} ({elapsed:.0f} s)"
+
     def close(self) -> None:
-        """Clear the terminal line (the results print on a clean screen)."""
+        """Clear the terminal line (the results print on a clean screen); with ``rewrite``,
+        end the line with a newline instead."""
+        if self.rewrite:
+            if self.enabled and self._last is not None:
+                try:
+                    self.stream.write("\n")
+                    self.stream.flush()
+                except (OSError, ValueError):
+                    pass
+            return
         if self.enabled and self._width and self._tty():
             try:
                 self.stream.write("\r" + " " * self._width + "\r")
