@@ -22,8 +22,8 @@ from edopt.errors import OptionError, ProblemError
 from edopt.model.io import load_problem
 from edopt.design.plan import plan
 from edopt.run.simulate import simulate
-from edopt.studies.sweep import (AXES, format_csv, load_spec, parse_spec, result_columns, run_sweep,
-                         run_task, scenario, scenario_problem, scenario_seed)
+from edopt.studies.sweep import (AXES, format_csv, load_spec, parse_spec, result_columns,
+                                run_sweep, run_task, scenario, scenario_problem, scenario_seed)
 from edopt.verify.verification import verify
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -270,8 +270,8 @@ def test_dask_external_scheduler_identical(serial_run, tmp_path):
 def test_resume_after_interruption(serial_run, tmp_path, monkeypatch):
     # serial in this process (the fixture ran the spawned route): faster, and it checks that
     # the in-process rows equal the spawned ones byte for byte too
-    import edopt.studies.sweep as sw
-    monkeypatch.setattr(sw, "_env_is_single_threaded", lambda: True)
+    import edopt.studies.sweep.executors as ex
+    monkeypatch.setattr(ex, "_env_is_single_threaded", lambda: True)
     spec = load_spec(TINY)
     s = run_sweep(spec, tmp_path, executor="serial", limit=3, report=False)
     assert s["rows"] == 3 and s["complete"] is False
