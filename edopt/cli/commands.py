@@ -20,7 +20,7 @@ from ..util.console import solver_output_off
 from ..errors import (DesignError, EdoptError, OptionError, ProblemError, SimulationError,
                      SolverError)
 from ..model.io import dumps, load_problem
-from ..studies.sweep import is_sweep_spec
+from ..studies.sweep import DEFAULT_EXECUTOR, EXECUTORS, executor_help, is_sweep_spec
 
 __all__ = ["main", "TABLE_ROWS"]
 
@@ -755,8 +755,8 @@ def _add_sweep(sub):
     w.add_argument("spec", metavar="SPEC", help="sweep spec (TOML)")
     w.add_argument("--out", required=True, metavar="DIR",
                    help="output folder (required): results.csv, summary.json, the report")
-    w.add_argument("--executor", choices=("serial", "process", "dask"), default="process",
-                   help="serial, process (default: concurrent.futures, local) or dask")
+    w.add_argument("--executor", choices=tuple(EXECUTORS), default=DEFAULT_EXECUTOR,
+                   help=executor_help())
     w.add_argument("--workers", type=int, default=None, metavar="N",
                    help="worker processes (default: the CPU count)")
     w.add_argument("--scheduler", default=None, metavar="ADDRESS",
