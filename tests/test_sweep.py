@@ -288,6 +288,21 @@ def test_resume_after_interruption(serial_run, tmp_path, monkeypatch):
         run_sweep(other, tmp_path, executor="serial", resume=True, report=False)
 
 
+def test_progress_line_on_stderr(tmp_path, monkeypatch, capsys):
+    # one line rewritten with "\r" on any stream (here not a terminal), ended by a newline
+    import re
+
+    import edopt.studies.sweep.executors as ex
+    monkeypatch.setattr(ex, "_env_is_single_threaded", lambda: True)
+    run_sweep(load_spec(TINY), tmp_path, executor="serial", limit=1, report=False, quiet=False)
+    err = capsys.readouterr().err
+    assert re.fullmatch(r"(\rsweep: [12]/2 tasks, 0 error\(s\), \d+\.\d s \(\d+\.\d\d/s\))+\n", err)
+    assert err.count("\rsweep: 2/2 tasks") == 1  # the last task is always shown
+    run_sweep(load_spec(TINY), tmp_path, executor="serial", limit=1, report=False, resume=True,
+              quiet=False)
+    assert capsys.readouterr().err == ""  # nothing to run: no line
+
+
 def test_cli_exit_status_and_bad_spec(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text('[sweep]\nseed = 1\nproblems = ["x.toml"]\n[axes]\nloss = [0.1]\n')
