@@ -56,8 +56,6 @@ def run_sweep(spec: SweepSpec, out, *, executor: str = DEFAULT_EXECUTOR,
     OptionError
         Bad executor, workers, limit or scheduler; a journal of another spec.
     """
-    from ...model.io import dumps, write_atomic
-
     check_executor(executor, workers, scheduler)
     if limit is not None and limit < 0:
         raise OptionError(f"--limit: must be >= 0, found {limit}")
@@ -91,16 +89,24 @@ def run_sweep(spec: SweepSpec, out, *, executor: str = DEFAULT_EXECUTOR,
     wall = time.perf_counter() - t0
     rows = [done[str(i)] for i in range(N) if str(i) in done]
     base = [done[f"b{k}"] for k in range(len(spec.problems)) if f"b{k}" in done]
+    summary = _summary(spec, rows, base, executor=where, workers=workers, wall=wall,
+                       ran=len(todo), resumed=len(keys) - len(todo))
+    _write_files(out, spec, rows, base, summary, report=report)
+    return summary
+
+
+def _write_files(out: Path, spec: SweepSpec, rows, base, summary, *, report: bool) -> None:
+    """results.csv, base.csv, summary.json and (``report``) the report, each written
+    atomically."""
+    from ...model.io import dumps, write_atomic
+
     cols = result_columns(spec)
     write_atomic(out / "results.csv", format_csv(rows, cols))
     write_atomic(out / "base.csv", format_csv(base, [c for c in cols if c not in spec.axes]))
-    summary = _summary(spec, rows, base, executor=where, workers=workers, wall=wall,
-                       ran=len(todo), resumed=len(keys) - len(todo))
     write_atomic(out / "summary.json", dumps(summary, indent=2) + "\n")
     if report:
         from ...report.sweep import write_sweep_report
         write_sweep_report(out, spec, rows, base, summary)
-    return summary
 
 
 def _progress_line(done: int, total: int, what: str, elapsed: float) -> str:
