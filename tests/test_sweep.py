@@ -22,8 +22,8 @@ from edopt.errors import OptionError, ProblemError
 from edopt.model.io import load_problem
 from edopt.design.plan import plan
 from edopt.run.simulate import simulate
-from edopt.studies.sweep import (AXES, format_csv, load_spec, parse_spec, result_columns, run_sweep,
-                         run_task, scenario, scenario_problem, scenario_seed)
+from edopt.studies.sweep import (AXES, format_csv, load_spec, parse_spec, result_columns,
+                                run_sweep, run_task, scenario, scenario_problem, scenario_seed)
 from edopt.verify.verification import verify
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -270,8 +270,8 @@ def test_dask_external_scheduler_identical(serial_run, tmp_path):
 def test_resume_after_interruption(serial_run, tmp_path, monkeypatch):
     # serial in this process (the fixture ran the spawned route): faster, and it checks that
     # the in-process rows equal the spawned ones byte for byte too
-    import edopt.studies.sweep as sw
-    monkeypatch.setattr(sw, "_env_is_single_threaded", lambda: True)
+    import edopt.studies.sweep.executors as ex
+    monkeypatch.setattr(ex, "_env_is_single_threaded", lambda: True)
     spec = load_spec(TINY)
     s = run_sweep(spec, tmp_path, executor="serial", limit=3, report=False)
     assert s["rows"] == 3 and s["complete"] is False
@@ -286,6 +286,21 @@ def test_resume_after_interruption(serial_run, tmp_path, monkeypatch):
     other = replace(spec, seed=spec.seed + 1)
     with pytest.raises(OptionError, match="written for another spec"):
         run_sweep(other, tmp_path, executor="serial", resume=True, report=False)
+
+
+def test_progress_line_on_stderr(tmp_path, monkeypatch, capsys):
+    # one line rewritten with "\r" on any stream (here not a terminal), ended by a newline
+    import re
+
+    import edopt.studies.sweep.executors as ex
+    monkeypatch.setattr(ex, "_env_is_single_threaded", lambda: True)
+    run_sweep(load_spec(TINY), tmp_path, executor="serial", limit=1, report=False, quiet=False)
+    err = capsys.readouterr().err
+    assert re.fullmatch(r"(\rsweep: [12]/2 tasks, 0 error\(s\), \d+\.\d s \(\d+\.\d\d/s\))+\n", err)
+    assert err.count("\rsweep: 2/2 tasks") == 1  # the last task is always shown
+    run_sweep(load_spec(TINY), tmp_path, executor="serial", limit=1, report=False, resume=True,
+              quiet=False)
+    assert capsys.readouterr().err == ""  # nothing to run: no line
 
 
 def test_cli_exit_status_and_bad_spec(tmp_path, capsys):
