@@ -9,7 +9,8 @@ from edopt import load_problem
 from edopt.design.fastest import GAP_ATOL, GAP_RTOL
 from edopt.design.rows import row_vertices
 from edopt.model.synth import random_problem
-from edopt.design.weights import REGISTRY, design_graph, design_weights
+from edopt.design.objectives import REGISTRY
+from edopt.design.weights import design_graph, design_weights
 
 from conftest import PAPER
 
@@ -201,7 +202,7 @@ def test_shipped_case1_fastest_settles_faster_than_min_norm_and_the_printed_omeg
     from edopt.design.plan import plan
     from edopt.run.simulate import simulate
     from edopt.verify.verification import verify
-    from edopt.design.weights import certify
+    from edopt.design.certificate import certify
 
     runs = {}
     for stem in ("case1", "case1-fastest"):

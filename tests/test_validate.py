@@ -21,7 +21,7 @@ def _err(write, text) -> str:
 
 
 def test_objective_names_match_the_design_registry():
-    from edopt.design.weights import REGISTRY
+    from edopt.design.objectives import REGISTRY
     assert set(OBJECTIVE_NAMES) == set(REGISTRY)
 
 

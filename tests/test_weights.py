@@ -7,7 +7,9 @@ from hypothesis import given, settings, strategies as st
 from edopt import DesignError, OptionError, load_problem
 from edopt.design import lemma
 from edopt.model.synth import random_strong_digraph
-from edopt.design.weights import OBJECTIVES, certify, design_graph, design_weights, spectral_radius
+from edopt.design.certificate import certify
+from edopt.design.objectives import OBJECTIVES
+from edopt.design.weights import design_graph, design_weights, spectral_radius
 
 from conftest import PAPER
 
@@ -455,7 +457,7 @@ def test_hurwitz_eigenvalue_route_when_the_target_is_wrong():
 
 # ------------------------------------------------------------ issue 10: the objective registry
 def test_registry_is_the_one_list_of_objectives():
-    from edopt.design.weights import REGISTRY
+    from edopt.design.objectives import REGISTRY
     assert set(OBJECTIVES) == {n for n, o in REGISTRY.items() if o.cvxpy_form is not None}
     assert all(OBJECTIVES[n] == REGISTRY[n].kind in ("LP", "QP") for n in OBJECTIVES)
     assert REGISTRY["fastest"].kind == "spectral" and "fastest" not in OBJECTIVES
@@ -463,12 +465,29 @@ def test_registry_is_the_one_list_of_objectives():
     assert src.count('"CLARABEL"') == 1  # DEFAULT_SOLVER
 
 
+def test_objective_names_have_one_source():
+    """The model's OBJECTIVE_NAMES are the names; the registry is checked against them when
+    it is imported, so a name without an entry (or an entry the model rejects) fails there."""
+    import subprocess
+    import sys
+
+    from edopt.design.objectives import check_registry
+    with pytest.raises(RuntimeError, match=r"registered but not in names: 'toy'; "
+                                           r"in names but not registered: 'gone'"):
+        check_registry({"a": 1, "toy": 2}, ("a", "gone"), what="objective", source="names")
+    code = ("import edopt.model.problem as m; m.OBJECTIVE_NAMES += ('toy',); "
+            "import edopt.design.objectives")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode != 0
+    assert ("in edopt.model.problem.OBJECTIVE_NAMES but not registered: 'toy'" in r.stderr), r.stderr
+
+
 def test_a_new_objective_is_one_registry_entry(monkeypatch):
     """A toy objective (least squares towards 2·v_j per edge) registered once gets the
     checks, the certificate and the cvxpy route; its closed form is checked by hand."""
     import cvxpy as cp
 
-    from edopt.design import weights as wmod
+    from edopt.design import objectives as wmod
     from edopt.design.rows import waterfill
 
     def closed(rp):

@@ -13,8 +13,8 @@ _API = {
     'Decision': 'plan',
     'design_weights': 'weights',
     'design_graph': 'weights',
-    'certify': 'weights',
-    'Certificate': 'weights',
+    'certify': 'certificate',
+    'Certificate': 'certificate',
     'WeightDesign': 'weights'}
 __getattr__, __dir__ = lazy_exports(__name__, _API)
 __all__ = list(_API)

@@ -10,8 +10,20 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
-__all__ = ["RowProblem", "waterfill", "knapsack", "min_norm_edges", "row_vertices"]
+__all__ = ["RowProblem", "edges_of", "waterfill", "knapsack", "min_norm_edges", "row_vertices"]
+
+
+def edges_of(A) -> tuple[np.ndarray, np.ndarray]:
+    """The edge list (``rows``, ``cols``) of adjacency A in its CSR (row-major) order.
+
+    Edges with an explicit zero entry are dropped; both arrays are int64.
+    """
+    A = sp.csr_array(A)
+    rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+    keep = A.data != 0
+    return rows[keep].astype(np.int64), A.indices[keep].astype(np.int64)
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,4 +1,4 @@
-"""Communication-weight design (Lemma lemwt, eqs. (sle), (opti), (opti1)) and certificates.
+"""Communication-weight design (Lemma lemwt, eqs. (sle), (opti), (opti1)) on one graph and for a problem.
 
 Given a strongly connected digraph with binary adjacency 𝒜 (edges (i, j): i hears j) and
 a positive target v, find weights ω >= 0 on 𝒜's edges with (𝒜∘Ω) v = ρ(𝒜) v.  Then v is
@@ -9,7 +9,7 @@ the Perron vector of 𝒜∘Ω with eigenvalue ρ(𝒜) (Theorem THPF), and the 
 Σ_{j∈N_i} ω_ij v_j = ρ v_i.  Every objective below is separable by rows (min-max and
 max-min up to a tie-break, see :data:`REGISTRY`), so the design is a vectorised
 per-row closed form over the edge list, O(|E|) time and memory; the m × m² Kronecker
-matrix of the paper (kept in :mod:`edopt.lemma`) is never formed.
+matrix of the paper (kept in :mod:`edopt.design.lemma`) is never formed.
 
 Per row, with c_i = ρ v_i and scalar bounds lo <= ω <= hi (lo >= 0 always: the paper's
 LP (opti) states no sign constraint, but the Lemma needs ω >= 0):
@@ -26,234 +26,44 @@ LP (opti) states no sign constraint, but the Lemma needs ω >= 0):
 
 - ``fastest``: the rate K·(−abscissa) of (𝒜∘Ω)/ρ − I − B itself, maximised over the
   product of the rows' polytopes by a selective greedy of row knapsacks, with a
-  Collatz–Wielandt bound on every feasible design's rate (:mod:`edopt.fastest`).
+  Collatz–Wielandt bound on every feasible design's rate (:mod:`edopt.design.fastest`).
 
 τ_i is found by bisection on the monotone row equation, then made exact by solving the
-row equation on the free edges (kernels in :mod:`edopt.rows`).  Each convex objective is
+row equation on the free edges (kernels in :mod:`edopt.design.rows`).  Each convex objective is
 also posed in cvxpy (:data:`DEFAULT_SOLVER` Clarabel; OSQP for the QPs, HiGHS for the LPs)
-with ``method="cvxpy"``.  The objectives live in one registry, :data:`REGISTRY` (name →
-kind, closed form, cvxpy form, description); :data:`OBJECTIVES` is its convex part as
-name → "LP"/"QP".
+with ``method="cvxpy"``.  The objectives live in one registry,
+:data:`edopt.design.objectives.REGISTRY` (name → kind, closed form, cvxpy form,
+description); :data:`~edopt.design.objectives.OBJECTIVES` is its convex part as name →
+"LP"/"QP".  The certificate is :mod:`edopt.design.certificate`'s.
+
+This module owns the design itself: :func:`design_graph` (one graph, checked, solved by
+the objective's closed form or by cvxpy, certified), :func:`design_weights` (Ω and R for a
+problem at t), :class:`GraphDesign`, :class:`WeightDesign`, :func:`given_design` (explicit
+weights, certified not designed) and :func:`file_order_to_csr`.
 """
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
 
-from ..model.graphs import reached_from, strong_connectivity
+from ..model.graphs import strong_connectivity
 from ..errors import DesignError, OptionError
 from ..model.problem import Problem
-from .rows import RowProblem, knapsack, min_norm_edges, waterfill
+from .certificate import EIG_CHECK_MAX, Certificate, certify, certify_edges  # noqa: F401  (re-exported)
+from .objectives import OBJECTIVES, REGISTRY, Objective  # noqa: F401  (re-exported)
+from .rows import RowProblem, edges_of, min_norm_edges
 from .spectra import DENSE_RHO_MAX, spectral_radius  # noqa: F401  (re-exported)
 
-__all__ = ["OBJECTIVES", "REGISTRY", "Objective", "DEFAULT_SOLVER", "Certificate",
-           "WeightDesign", "GraphDesign", "spectral_radius", "design_graph", "certify",
-           "design_weights", "min_norm", "EIG_CHECK_MAX"]
-
-#: Largest m for dense eigenvalue checks (Perron vector, spectral abscissa).
-EIG_CHECK_MAX = 2000
-#: The eigenvalue route calls S Hurwitz only when its abscissa is below −HURWITZ_TOL
-#: (S = (𝒜∘Ω)/ρ − I − B has O(1) entries; LAPACK's abscissa is accurate to ~1e-14 there,
-#: and a band of 1e-9 keeps a rounding-level "rate" from passing as stability).
-HURWITZ_TOL = 1e-9
+__all__ = ["DEFAULT_SOLVER", "WeightDesign", "GraphDesign", "design_graph", "design_weights",
+           "given_design", "file_order_to_csr", "min_norm",
+           # re-exported from their homes (objectives, certificate, spectra)
+           "OBJECTIVES", "REGISTRY", "Objective", "Certificate", "certify", "spectral_radius",
+           "EIG_CHECK_MAX"]
 
 
-def _abscissa(S: sp.csr_array) -> float | None:
-    """Largest real part of the eigenvalues of S (dense up to EIG_CHECK_MAX, else None)."""
-    if S.shape[0] > EIG_CHECK_MAX:
-        return None
-    return float(np.max(np.linalg.eigvals(S.toarray()).real))
-
-
-# -------------------------------------------------------------- certificate
-@dataclass(frozen=True)
-class Certificate:
-    """Facts about a weight matrix, computed by edopt from the weights themselves.
-
-    ``residual`` is ‖(𝒜∘Ω)v − ρ v‖∞ / ‖ρ v‖∞.  ``irreducible``: the support of 𝒜∘Ω (the
-    edges with ω > 0, exactly: irreducibility is a property of the pattern, so no
-    threshold, however skewed the weights) is strongly connected, so Perron–Frobenius
-    makes ρ a simple eigenvalue with v its unique positive eigenvector (``perron``, when
-    also Ω >= 0 and the residual is small).  ``determined`` compares (sle)'s counts: m
-    equations, |E| unknowns, rank = number of rows with an edge.
-
-    ``abscissa`` is the numerical spectral abscissa of S = (𝒜∘Ω)/ρ − I − B (error
-    dynamics (lame); dense, m <= EIG_CHECK_MAX).  ``reachable``: every agent hears,
-    through the support, from a pinned one.  ``hurwitz`` is decided by
-    ``hurwitz_route``:
-
-    - ``"structural"`` when Ω >= 0 and (sle) holds (residual <= ``residual_tol``): then S
-      is Hurwitz **iff** ``reachable`` (proof in :func:`_certify_edges`), whatever the
-      weights' scale; ``hurwitz_eig`` is the eigenvalue verdict beside it, a cross-check.
-      When not reachable the exact abscissa is 0 and ``rate`` is 0.
-    - ``"eigenvalue"`` otherwise: Hurwitz iff abscissa < −:data:`HURWITZ_TOL`.
-    - None (``hurwitz`` None) when neither applies (no eigen check at this size).
-
-    ``rate`` = K·(−abscissa) when Hurwitz.  For objective ``fastest`` the rate is the
-    design's own certified Collatz–Wielandt value (any m; the dense abscissa, when
-    computed, agrees to ~1e-13), with ``rate_bound``, ``optimality_gap``, ``iterations``
-    and ``optimal`` beside it.
-    """
-
-    m: int
-    edges: int
-    edges_used: int
-    min_weight: float
-    max_weight: float
-    total_weight: float
-    nonnegative: bool
-    residual: float
-    residual_abs: float
-    irreducible: bool
-    perron: bool
-    equations: int
-    unknowns: int
-    rank: int
-    determined: bool
-    remark_predicts_determined: bool
-    reachable: bool
-    abscissa: float | None
-    hurwitz: bool | None
-    rate: float | None
-    eig_rho: float | None = None  # numerical ρ(𝒜∘Ω) (m <= EIG_CHECK_MAX)
-    eig_vector_error: float | None = None  # ‖x/‖x‖∞ − v/‖v‖∞‖∞ for its Perron vector x
-    residual_tol: float = 1e-9
-    hurwitz_route: str | None = None  # "structural", "eigenvalue" or None
-    hurwitz_eig: bool | None = None  # abscissa < −HURWITZ_TOL (the cross-check)
-    # objective ``fastest`` only (see :mod:`edopt.fastest`): an upper bound on the rate of
-    # every feasible design with these bounds, rate_bound − rate, Perron computations,
-    # and whether the gap is within edopt.fastest's GAP_RTOL/GAP_ATOL
-    rate_bound: float | None = None
-    optimality_gap: float | None = None
-    iterations: int | None = None
-    optimal: bool | None = None
-
-    @property
-    def ok(self) -> bool:
-        """All that the Lemma and Theorem TH1 need: Ω >= 0, residual, irreducible, stable."""
-        return bool(self.nonnegative and self.residual <= self.residual_tol and self.perron
-                    and self.reachable and self.hurwitz is not False)
-
-    def to_dict(self) -> dict:
-        d = {k: getattr(self, k) for k in self.__dataclass_fields__}
-        d["ok"] = self.ok
-        return d
-
-
-def certify(A, weights, v, rho: float, pinned, *, K: float = 1.0,
-            residual_tol: float = 1e-9, eig_check: bool = True) -> Certificate:
-    """Certify weights on graph 𝒜 for target v with normalisation ρ and pinned set B.
-
-    Parameters
-    ----------
-    A : sparse or dense (m, m)
-        Binary adjacency (edges i hears j).
-    weights : sparse or dense (m, m)
-        Ω; only its entries on 𝒜's edges matter (𝒜∘Ω).
-    v : (m,)
-        Target Perron vector (Wρ, or the desired UG outputs for R).
-    rho : float
-        The normalisation ρ(𝒜) used by the dynamics (eq. (MC)).
-    pinned : (m,) bool
-        The diagonal of B (or ℋ).
-    K : float
-        Gain 𝒦₁ (or 𝒦₂) for the convergence rate.
-    """
-    A = sp.csr_array(A, dtype=float)
-    A.sum_duplicates()
-    rows, cols = _edges_of(A)
-    Om = sp.csr_array(weights, dtype=float)
-    w = np.asarray(Om[rows, cols]).ravel() if len(rows) else np.zeros(0)
-    return _certify_edges(A.shape[0], rows, cols, w, v, rho, pinned, K=K,
-                          residual_tol=residual_tol, eig_check=eig_check)
-
-
-def _certify_edges(m, rows, cols, w, v, rho, pinned, *, K, residual_tol, eig_check) -> Certificate:
-    """:func:`certify` on an edge list with one weight per edge (the O(|E|) path).
-
-    Notes
-    -----
-    Structural Hurwitz test.  Let N = (𝒜∘Ω)/ρ >= 0 with N v = v, v > 0 (eq. (sle)), and
-    D = diag(v).  Then M = −D⁻¹ S D = I + B − D⁻¹ N D is a Z-matrix whose row sums are
-    (M 1)_i = b_i >= 0: weakly diagonally dominant, strictly exactly in the pinned rows.
-    By Gershgorin every eigenvalue of M has real part >= 0, so abscissa(S) <= 0, and a
-    weakly diagonally dominant Z-matrix is nonsingular iff every row is joined, through
-    its nonzero off-diagonal entries (i hears j), to a strictly dominant row — the weakly
-    chained diagonally dominant matrices (Shivakumar & Chew, Proc. AMS 43 (1974);
-    Azimzadeh & Forsyth, SIAM J. Matrix Anal. Appl. 37 (2016), Thm. 2.7 for L-matrices).
-    A nonsingular WDD Z-matrix with nonnegative diagonal is a nonsingular M-matrix, whose
-    eigenvalues all have positive real part.  Hence S is Hurwitz iff every agent is
-    reached from a pinned agent through the support; otherwise 0 is an eigenvalue (the
-    unreached set U hears only U, and S_UU v_U = 0) and the exact abscissa is 0.  Only
-    N v = v, N >= 0 and v > 0 are used, not irreducibility: the test covers LP designs
-    that drop edges.
-    """
-    v = np.asarray(v, float)
-    pinned = np.asarray(pinned, bool)
-    AO = sp.csr_array((w, (rows, cols)), shape=(m, m))
-    res_vec = AO @ v - rho * v
-    res_abs = float(np.max(np.abs(res_vec), initial=0.0))
-    scale = float(np.max(np.abs(rho * v), initial=0.0)) or 1.0
-    residual = res_abs / scale
-    # the support is the pattern of positive weights: Perron–Frobenius needs nothing more
-    used = w > 0
-    support = sp.csr_array((np.ones(int(used.sum())), (rows[used], cols[used])), shape=(m, m))
-    irreducible = m == 1 or connected_components(support, directed=True, connection="strong")[0] == 1
-    # information flows sender -> receiver: BFS from pinned agents on the transpose graph
-    reach = reached_from(support.T.tocsr(), np.flatnonzero(pinned))
-    reachable = bool(reach.all())
-    rows_with_edge = int(np.count_nonzero(np.bincount(rows, minlength=m)))
-    nonneg = bool(np.all(w >= 0))
-    S = (AO / rho - sp.eye_array(m) - sp.diags_array(pinned.astype(float))).tocsr()
-    absc = _abscissa(S) if eig_check else None
-    hurwitz_eig = None if absc is None else bool(absc < -HURWITZ_TOL)
-    if nonneg and bool(np.all(v > 0)) and residual <= residual_tol:
-        route, hurwitz = "structural", reachable
-    elif absc is not None:
-        route, hurwitz = "eigenvalue", hurwitz_eig
-    else:
-        route, hurwitz = None, None
-    if hurwitz is None:
-        rate = None
-    elif route == "structural" and not hurwitz:
-        rate = 0.0  # the exact abscissa is 0 (see Notes), whatever rounding says
-    else:
-        rate = None if absc is None else float(K * -absc)
-    eig_rho = eig_err = None
-    if eig_check and m <= EIG_CHECK_MAX and len(w):
-        ev, V = np.linalg.eig(AO.toarray())
-        k = int(np.argmax(ev.real))
-        x = V[:, k].real
-        x = x / x[np.argmax(np.abs(x))]
-        eig_rho = float(ev[k].real)
-        eig_err = float(np.max(np.abs(x - v / v[np.argmax(np.abs(v))])))
-    return Certificate(
-        m=m, edges=len(rows), edges_used=int(used.sum()),
-        min_weight=float(w.min()) if len(w) else 0.0,
-        max_weight=float(w.max()) if len(w) else 0.0, total_weight=float(w.sum()),
-        nonnegative=nonneg, residual=residual, residual_abs=res_abs,
-        irreducible=bool(irreducible), perron=bool(irreducible and nonneg and residual <= residual_tol),
-        equations=m, unknowns=len(rows), rank=rows_with_edge,
-        determined=bool(rows_with_edge == m == len(rows)),
-        remark_predicts_determined=bool(len(np.unique(v)) == m),
-        reachable=reachable, abscissa=absc, hurwitz=hurwitz, rate=rate,
-        eig_rho=eig_rho, eig_vector_error=eig_err, residual_tol=residual_tol,
-        hurwitz_route=route, hurwitz_eig=hurwitz_eig)
-
-
-def _edges_of(A: sp.csr_array) -> tuple[np.ndarray, np.ndarray]:
-    A = sp.csr_array(A)
-    rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
-    keep = A.data != 0
-    return rows[keep].astype(np.int64), A.indices[keep].astype(np.int64)
-
-
-# ---------------------------------------------------------------- the design
 @dataclass(frozen=True, eq=False)
 class GraphDesign:
     """Weights designed on one graph: Ω (csr, 𝒜's pattern), its target, ρ, certificate."""
@@ -319,111 +129,12 @@ def min_norm(A, v, rho: float) -> sp.csr_array:
     entry point.  For timing against :func:`edopt.lemma.min_norm_pinv`.
     """
     A = sp.csr_array(A, dtype=float)
-    rows, cols = _edges_of(A)
+    rows, cols = edges_of(A)
     v = np.asarray(v, float)
     w = min_norm_edges(rows, A.shape[0], v[cols], rho * v)
     return sp.csr_array((w, (rows, cols)), shape=A.shape)
 
 
-# ------------------------------------------------------------ the objectives
-@dataclass(frozen=True)
-class Objective:
-    """One weight-design objective: a registry entry of :data:`REGISTRY`.
-
-    ``closed_form(rp)`` returns one weight per edge (CSR order) for a
-    :class:`~edopt.rows.RowProblem`, or a result with ``weights`` and
-    ``certificate_fields()`` (``fastest``).  ``cvxpy_form(w, rp)`` returns (cvxpy
-    objective, extra constraints) for the variable w of per-edge weights, posed with (sle)
-    and the bounds; None when the objective is not a convex program.  ``needs_f``: the
-    ``lp`` cost vector is required; ``needs_lo``: lo > 0 is required (defaulted when not
-    given, and the design states it).
-    """
-
-    name: str
-    kind: str  # "QP", "LP" or "spectral"
-    description: str
-    closed_form: Callable
-    cvxpy_form: Callable | None = None
-    needs_f: bool = False
-    needs_lo: bool = False
-
-
-def _zeros(rp):
-    return np.zeros(len(rp.rows))
-
-
-def _cf_min_norm(rp):
-    if not rp.bounded:
-        return min_norm_edges(rp.rows, rp.m, rp.v_cols, rp.c)
-    return waterfill(rp.rows, rp.m, _zeros(rp), rp.v_cols, rp.v_cols, rp.c, rp.lo, rp.hi)
-
-
-def _cf_prior(rp):
-    return waterfill(rp.rows, rp.m, rp.w0, rp.v_cols, rp.v_cols, rp.c, rp.lo, rp.hi)
-
-
-def _cf_uniform(rp):
-    return waterfill(rp.rows, rp.m, _zeros(rp), np.ones(len(rp.rows)), rp.v_cols, rp.c,
-                     rp.lo, rp.hi)
-
-
-def _cf_lp(rp):
-    f = np.ones(len(rp.rows)) if rp.f is None else rp.f
-    return knapsack(rp.rows, rp.m, f, rp.v_cols, rp.c, rp.lo, rp.hi)
-
-
-def _cf_fastest(rp):
-    from .fastest import fastest
-    return fastest(rp)
-
-
-def _cp_min_norm(w, rp):
-    import cvxpy as cp
-    return cp.Minimize(cp.sum_squares(w)), []
-
-
-def _cp_prior(w, rp):
-    import cvxpy as cp
-    return cp.Minimize(cp.sum_squares(w - rp.w0)), []
-
-
-def _cp_lp(w, rp):
-    import cvxpy as cp
-    return cp.Minimize((np.ones(len(rp.rows)) if rp.f is None else rp.f) @ w), []
-
-
-def _cp_min_max(w, rp):
-    import cvxpy as cp
-    t = cp.Variable()
-    return cp.Minimize(t), [w <= t]
-
-
-def _cp_max_min(w, rp):
-    import cvxpy as cp
-    s = cp.Variable()
-    return cp.Maximize(s), [w >= s]
-
-
-#: Every objective, name -> :class:`Objective`.  A new objective is one entry here (and
-#: its tests); :data:`OBJECTIVES`, the CLI's choices and the cvxpy route follow from it.
-REGISTRY: dict[str, Objective] = {o.name: o for o in (
-    Objective("min-norm", "QP", "least squares ‖ω‖² (eq. (opti1)); = M̂⁺ρv (eq. (Wm))",
-              _cf_min_norm, _cp_min_norm),
-    Objective("lp", "LP", "min fᵀω, f from the file (eq. (opti))", _cf_lp, _cp_lp, needs_f=True),
-    Objective("min-total", "LP", "min Σω (eq. (opti) with f = 1)", _cf_lp, _cp_lp),
-    Objective("min-max", "LP", "min max ω (the uniform row attains it)", _cf_uniform,
-              _cp_min_max),
-    Objective("prior", "QP", "least change from ω⁰ (default all ones: the unweighted graph)",
-              _cf_prior, _cp_prior),
-    Objective("max-min", "LP", "max min ω (the uniform row attains it)", _cf_uniform,
-              _cp_max_min),
-    Objective("fastest", "spectral",
-              "max rate K·(−abscissa) of (𝒜∘Ω)/ρ − I − B: selective greedy with a "
-              "Collatz–Wielandt optimality bound (needs lo > 0)", _cf_fastest, None,
-              needs_lo=True),
-)}
-#: The convex objectives (those with a cvxpy form), name -> "LP" or "QP", as before.
-OBJECTIVES: dict[str, str] = {n: o.kind for n, o in REGISTRY.items() if o.cvxpy_form is not None}
 #: The cvxpy solver used when none is named.
 DEFAULT_SOLVER = "CLARABEL"
 
@@ -442,14 +153,54 @@ def design_graph(A, v, *, rho: float | None = None, objective: str = "min-norm",
     rho : ρ(𝒜); computed by :func:`spectral_radius` when None.
     objective : a name in :data:`REGISTRY`.
     lo, hi : per-edge bounds (lo defaults to 0: Ω >= 0 is always enforced; for
-        ``fastest`` lo must be > 0 and defaults to :func:`edopt.fastest.default_lo`).
+        ``fastest`` lo must be > 0 and defaults to :func:`edopt.design.fastest.default_lo`).
     f : cost per edge for ``lp`` (edge order: row-major, as ``A``'s CSR pattern).
     prior : (m, m) or per-edge weights for ``prior`` (default all ones).
     method : ``closed-form`` (default, O(|E|)) or ``cvxpy`` (convex objectives only).
     solver : cvxpy solver for ``method="cvxpy"`` (default :data:`DEFAULT_SOLVER`).
     pinned : (m,) bool pinned set for the certificate (default: agent 0).
     K : the gain for the rate (and the ``fastest`` objective).
+
+    Notes
+    -----
+    The steps: the objective and method (:func:`_entry`), the graph and target
+    (:func:`_check_graph`), the bounds (:func:`_bounds`, :func:`_row_bounds`), the
+    objective's data f and ω⁰ (:func:`_costs`), the solve (:func:`_solve`) and the
+    certificate (:func:`_certificate`).
     """
+    entry = _entry(objective, method)
+    A = sp.csr_array(A, dtype=float)
+    A.sum_duplicates()
+    A.sort_indices()
+    m = A.shape[0]
+    v = np.asarray(v, float)
+    names = names if names is not None else _IndexNames()
+    _check_graph(A, v, names, what)
+    hi_ = np.inf if hi is None else float(hi)
+    _check_lo(entry, objective, lo)
+    if rho is None:
+        rho = spectral_radius(A)[0]
+    rows, cols = edges_of(A)
+    if pinned is None:
+        pinned = np.zeros(m, bool)
+        pinned[0] = True
+    pinned = np.asarray(pinned, bool)
+    lo_, notes = _bounds(entry, objective, lo, hi_, (rows, cols, m, v, float(rho)), what)
+    _row_bounds(rows, m, lo_, hi_, v[cols], rho * v, names, what)
+    f, w0 = _costs(entry, objective, f, prior, rows, cols)
+    rp = RowProblem(rows, cols, m, v, float(rho), lo_, hi_, f=f, w0=w0, pinned=pinned,
+                    K=float(K))
+    t0 = time.perf_counter()
+    w, status, used, info = _solve(entry, rp, method, solver)
+    dt = time.perf_counter() - t0
+    Om = sp.csr_array((w, (rows, cols)), shape=(m, m))
+    cert = _certificate(rp, w, info, eig_check)
+    return GraphDesign(objective, used, Om, v, float(rho), cert, dt, status, lo=lo_, hi=hi_,
+                       notes=notes, info=info)
+
+
+def _entry(objective: str, method: str) -> Objective:
+    """The registry entry of ``objective``, checked against ``method``."""
     entry = REGISTRY.get(objective)
     if entry is None:
         raise OptionError(f"--objective: unknown objective {objective!r}; "
@@ -459,40 +210,40 @@ def design_graph(A, v, *, rho: float | None = None, objective: str = "min-norm",
     if method == "cvxpy" and entry.cvxpy_form is None:
         raise OptionError(f"--method cvxpy: objective {objective!r} is not a convex program "
                           f"({entry.kind}) and has no cvxpy form; use --method closed-form")
-    A = sp.csr_array(A, dtype=float)
-    A.sum_duplicates()
-    A.sort_indices()
-    m = A.shape[0]
-    v = np.asarray(v, float)
-    names = names if names is not None else _IndexNames()
-    _check_graph(A, v, names, what)
-    hi_ = np.inf if hi is None else float(hi)
+    return entry
+
+
+def _check_lo(entry: Objective, objective: str, lo) -> None:
+    """A given lo: >= 0 always, > 0 for an objective that needs it."""
     if lo is not None and float(lo) < 0:
         raise OptionError(f"--lo: must be >= 0 (the Lemma needs Ω >= 0), found {float(lo)!r}")
     if lo is not None and entry.needs_lo and not float(lo) > 0:
         raise OptionError(f"--lo: objective {objective!r} needs lo > 0, found {float(lo)!r} "
                           "(a row vertex with ω = 0 can break strong connectivity); omit "
                           "--lo for the default")
-    if rho is None:
-        rho = spectral_radius(A)[0]
-    rows, cols = _edges_of(A)
-    if pinned is None:
-        pinned = np.zeros(m, bool)
-        pinned[0] = True
-    pinned = np.asarray(pinned, bool)
+
+
+def _bounds(entry: Objective, objective: str, lo, hi_: float, graph: tuple, what: str):
+    """lo in force (defaulted for an objective that needs lo > 0) and the notes saying so.
+
+    ``graph`` is (rows, cols, m, v, ρ): the row problem with lo = 0 that
+    :func:`edopt.design.fastest.default_lo` reads.
+    """
     notes: tuple[str, ...] = ()
     if lo is None and entry.needs_lo:
         from .fastest import LO_FRACTION, default_lo
-        lo_ = default_lo(RowProblem(rows, cols, m, v, float(rho), 0.0, hi_))
+        lo_ = default_lo(RowProblem(*graph, 0.0, hi_))
         notes = (f"{what}: lo defaulted to {lo_:.6g} = {LO_FRACTION} × min_i ρ·v_i/Σ_(j∈N_i) v_j "
                  f"(objective {objective!r} needs lo > 0)",)
     else:
         lo_ = 0.0 if lo is None else float(lo)
     if hi_ < lo_:
         raise OptionError(f"--hi {hi_!r} < --lo {lo_!r}")
-    v_cols = v[cols]
-    c = rho * v
-    _row_bounds(rows, m, lo_, hi_, v_cols, c, names, what)
+    return lo_, notes
+
+
+def _costs(entry: Objective, objective: str, f, prior, rows, cols):
+    """The objective's per-edge data in CSR order: the cost f (``lp``) and the prior ω⁰."""
     if f is not None:
         f = np.asarray(f, float)
         if f.shape != (len(rows),):
@@ -508,33 +259,31 @@ def design_graph(A, v, *, rho: float | None = None, objective: str = "min-norm",
             w0 = pr[rows, cols] if pr.ndim == 2 else pr
             if w0.shape != (len(rows),):
                 raise OptionError(f"prior: expected (m, m) or one weight per edge, found {pr.shape}")
-    rp = RowProblem(rows, cols, m, v, float(rho), lo_, hi_, f=f, w0=w0, pinned=pinned,
-                    K=float(K))
-    t0 = time.perf_counter()
-    status = "optimal"
-    info = None
-    if method == "closed-form":
-        used = "closed-form"
-        out = entry.closed_form(rp)
-        if isinstance(out, np.ndarray):
-            w = out
-        else:
-            info, w = out, out.weights
-    else:
-        w, status, used = _cvxpy_design(entry, rp, solver)
-    dt = time.perf_counter() - t0
-    Om = sp.csr_array((w, (rows, cols)), shape=(m, m))
-    cert = _certify_edges(m, rows, cols, w, v, rho, pinned, K=K, residual_tol=1e-9,
-                          eig_check=eig_check)
+    return f, w0
+
+
+def _solve(entry: Objective, rp: RowProblem, method: str, solver):
+    """(weights per edge, status, method used, the objective's own result or None)."""
+    if method != "closed-form":
+        return (*_cvxpy_design(entry, rp, solver), None)
+    out = entry.closed_form(rp)
+    if isinstance(out, np.ndarray):
+        return out, "optimal", "closed-form", None
+    return out.weights, "optimal", "closed-form", out
+
+
+def _certificate(rp: RowProblem, w, info, eig_check: bool) -> Certificate:
+    """The certificate of the designed edges, with the objective's own facts (``fastest``)."""
+    cert = certify_edges(rp.m, rp.rows, rp.cols, w, rp.v, rp.rho, rp.pinned, K=rp.K,
+                         residual_tol=1e-9, eig_check=eig_check)
     if info is not None:
         extra = info.certificate_fields()
         if cert.hurwitz is False:
             extra.pop("rate")  # structurally not Hurwitz: the exact rate is 0
         elif cert.abscissa is None:
-            extra["abscissa"] = -extra["rate"] / K
+            extra["abscissa"] = -extra["rate"] / rp.K
         cert = replace(cert, **extra)
-    return GraphDesign(objective, used, Om, v, float(rho), cert, dt, status, lo=lo_, hi=hi_,
-                       notes=notes, info=info)
+    return cert
 
 
 def _cvxpy_solver(solver: str | None) -> str:
@@ -662,13 +411,22 @@ def file_order_to_csr(problem: Problem, f) -> np.ndarray:
     return f[np.argsort(e[:, 0] * problem.m + e[:, 1], kind="stable")]
 
 
+def given_design(A, W, v, rho: float, pinned, *, K: float = 1.0,
+                 eig_check: bool = True) -> GraphDesign:
+    """Explicit weights W on graph A: certified against target v, not designed.
+
+    ``rho`` is the normalisation ρ of the graph in force (eq. (MC)), as for explicit
+    matrices at t = 0.
+    """
+    Wm = sp.csr_array(np.asarray(W, float))
+    return GraphDesign("explicit", "given", Wm, np.asarray(v, float), rho,
+                       certify(A, Wm, v, rho, pinned, K=K, eig_check=eig_check), 0.0)
+
+
 def _given_or_designed(A, v, given, objective, lo, hi, f, prior, method, solver, names, pinned,
                        K, what, eig_check) -> GraphDesign:
     if given is None:
         return design_graph(A, v, objective=objective, lo=lo, hi=hi, f=f, prior=prior,
                             method=method, solver=solver, names=names, pinned=pinned, K=K,
                             what=what, eig_check=eig_check)
-    rho = spectral_radius(A)[0]
-    W = sp.csr_array(np.asarray(given, float))
-    return GraphDesign("explicit", "given", W, np.asarray(v, float), rho,
-                       certify(A, W, v, rho, pinned, K=K, eig_check=eig_check), 0.0)
+    return given_design(A, given, v, spectral_radius(A)[0], pinned, K=K, eig_check=eig_check)

@@ -1,0 +1,153 @@
+"""The weight-design objectives: one registry, :data:`REGISTRY` (name → :class:`Objective`).
+
+Each entry holds the objective's kind (``LP``, ``QP`` or ``spectral``), a description, its
+closed form on the rows of eq. (sle) (the ``_cf_*`` functions, kernels of
+:mod:`edopt.design.rows`) and, for a convex program, its cvxpy form (the ``_cp_*``
+functions, posed with (sle) and the bounds by :func:`edopt.design.weights.design_graph`).
+A new objective is one entry here (and its tests); :data:`OBJECTIVES`, the CLI's choices and
+the cvxpy route follow from it.
+
+**One source of truth for the names.**  The names are
+:data:`edopt.model.problem.OBJECTIVE_NAMES`: the model (a lower stage, which cannot import
+this one) validates ``[weights] objective`` against them.  This registry is checked
+against that tuple when it is imported (:func:`check_registry`): a registry entry the
+model does not name, or a name without an entry, fails at import with both lists.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..model.problem import OBJECTIVE_NAMES
+from .rows import knapsack, min_norm_edges, waterfill
+
+__all__ = ["Objective", "REGISTRY", "OBJECTIVES", "check_registry"]
+
+
+def check_registry(registry: Mapping, names: Iterable[str], *, what: str, source: str) -> None:
+    """Raise RuntimeError unless ``registry``'s keys are exactly ``names``.
+
+    Parameters
+    ----------
+    registry : mapping
+        A design registry (name → entry).
+    names : iterable of str
+        The names the model validates input against (a lower stage's tuple).
+    what, source : str
+        What the names are (``"objective"``) and where ``names`` lives, for the message.
+    """
+    names = tuple(names)
+    extra = [k for k in registry if k not in names]
+    missing = [n for n in names if n not in registry]
+    if extra or missing:
+        parts = []
+        if extra:
+            parts.append(f"registered but not in {source}: {', '.join(map(repr, extra))}")
+        if missing:
+            parts.append(f"in {source} but not registered: {', '.join(map(repr, missing))}")
+        raise RuntimeError(f"the {what} registry and {source} differ ("
+                          + "; ".join(parts) + f"); add the {what} to both")
+
+
+@dataclass(frozen=True)
+class Objective:
+    """One weight-design objective: a registry entry of :data:`REGISTRY`.
+
+    ``closed_form(rp)`` returns one weight per edge (CSR order) for a
+    :class:`~edopt.design.rows.RowProblem`, or a result with ``weights`` and
+    ``certificate_fields()`` (``fastest``).  ``cvxpy_form(w, rp)`` returns (cvxpy
+    objective, extra constraints) for the variable w of per-edge weights, posed with (sle)
+    and the bounds; None when the objective is not a convex program.  ``needs_f``: the
+    ``lp`` cost vector is required; ``needs_lo``: lo > 0 is required (defaulted when not
+    given, and the design states it).
+    """
+
+    name: str
+    kind: str  # "QP", "LP" or "spectral"
+    description: str
+    closed_form: Callable
+    cvxpy_form: Callable | None = None
+    needs_f: bool = False
+    needs_lo: bool = False
+
+
+def _zeros(rp):
+    return np.zeros(len(rp.rows))
+
+
+def _cf_min_norm(rp):
+    if not rp.bounded:
+        return min_norm_edges(rp.rows, rp.m, rp.v_cols, rp.c)
+    return waterfill(rp.rows, rp.m, _zeros(rp), rp.v_cols, rp.v_cols, rp.c, rp.lo, rp.hi)
+
+
+def _cf_prior(rp):
+    return waterfill(rp.rows, rp.m, rp.w0, rp.v_cols, rp.v_cols, rp.c, rp.lo, rp.hi)
+
+
+def _cf_uniform(rp):
+    return waterfill(rp.rows, rp.m, _zeros(rp), np.ones(len(rp.rows)), rp.v_cols, rp.c,
+                     rp.lo, rp.hi)
+
+
+def _cf_lp(rp):
+    f = np.ones(len(rp.rows)) if rp.f is None else rp.f
+    return knapsack(rp.rows, rp.m, f, rp.v_cols, rp.c, rp.lo, rp.hi)
+
+
+def _cf_fastest(rp):
+    from .fastest import fastest
+    return fastest(rp)
+
+
+def _cp_min_norm(w, rp):
+    import cvxpy as cp
+    return cp.Minimize(cp.sum_squares(w)), []
+
+
+def _cp_prior(w, rp):
+    import cvxpy as cp
+    return cp.Minimize(cp.sum_squares(w - rp.w0)), []
+
+
+def _cp_lp(w, rp):
+    import cvxpy as cp
+    return cp.Minimize((np.ones(len(rp.rows)) if rp.f is None else rp.f) @ w), []
+
+
+def _cp_min_max(w, rp):
+    import cvxpy as cp
+    t = cp.Variable()
+    return cp.Minimize(t), [w <= t]
+
+
+def _cp_max_min(w, rp):
+    import cvxpy as cp
+    s = cp.Variable()
+    return cp.Maximize(s), [w >= s]
+
+
+#: Every objective, name -> :class:`Objective`.  A new objective is one entry here (and
+#: its tests); :data:`OBJECTIVES`, the CLI's choices and the cvxpy route follow from it.
+REGISTRY: dict[str, Objective] = {o.name: o for o in (
+    Objective("min-norm", "QP", "least squares ‖ω‖² (eq. (opti1)); = M̂⁺ρv (eq. (Wm))",
+              _cf_min_norm, _cp_min_norm),
+    Objective("lp", "LP", "min fᵀω, f from the file (eq. (opti))", _cf_lp, _cp_lp, needs_f=True),
+    Objective("min-total", "LP", "min Σω (eq. (opti) with f = 1)", _cf_lp, _cp_lp),
+    Objective("min-max", "LP", "min max ω (the uniform row attains it)", _cf_uniform,
+              _cp_min_max),
+    Objective("prior", "QP", "least change from ω⁰ (default all ones: the unweighted graph)",
+              _cf_prior, _cp_prior),
+    Objective("max-min", "LP", "max min ω (the uniform row attains it)", _cf_uniform,
+              _cp_max_min),
+    Objective("fastest", "spectral",
+              "max rate K·(−abscissa) of (𝒜∘Ω)/ρ − I − B: selective greedy with a "
+              "Collatz–Wielandt optimality bound (needs lo > 0)", _cf_fastest, None,
+              needs_lo=True),
+)}
+#: The convex objectives (those with a cvxpy form), name -> "LP" or "QP", as before.
+OBJECTIVES: dict[str, str] = {n: o.kind for n, o in REGISTRY.items() if o.cvxpy_form is not None}
+check_registry(REGISTRY, OBJECTIVE_NAMES, what="objective",
+               source="edopt.model.problem.OBJECTIVE_NAMES")
