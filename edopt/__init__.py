@@ -26,7 +26,7 @@ _API = {
     "kkt_residuals": "optimum.centralized",
     "Certificate": "design.certificate", "WeightDesign": "design.weights", "design_weights": "design.weights",
     "design_graph": "design.weights", "certify": "design.certificate", "spectral_radius": "design.spectra",
-    "Plan": "design.plan", "SegmentPlan": "design.plan", "Decision": "design.plan", "plan": "design.plan",
+    "Plan": "design.plan", "SegmentPlan": "design.plan", "Decision": "design.events", "plan": "design.plan",
     "Trajectory": "run.simulate", "simulate": "run.simulate", "simulate_sampled": "run.sampled",
     "run_agents": "run.agents.run",
     "Verification": "verify.verification", "margins": "verify.margins",

@@ -1,5 +1,6 @@
 """The Plan stage: decided once, read by every later stage, never redone downstream."""
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -62,6 +63,7 @@ def test_nothing_downstream_resolves_or_redesigns(monkeypatch):
     """simulate and verify read the plan: with the solver and the design disabled after
     the plan is built, the whole walk still runs."""
     import edopt.optimum.centralized as c
+    import edopt.design.events as events_mod
     import edopt.design.plan as plan_mod
     import edopt.design.weights as w
 
@@ -72,8 +74,8 @@ def test_nothing_downstream_resolves_or_redesigns(monkeypatch):
         raise AssertionError("called after the plan")
     for mod, names in ((c, ("solve_centralized", "analytic_optimum")),
                        (w, ("design_weights", "design_graph", "certify")),
-                       (plan_mod, ("solve_centralized", "design_weights", "certify",
-                                   "analytic_optimum"))):
+                       (events_mod, ("design_weights", "design_graph", "given_design", "certify")),
+                       (plan_mod, ("solve_centralized", "certify", "analytic_optimum"))):
         for nm in names:
             monkeypatch.setattr(mod, nm, boom)
     tr = simulate(p, pl)
@@ -145,3 +147,51 @@ def test_verify_refuses_a_trajectory_of_another_plan():
         verify(b, simulate(p, a))
     bare = plan(p, ground_truth=False)
     assert verify(with_ground_truth(bare), simulate(p, bare)).passed  # the same weights
+
+
+# ------------------------------------------------------------ the weight-rule registry
+def test_a_new_weight_rule_is_one_registry_entry(monkeypatch, write):
+    """A toy rule registered once (and named in the model's tuple, which validates events)
+    is the one plan() uses for an event naming it; its weights are certified as any."""
+    import sys
+
+    import edopt.design.events as events
+    from edopt.design.events import Decision, RuleResult
+
+    seen = []
+
+    def toy(ctx):
+        seen.append(ctx.segment.index)
+        om = replace(ctx.omega, weights=2 * ctx.omega.weights)  # (sle) fails by a factor 2
+        return RuleResult(om, ctx.R, (Decision("omega", "doubled", "toy rule"),
+                                      Decision("R", "kept", "toy rule")), ("toy warning",))
+
+    for mod in [m for n, m in sys.modules.items() if n.startswith("edopt.model")]:
+        if "toy" not in getattr(mod, "WEIGHT_RULES", ("toy",)):
+            monkeypatch.setattr(mod, "WEIGHT_RULES", mod.WEIGHT_RULES + ("toy",))
+    monkeypatch.setitem(events.RULES, "toy", toy)
+    text = (PAPER / "case2.toml").read_text()
+    p = load_problem(write(text.replace('weights = "fixed"', 'weights = "toy"', 1)))
+    pl = plan(p, ground_truth=False)
+    assert seen == [1] and pl.segments[2].segment.weights == "fixed"
+    s0, s1 = pl.segments[0], pl.segments[1]
+    assert [(d.action, d.reason) for d in s1.decisions] == [("doubled", "toy rule"), ("kept", "toy rule")]
+    np.testing.assert_allclose(s1.omega.weights.toarray(), 2 * s0.omega.weights.toarray(), rtol=0, atol=0)
+    assert s1.R is s0.R and not s1.cert_omega.ok and "toy warning" in pl.warnings
+    assert pl.segments[2].omega is s1.omega  # `fixed` keeps what the toy rule left
+
+
+def test_weight_rule_names_have_one_source():
+    """The model's WEIGHT_RULES are the names; the rule registry is checked against them
+    when it is imported, so a name without a rule fails there, named."""
+    import subprocess
+    import sys
+
+    from edopt.design.events import RULES
+    from edopt.model.problem import WEIGHT_RULES
+    assert tuple(RULES) == WEIGHT_RULES
+    code = ("import edopt.model.problem as m; m.WEIGHT_RULES += ('toy',); "
+            "import edopt.design.events")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode != 0
+    assert "in edopt.model.problem.WEIGHT_RULES but not registered: 'toy'" in r.stderr, r.stderr

@@ -40,13 +40,13 @@ def test_campaign_catches_a_wrong_ground_truth(monkeypatch):
 def test_campaign_catches_a_wrong_certificate(monkeypatch):
     from dataclasses import replace
 
-    import edopt.design.plan as plan_mod
-    real = plan_mod.design_weights
+    import edopt.design.events as events_mod
+    real = events_mod.design_weights
 
     def lying(*a, **k):
         d = real(*a, **k)
         bad = replace(d.omega.certificate, reachable=not d.omega.certificate.reachable)
         return replace(d, omega=replace(d.omega, certificate=bad))
-    monkeypatch.setattr(plan_mod, "design_weights", lying)
+    monkeypatch.setattr(events_mod, "design_weights", lying)
     res = campaign(3, seed=3)
     assert any(f.kind == "certificate" and "networkx says" in f.message for f in res.failures)

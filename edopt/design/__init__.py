@@ -10,7 +10,7 @@ from ..util.lazy import lazy_exports
 _API = {
     'Plan': 'plan',
     'SegmentPlan': 'plan',
-    'Decision': 'plan',
+    'Decision': 'events',
     'design_weights': 'weights',
     'design_graph': 'weights',
     'certify': 'certificate',

@@ -37,15 +37,16 @@ __all__ = [
     "OBJECTIVE_NAMES",
 ]
 
-#: How communication weights follow an event.
+#: How communication weights follow an event: the names (edopt.design.events.RULES holds
+#: the rules and is checked against this tuple when it is imported).
 WEIGHT_RULES = ("fixed", "redesign", "explicit", "renormalize", "local")
 #: The two graphs a link event may name: 𝒜 (``flexible_edges``, subgrid names) and G
 #: (``ug_edges``, UG names).
 LINK_GRAPHS = ("flexible", "ug")
 #: Tolerance on each row sum of W (= 1).
 W_ROW_TOL = 1e-9
-#: Names of the weight-design objectives (edopt.weights.REGISTRY holds their forms; a
-#: test keeps the two in step, so problem.py need not import the design code).
+#: Names of the weight-design objectives, the one list (edopt.design.objectives.REGISTRY
+#: holds their forms and is checked against it when imported; problem.py imports no design).
 OBJECTIVE_NAMES = ("min-norm", "lp", "min-total", "min-max", "prior", "max-min", "fastest")
 
 

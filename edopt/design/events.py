@@ -1,0 +1,403 @@
+"""The event weight rules: how Ω and R follow an event, one registry :data:`RULES`.
+
+A rule is one entry, name → function: it takes the segment's :class:`RuleContext` (the
+problem, the segment, the graphs in force now and before, the weights in force, each
+edge's remembered weight) and returns a :class:`RuleResult` (the new Ω and R designs, a
+:class:`Decision` with its reason for each, and warnings).  :func:`edopt.design.plan.plan`
+looks the rule up by the event's name (:func:`rule_for`); the first segment's weights come
+from :func:`initial`.
+
+**One source of truth for the names.**  The names are
+:data:`edopt.model.problem.WEIGHT_RULES`: the model (a lower stage, which cannot import this
+one) validates ``[[event]] weights`` against them.  :data:`RULES` is checked against that
+tuple when this module is imported (:func:`edopt.design.objectives.check_registry`): a rule
+the model does not name, or a name without a rule, fails at import with both lists.
+
+Weight rules at an event (``Event.weights``):
+
+- ``fixed``: Ω and R stay as they were (the paper's Cases 2 and 3);
+- ``redesign``: Ω and R are designed anew for the segment's targets; when a UG's target
+  Wᵀ P_M* is <= 0 the Lemma cannot give R (a Perron vector is positive), so Ω is
+  redesigned and R is *kept*, a recorded decision with its reason and a warning;
+- ``explicit``: the matrices given with the event (a missing one is kept), normalised by
+  ρ of the graph in force, as explicit matrices at t = 0 are.
+
+Link failures and repairs (``Event.link_down``/``link_up``; the graph in force is
+:meth:`Problem.adjacency`).  Each edge remembers the last weight it had while up
+(:func:`remember`); the rules then read:
+
+- ``fixed``: the weights in force stay, a failed edge's weight simply disappears (a
+  repaired edge gets its remembered weight back); no row is re-solved, so (sle) fails in
+  every row that lost an in-edge;
+- ``renormalize``: each receiver whose in-edges changed rescales its weights in force to
+  keep its row sum (what general-purpose consensus libraries do).  That keeps Σ_j ω_ij,
+  not Σ_j ω_ij v_j = c v_i, so (sle) generally fails;
+- ``local``: each receiver whose in-edges changed re-solves its own row of eq. (sle),
+  Σ_{j∈N_i'} ω_ij v_j = c v_i, on its remaining in-neighbours' targets only, by the
+  min-norm row (eq. (opti1) by rows; the design's bounds lo/hi by water-filling,
+  :func:`edopt.design.rows.waterfill`).  The constant c stays the design's ρ
+  (GraphDesign.rho), *not* ρ of the reduced graph: the dynamics normalise by the weights'
+  own rho (eq. (MC)), so (𝒜'∘Ω')v = c v keeps v an eigenvector of (𝒜'∘Ω')/c with
+  eigenvalue 1 and the consensus values W_jρ unchanged, with no central redesign.  The
+  other rows are kept (as ``fixed``), so with new prices as well they fail;
+- ``redesign``: central, on the graph in force (its ρ is that graph's).
+
+A receiver with no in-edge left, or a graph in force that is no longer strongly
+connected, has no solution of (sle) with v > 0: with ``redesign`` that is a validation
+error (:meth:`Problem.diagnose`); with the other rules the plan warns, the weights'
+certificate fails, and verification reports the segment unreachable (VF09/VF10).
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..errors import OptionError
+from ..model.problem import WEIGHT_RULES, Problem, Segment
+from .certificate import certify
+from .objectives import check_registry
+from .rows import edges_of, waterfill
+from .spectra import spectral_radius
+from .weights import GraphDesign, design_graph, design_weights, file_order_to_csr, given_design
+
+__all__ = ["Decision", "RuleContext", "RuleResult", "RULES", "rule_for", "initial", "remember"]
+
+
+@dataclass(frozen=True)
+class Decision:
+    """A choice the plan made for one graph (``omega`` or ``R``) at a segment's start.
+
+    ``action`` is ``designed``, ``kept``, ``given`` (explicit matrices) or ``initial``;
+    ``reason`` says why, in one sentence.
+    """
+
+    graph: str
+    action: str
+    reason: str
+
+    def to_dict(self) -> dict:
+        return {"graph": self.graph, "action": self.action, "reason": self.reason}
+
+
+@dataclass(frozen=True, eq=False)
+class RuleContext:
+    """What a weight rule may read at a segment's start.
+
+    Attributes
+    ----------
+    problem : Problem
+    segment : Segment
+        The segment starting at the event (its rule is ``segment.weights``).
+    objective : str
+        The design objective for a redesign.
+    eig_check : bool
+        Whether Ω's certificates run the dense eigen checks (R's always do).
+    ug_target : (mu,)
+        The UG targets Wᵀ P_M* of the segment's reachable point (R's Perron vector).
+    A, G : csr_array
+        The graphs in force in this segment; ``A_prev``, ``G_prev`` those of the one before.
+    omega, R : GraphDesign or None
+        The weights in force before the event (None for the first segment).
+    mem_omega, mem_R : csr_array or None
+        Each edge's last weight while up (None for the first segment).
+    """
+
+    problem: Problem
+    segment: Segment
+    objective: str
+    eig_check: bool
+    ug_target: np.ndarray
+    A: sp.csr_array
+    G: sp.csr_array
+    A_prev: sp.csr_array
+    G_prev: sp.csr_array
+    omega: GraphDesign | None = None
+    R: GraphDesign | None = None
+    mem_omega: sp.csr_array | None = None
+    mem_R: sp.csr_array | None = None
+
+    def stamp(self, message: str) -> str:
+        """A warning prefixed with the segment's start time, as the plan records them."""
+        return f"t = {self.segment.t_start:g} s: {message}"
+
+
+@dataclass(frozen=True, eq=False)
+class RuleResult:
+    """What a weight rule decided: Ω and R in force from the event on, the decisions with
+    their reasons, and the warnings (already stamped with the segment's time)."""
+
+    omega: GraphDesign
+    R: GraphDesign
+    decisions: tuple[Decision, ...]
+    warnings: tuple[str, ...] = ()
+
+
+# ------------------------------------------------------------------ the first segment
+def initial(ctx: RuleContext) -> RuleResult:
+    """The first segment: the weights given in the file, or designed by the objective."""
+    d = design_weights(ctx.problem, t=0.0, objective=ctx.objective, eig_check=ctx.eig_check,
+                       ug_target=ctx.ug_target)
+    decisions = tuple(Decision(g, "given" if gd.method == "given" else "designed",
+                               "the initial weights" + (" given in the file" if gd.method == "given"
+                                                        else f" ({gd.objective})"))
+                      for g, gd in (("omega", d.omega), ("R", d.R)))
+    return RuleResult(d.omega, d.R, decisions)
+
+
+# ------------------------------------------------------------------ fixed | renormalize | local
+def remember(mem: sp.csr_array, adj: sp.csr_array, weights) -> sp.csr_array:
+    """Each edge's last weight while up: the weights in force on the edges in force, the
+    remembered ones on the edges that are down."""
+    mem = sp.csr_array(mem, dtype=float)
+    now = sp.csr_array(adj.multiply(sp.csr_array(weights, dtype=float)))
+    return sp.csr_array(mem - mem.multiply(adj) + now)
+
+
+def _changed_rows(before: sp.csr_array, after: sp.csr_array) -> np.ndarray:
+    """Receivers whose set of in-edges differs between two binary adjacencies."""
+    diff = sp.csr_array(abs(sp.csr_array(after, dtype=float) - sp.csr_array(before, dtype=float)))
+    diff.eliminate_zeros()
+    return np.flatnonzero(np.diff(diff.indptr) > 0)
+
+
+@dataclass(frozen=True, eq=False)
+class _LinkChange:
+    """One graph after a link event, as a row rule sees it: the edges in force
+    (``r``, ``c``, CSR order), their remembered weights ``w``, the receivers whose in-edges
+    changed (``rows``, ``act`` per edge, ``listed`` for messages)."""
+
+    prev: GraphDesign
+    adj: sp.csr_array
+    v: np.ndarray
+    r: np.ndarray
+    c: np.ndarray
+    w: np.ndarray
+    act: np.ndarray
+    rows: np.ndarray
+    listed: str
+    names: object
+    graph: str
+
+
+def _keep_rows(e: _LinkChange):
+    """``fixed``: every edge in force keeps its (remembered) weight."""
+    reason = (f"event rule `fixed`: the weights in force are kept; receiver(s) {e.listed} "
+              "lost or regained in-edges without re-solving their row of eq. (sle)")
+    return e.w, "kept", reason, []
+
+
+def _rescale_rows(e: _LinkChange):
+    """``renormalize``: a changed receiver rescales its weights to keep its row sum."""
+    m = e.adj.shape[0]
+    before = np.asarray(sp.csr_array(e.prev.weights).sum(axis=1)).ravel()
+    now = np.bincount(e.r, weights=e.w, minlength=m)
+    scale = np.divide(before, now, out=np.zeros(m), where=now > 0)
+    w = np.where(e.act, e.w * scale[e.r], e.w)
+    reason = (f"event rule `renormalize`: receiver(s) {e.listed} rescaled their remaining "
+              "weights to keep their row sums (this keeps Σω, not eq. (sle))")
+    return w, "renormalized", reason, []
+
+
+def _resolve_rows(e: _LinkChange):
+    """``local``: a changed receiver re-solves its own min-norm row of eq. (sle) with the
+    design's constant c = ρ."""
+    m, prev, v = e.adj.shape[0], e.prev, e.v
+    deg = np.diff(sp.csr_array(e.adj).indptr)
+    warns = []  # a receiver with no in-edge left: Problem.diagnose_links says it
+    c = prev.rho * v
+    lo = float(prev.lo or 0.0)
+    hi = float(np.inf if prev.hi is None else prev.hi)
+    ra, va = e.r[e.act], v[e.c[e.act]]
+    w = e.w
+    if len(ra):
+        w_loc = waterfill(ra, m, np.zeros(len(ra)), va, va, c, lo, hi)
+        w = w.copy()
+        w[e.act] = w_loc
+        sv = np.bincount(ra, weights=va, minlength=m)
+        bad = [i for i in e.rows if deg[i] and not (lo * sv[i] <= c[i] * (1 + 1e-12)
+                                                   and c[i] <= hi * sv[i] * (1 + 1e-12))]
+        if bad:
+            warns.append(f"{e.graph}: rule `local`: the row of eq. (sle) of receiver(s) "
+                         + ", ".join(repr(e.names[i]) for i in bad[:10]) +
+                         f" has no solution within the bounds [{lo:g}, {hi:g}] on its "
+                         "remaining in-edges (certificate fails)")
+    reason = (f"event rule `local`: receiver(s) {e.listed} re-solved their own row of "
+              f"eq. (sle) on their remaining in-neighbours' targets with the design's "
+              f"constant c = ρ = {prev.rho:.12g} (min-norm row); no central redesign")
+    return w, "re-solved rows", reason, warns
+
+
+def _follow_links(rule: str, rows_rule: Callable, adj_before, adj, prev: GraphDesign, mem, v,
+                  pinned, K, eig_check, names, graph: str):
+    """The weights on the graph in force after a link event, by ``rule`` (module doc).
+
+    Returns (GraphDesign, Decision, warnings).  Only the receivers whose in-edges changed
+    act (``rows_rule`` says how); ``prev.rho`` (the design's constant c of eq. (sle)) is kept.
+    """
+    v = np.asarray(v, float)
+    base = sp.csr_array(adj.multiply(mem))  # fixed: every edge in force keeps its weight
+    rows = _changed_rows(adj_before, adj)
+    if not len(rows):
+        return prev, Decision(graph, "kept", f"event rule `{rule}`: no link of this graph "
+                              "changed"), []
+    listed = ", ".join(repr(names[i]) for i in rows[:10]) + (" ..." if len(rows) > 10 else "")
+    r_all, c_all = edges_of(sp.csr_array(adj, dtype=float))
+    w = np.asarray(base[r_all, c_all]).ravel() if len(r_all) else np.zeros(0)
+    change = _LinkChange(prev, adj, v, r_all, c_all, w, np.isin(r_all, rows), rows, listed,
+                         names, graph)
+    w, action, reason, warns = rows_rule(change)
+    m = adj.shape[0]
+    Wm = sp.csr_array((w, (r_all, c_all)), shape=(m, m))
+    cert = certify(adj, Wm, v, prev.rho, pinned, K=K, eig_check=eig_check)
+    gd = GraphDesign(prev.objective, prev.method, Wm, v, prev.rho, cert, 0.0,
+                     lo=prev.lo, hi=prev.hi, notes=prev.notes + (f"link event: rule {rule}",))
+    return gd, Decision(graph, action, reason), warns
+
+
+def _on_links(ctx: RuleContext, rule: str, rows_rule: Callable) -> RuleResult:
+    """``fixed``, ``renormalize`` or ``local``: without a link change the weights are kept;
+    after one, each graph's changed receivers act by ``rows_rule``."""
+    p, seg = ctx.problem, ctx.segment
+    if not seg.links_changed:
+        why = "event rule `fixed`" if rule == "fixed" else \
+            f"event rule `{rule}`: no link changed, so no row to re-solve"
+        return RuleResult(ctx.omega, ctx.R, (Decision("omega", "kept", why), Decision("R", "kept", why)))
+    om, d_om, w_om = _follow_links(rule, rows_rule, ctx.A_prev, ctx.A, ctx.omega, ctx.mem_omega,
+                                   seg.target_prices, p.pinned, p.K1, ctx.eig_check,
+                                   p.subgrid_names, "omega")
+    R, d_R, w_R = _follow_links(rule, rows_rule, ctx.G_prev, ctx.G, ctx.R, ctx.mem_R, ctx.ug_target,
+                                p.ug_pinned, p.K2, True, p.ug_names, "R")
+    return RuleResult(om, R, (d_om, d_R), tuple(ctx.stamp(w) for w in w_om + w_R))
+
+
+def fixed(ctx: RuleContext) -> RuleResult:
+    """``fixed``: the weights in force stay (a failed edge's weight disappears)."""
+    return _on_links(ctx, "fixed", _keep_rows)
+
+
+def renormalize(ctx: RuleContext) -> RuleResult:
+    """``renormalize``: changed receivers keep their row sums."""
+    return _on_links(ctx, "renormalize", _rescale_rows)
+
+
+def local(ctx: RuleContext) -> RuleResult:
+    """``local``: changed receivers re-solve their own row of eq. (sle)."""
+    return _on_links(ctx, "local", _resolve_rows)
+
+
+# ------------------------------------------------------------------ redesign
+def _first_bad_ug(ug_target) -> int | None:
+    bad = np.flatnonzero(~(ug_target > 0))
+    return int(bad[0]) if len(bad) else None
+
+
+def redesign(ctx: RuleContext) -> RuleResult:
+    """``redesign``: Ω and R designed anew for the segment's targets (on the graphs in force
+    after a link event); R is kept when a UG target is not positive."""
+    p, seg, ug_target = ctx.problem, ctx.segment, ctx.ug_target
+    if seg.links_changed or seg.graph_in_force_differs:
+        # on the graphs in force: after a link failure, a later redesign too
+        return _redesign_on(ctx)
+    k = _first_bad_ug(ug_target)
+    if k is not None:
+        why = (f"R: desired output of UG {p.ug_names[k]!r} is {ug_target[k]:.6g} kW; the "
+               "Lemma needs a positive target (a UG that exports or idles at the optimum "
+               "cannot be a Perron vector entry)")
+        d = design_weights(p, t=seg.t_start, objective=ctx.objective, eig_check=ctx.eig_check,
+                           ug_target=ctx.R.v)
+        return RuleResult(d.omega, ctx.R, (Decision("omega", "designed", "event rule `redesign`"),
+                                           Decision("R", "kept", why)),
+                          (ctx.stamp(f"{why}; R is kept from the previous segment, so the UG "
+                                     "allocation cannot follow the new targets"),))
+    d = design_weights(p, t=seg.t_start, objective=ctx.objective, eig_check=ctx.eig_check,
+                       ug_target=ug_target)
+    return RuleResult(d.omega, d.R, (Decision("omega", "designed", "event rule `redesign`"),
+                                     Decision("R", "designed", "event rule `redesign`")))
+
+
+def _redesign_on(ctx: RuleContext) -> RuleResult:
+    """``redesign`` on the graphs in force after a link event (their own ρ)."""
+    p, seg, objective, ug_target = ctx.problem, ctx.segment, ctx.objective, ctx.ug_target
+    spec = p.weights
+    f = None
+    if spec.f is not None and objective == "lp":
+        # f is per flexible_edges entry; keep the entries of the edges in force (CSR order)
+        f_csr = file_order_to_csr(p, spec.f)
+        full = sp.csr_array(p.A, dtype=float)
+        r = np.repeat(np.arange(p.m), np.diff(full.indptr))
+        up = np.asarray(sp.csr_array(ctx.A)[r, full.indices]).ravel() > 0
+        f = f_csr[up]
+    om = design_graph(ctx.A, seg.target_prices, objective=objective, lo=spec.lo, hi=spec.hi,
+                      f=f, names=p.subgrid_names, pinned=p.pinned, K=p.K1, what="omega",
+                      eig_check=ctx.eig_check)
+    decs = [Decision("omega", "designed", "event rule `redesign` on the graph in force "
+                     f"(ρ(𝒜') = {om.rho:.12g})")]
+    ws: list[str] = []
+    k = _first_bad_ug(ug_target)
+    if k is not None:
+        why = (f"R: desired output of UG {p.ug_names[k]!r} is {ug_target[k]:.6g} kW; the "
+               "Lemma needs a positive target")
+        R, _, _ = _follow_links("fixed", _keep_rows, ctx.G_prev, ctx.G, ctx.R, ctx.mem_R,
+                                ctx.R.v, p.ug_pinned, p.K2, True, p.ug_names, "R")
+        decs.append(Decision("R", "kept", why))
+        ws.append(ctx.stamp(f"{why}; R is kept from the previous segment"))
+    else:
+        R = design_graph(ctx.G, ug_target, objective=objective if objective != "lp" else
+                         "min-norm", lo=spec.lo, hi=spec.hi, names=p.ug_names,
+                         pinned=p.ug_pinned, K=p.K2, what="R", eig_check=True)
+        decs.append(Decision("R", "designed", "event rule `redesign` on the graph in force "
+                             f"(ρ(G') = {R.rho:.12g})"))
+    return RuleResult(om, R, tuple(decs), tuple(ws))
+
+
+# ------------------------------------------------------------------ explicit
+def explicit(ctx: RuleContext) -> RuleResult:
+    """``explicit``: the event's matrices, certified not designed (a missing one is kept)."""
+    p, seg = ctx.problem, ctx.segment
+    om, R = ctx.omega, ctx.R
+    decs = []
+    # explicit matrices are normalised by ρ of the graph in force (eq. (MC)), as at
+    # t = 0; only the `local` rule keeps the design's constant on purpose
+    if seg.omega is not None:
+        om = given_design(ctx.A, seg.omega, seg.target_prices, spectral_radius(ctx.A)[0],
+                          p.pinned, K=p.K1, eig_check=ctx.eig_check)
+        decs.append(Decision("omega", "given", "event rule `explicit`"))
+    else:
+        decs.append(Decision("omega", "kept", "event rule `explicit` without omega"))
+    if seg.R is not None:
+        R = given_design(ctx.G, seg.R, ctx.ug_target, spectral_radius(ctx.G)[0], p.ug_pinned,
+                         K=p.K2, eig_check=True)
+        decs.append(Decision("R", "given", "event rule `explicit`"))
+    else:
+        decs.append(Decision("R", "kept", "event rule `explicit` without R"))
+    if seg.links_changed:
+        # explicit matrices given on the full graph: only the edges in force count
+        om = replace(om, weights=sp.csr_array(ctx.A.multiply(om.weights)))
+        R = replace(R, weights=sp.csr_array(ctx.G.multiply(R.weights)))
+    return RuleResult(om, R, tuple(decs))
+
+
+#: Every event weight rule, name -> function(RuleContext) -> RuleResult.  A new rule is
+#: one entry here, its name in :data:`edopt.model.problem.WEIGHT_RULES`, and its tests.
+RULES: dict[str, Callable[[RuleContext], RuleResult]] = {
+    "fixed": fixed,
+    "redesign": redesign,
+    "explicit": explicit,
+    "renormalize": renormalize,
+    "local": local,
+}
+check_registry(RULES, WEIGHT_RULES, what="weight rule", source="edopt.model.problem.WEIGHT_RULES")
+
+
+def rule_for(segment: Segment) -> Callable[[RuleContext], RuleResult]:
+    """The rule that sets a segment's weights: :func:`initial` for the first, else the
+    event's rule from :data:`RULES`."""
+    if segment.index == 0:
+        return initial
+    rule = RULES.get(segment.weights)
+    if rule is None:  # pragma: no cover - Problem.check rejects other rules
+        raise OptionError(f"event at t = {segment.t_start:g} s: unknown weight rule {segment.weights!r}")
+    return rule
