@@ -1,7 +1,9 @@
-"""Communication-weight design, the third stage: the objective registry, the Lemma's LP/QP
-(closed forms and cvxpy), certificates, row kernels, Perron spectra, ``fastest``, the literal
-Lemma, and :func:`plan`, which gathers per segment the optimum, targets, Ω and R chosen by the
-event's weight rule, with their certificates.  Imports ``edopt.model`` and ``edopt.optimum``.
+"""Communication-weight design, the third stage: the objective registry (``objectives``), the
+Lemma's LP/QP by closed forms and cvxpy (``weights``), certificates (``certificate``), row
+kernels (``rows``), Perron spectra (``spectra``), ``fastest``, the literal Lemma (``lemma``),
+the event weight rules as one registry (``events``), and :func:`plan`, which gathers per
+segment the optimum, targets, Ω and R chosen by the event's weight rule, with their
+certificates.  Imports ``edopt.model`` and ``edopt.optimum``.
 """
 from ..util.lazy import lazy_exports
 

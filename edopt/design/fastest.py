@@ -96,7 +96,7 @@ class FastestResult:
     hi: float
 
     def certificate_fields(self) -> dict:
-        """The fields this design adds to (or sets in) its :class:`~edopt.weights.Certificate`."""
+        """The fields this design adds to (or sets in) its :class:`~edopt.design.certificate.Certificate`."""
         return {"rate": self.rate, "rate_bound": self.rate_bound,
                 "optimality_gap": self.optimality_gap, "iterations": self.iterations,
                 "optimal": self.optimal}

@@ -1,7 +1,7 @@
 """The paper's weight construction, literally (Lemma lemwt, eqs. (M1), (sle), (Wm)).
 
 These functions mirror the paper's definitions one to one, for small m and for checking
-the scalable route in :mod:`edopt.weights` against.  They form the m × m² Kronecker
+the scalable route in :mod:`edopt.design.weights` against.  They form the m × m² Kronecker
 matrix M = v'ᵀ ⊗ I_m, so memory grows as m³: use them up to m ~ 1000.
 
 Indices are 0-based here (the paper's r = {2, 4, 6} is ``[1, 3, 5]``).
