@@ -1,7 +1,7 @@
 """edopt bench: the structure of its output (never a time)."""
 
 from edopt.studies.bench import Row, run_bench, write_markdown
-from edopt.cli.commands import main
+from edopt.cli import main
 
 TINY = {"pinv": [8], "design": [300], "objectives": [30], "centralized": [32], "simulate": [3],
         "paper": False}

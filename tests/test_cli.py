@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from edopt.cli.commands import main
+from edopt.cli import main
 
 from conftest import PAPER, ROOT
 
@@ -65,6 +65,45 @@ def test_subprocess_version_and_help():
     r = subprocess.run([sys.executable, "-m", "edopt", "solve", "--help"], capture_output=True,
                        text=True, cwd=ROOT)
     assert r.returncode == 0 and "--solver" in r.stdout
+
+
+HEAVY = ("cvxpy", "matplotlib", "scipy.sparse.linalg", "dask", "mango")
+LIGHT_HELP = ["--help", "validate --help", "margins --help", "sweep --help", "bench --help",
+              "selftest --help"]
+
+
+@pytest.mark.parametrize("argv", LIGHT_HELP)
+def test_help_imports_no_numerical_stack(argv):
+    """The parser (and a help page naming no installed solver) imports none of the numerical
+    packages: the commands import the API when they run."""
+    code = ("import sys\n"
+            "from edopt.cli import main\n"
+            "from edopt.cli.table import parser\n"
+            "parser()\n"
+            "try:\n"
+            f"    main({argv.split()!r})\n"
+            "except SystemExit as e:\n"
+            "    assert e.code == 0, e.code\n"
+            f"heavy = [m for m in {HEAVY!r} if m in sys.modules]\n"
+            "assert not heavy, heavy\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert "usage: edopt" in r.stdout
+
+
+@pytest.mark.parametrize("command", ["simulate", "agents"])
+def test_help_of_a_run_command_imports_no_solver(command):
+    """Help naming objectives and propagation methods reads them without cvxpy, matplotlib,
+    dask or mango (the names come from the model and the run stage)."""
+    code = ("import sys\n"
+            "from edopt.cli import main\n"
+            "try:\n"
+            f"    main([{command!r}, '--help'])\n"
+            "except SystemExit:\n"
+            "    pass\n"
+            "assert not {'cvxpy', 'matplotlib', 'dask', 'mango'} & set(sys.modules)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
 
 
 def test_weights_json(capsys):

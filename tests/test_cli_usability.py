@@ -1,6 +1,6 @@
 """A newcomer's day with the CLI: every Quickstart command, and each error a user meets.
 
-Every command goes through ``edopt.cli.commands`` into ``tmp_path``; each test checks the exit
+Every command goes through ``edopt.cli.main`` into ``tmp_path``; each test checks the exit
 status as documented (README "Output, errors and exit statuses"), the message, that no
 traceback reaches stderr, and that ``--json`` stdout is exactly one JSON document.  Runs
 that only need *a* verification reuse one (module fixture) through monkeypatch, so the
@@ -21,10 +21,12 @@ import warnings
 import numpy as np
 import pytest
 
-import edopt.cli.commands as cli
+import edopt.cli.common as cli_common
+import edopt.cli.output as cli_output
 from edopt import load_problem
 from edopt.verify.checks import parse_tolerances
-from edopt.cli.commands import main
+from edopt.cli import main
+from edopt.cli.table import parser
 from edopt.report.export import DISPATCH_CSV_COLUMNS, WEIGHTS_CSV_COLUMNS, atomic_dir
 from edopt.errors import OptionError
 from edopt.design.plan import plan
@@ -82,7 +84,7 @@ def cached(monkeypatch, case1):
     pl, tr, good, bad = case1
     state = {"ver": good}
     monkeypatch.setattr("edopt.report.verification.write_report", _light_report)
-    monkeypatch.setattr(cli, "_verification", lambda p, args, progress=None: state["ver"])
+    monkeypatch.setattr(cli_common, "verification", lambda p, args, progress=None: state["ver"])
     monkeypatch.setattr("edopt.run.simulate.simulate", lambda *a, **k: tr)
     monkeypatch.setattr("edopt.design.plan.plan", lambda *a, **k: pl)
     return state
@@ -96,7 +98,7 @@ def no_compute(monkeypatch):
     for target in ("edopt.design.plan.plan", "edopt.run.simulate.simulate",
                    "edopt.optimum.centralized.solve_centralized"):
         monkeypatch.setattr(target, boom)
-    monkeypatch.setattr(cli, "_verification", boom)
+    monkeypatch.setattr(cli_common, "verification", boom)
 
 
 # ---------------------------------------------------------------- the Quickstart
@@ -286,7 +288,7 @@ def test_solver_that_cannot_solve_a_qp(capfd, no_compute):
     rc, out, err = run(capfd, ["solve", CASE1, "--solver", "NOSUCH"])
     assert rc == 2 and err == ("edopt: error: --solver: unknown or not installed solver 'NOSUCH'; "
                                f"QP solvers installed here: {qp}\n")
-    help_text = cli._parser()._subparsers._group_actions[0].choices["solve"].format_help()
+    help_text = parser()._subparsers._group_actions[0].choices["solve"].format_help()
     assert qp in " ".join(help_text.split()) and "SCIPY" not in help_text
 
 
@@ -352,7 +354,7 @@ def test_report_solver_crash_is_an_error_row(tmp_path, capfd, monkeypatch):
 
     def crash(p, args, progress=None):
         raise SolverError("solver CLARABEL failed: numerical trouble")
-    monkeypatch.setattr(cli, "_verification", crash)
+    monkeypatch.setattr(cli_common, "verification", crash)
     rc, out, err = run(capfd, ["report", CASE1, "--out", str(tmp_path / "r")])
     assert rc == 1 and "case1.toml: ERROR: solver CLARABEL failed: numerical trouble" in out
     assert "0 passed, 0 failed, 0 invalid, 1 solver/simulation error(s)" in out
@@ -427,7 +429,7 @@ def test_solve_table_columns_from_the_data(write, capfd, case1_text):
 
 
 def test_long_tables_are_truncated_with_a_count(capfd, monkeypatch):
-    monkeypatch.setattr(cli, "TABLE_ROWS", 5)
+    monkeypatch.setattr(cli_output, "TABLE_ROWS", 5)
     rc, out, err = run(capfd, ["solve", CASE1])
     assert rc == 0
     assert "... 3 more subgrids (--all prints every row; --json or --csv holds them all)" in out
@@ -501,7 +503,7 @@ def test_weights_csv_matches_the_json_matrices(tmp_path, capfd):
 
 # ---------------------------------------------------------------- help, progress, warnings
 def _subparsers():
-    p = cli._parser()
+    p = parser()
     return p, p._subparsers._group_actions[0].choices
 
 

@@ -174,7 +174,7 @@ def _dense_rate(A, Om, rho, pinned, K):
 def test_compare_shows_fastest_with_its_bound_and_the_fastest_settling(capsys):
     import json
 
-    from edopt.cli.commands import main
+    from edopt.cli import main
     p = load_problem(PAPER / "case1.toml")
     assert main(["weights", str(PAPER / "case1.toml"), "--compare", "--json"]) == 0
     rows = {d["objective"]: d for d in json.loads(capsys.readouterr().out)}

@@ -13,7 +13,7 @@ from conftest import PAPER
 
 from edopt import load_problem, solve_centralized
 from edopt.optimum.centralized import SOLVER_OPTIONS, analytic_optimum, infeasibility
-from edopt.cli.commands import main
+from edopt.cli import main
 from edopt.errors import SolverError
 from edopt.optimum.kkt import kkt_residuals, polish
 from edopt.model.problem import Problem

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from edopt import OptionError, analytic_optimum, load_problem, solve_centralized
-from edopt.cli.commands import main
+from edopt.cli import main
 from edopt.run.simulate import simulate
 import edopt
 from edopt.pipeline import verify_problem

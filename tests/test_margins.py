@@ -10,7 +10,7 @@ import pytest
 import scipy.sparse as sp
 
 from edopt import OptionError, load_problem
-from edopt.cli.commands import main
+from edopt.cli import main
 from edopt.run.dynamics import closed_loop
 from edopt.verify.margins import (Block, companion, frequency_sweep, full_companion, loop_blocks,
                            margins, spectral_radius_delayed)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from edopt import load_problem, parse_problem
-from edopt.cli.commands import main
+from edopt.cli import main
 from edopt.paper import R_WT1, WT1, WT2, WT3, paper_case, perron_ratio, rounding_bounds
 from edopt.design.plan import plan
 from edopt.report.verification import write_index, write_report

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from edopt import OptionError, load_problem
-from edopt.cli.commands import main
+from edopt.cli import main
 from edopt.model.io import dumps
 from edopt.design.plan import plan, with_ground_truth
 from edopt.run.simulate import simulate

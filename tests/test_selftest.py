@@ -1,7 +1,7 @@
 """The random-problem campaign (issue 11): it passes at a fixed seed, and it can fail."""
 import numpy as np
 
-from edopt.cli.commands import main
+from edopt.cli import main
 from edopt.studies.selftest import campaign, generate
 
 

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from edopt.verify.checks import CHECKS
-from edopt.cli.commands import main
+from edopt.cli import main
 from edopt.errors import OptionError, ProblemError
 from edopt.model.io import load_problem
 from edopt.design.plan import plan

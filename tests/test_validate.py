@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from edopt import ProblemError, analytic_optimum, load_problem
-from edopt.cli.commands import main
+from edopt.cli import main
 from edopt.model.problem import OBJECTIVE_NAMES
 from edopt.model.synth import random_problem
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from edopt import load_problem
-from edopt.cli.commands import main
+from edopt.cli import main
 from edopt.report.verification import FIGURES, write_report
 from edopt.verify.verification import CHECKS
 from edopt.pipeline import verify_problem

@@ -1,0 +1,118 @@
+"""Commands that run studies: ``sweep`` (a scenario sweep and its report), ``bench``
+(timings against baselines) and ``selftest`` (the random-problem campaign).  Each command
+parses, calls the API and prints."""
+from __future__ import annotations
+
+from ..errors import OptionError
+from .options import EXIT, add_common, add_quiet
+from .output import say
+
+__all__ = ["add_bench", "add_selftest", "add_sweep", "run_bench", "run_selftest", "run_sweep"]
+
+SWEEP = dict(help="run a scenario sweep (grid or random axes) and report it",
+             description="Run every scenario of a sweep spec (problems/sweeps/README.md) through "
+             "plan → simulate → verify and write DIR/results.csv, base.csv, summary.json, "
+             "report.md and report.html. Exit 0 when every scenario ran (whatever the verdicts), "
+             "1 when some scenario ended with an error, 2 for a bad spec or option.",
+             epilog="exit status: 0 every scenario ran (whatever the verdicts); 1 some scenario "
+             "ended with an error row; 2 bad spec, option or output location.")
+BENCH = dict(help="benchmarks against baselines, printed (--out: Markdown)",
+             description="Time edopt's routes against baselines in one process; print the table "
+             "(and write Markdown with a plot only with --out).",
+             epilog="exit status: 0 done; 2 bad usage or output location (checked before any "
+             "timing). Errors go to stderr as one line 'edopt: error: ...'.")
+SELFTEST = dict(help="random-problem campaign: every route against an independent answer (exit "
+                "1 on any failure)",
+                epilog=EXIT.format(ok="no failure", fail="a route disagreed with its independent "
+                                   "answer (one line per failure)"))
+
+
+# ------------------------------------------------------------------------------- sweep
+def add_sweep(w) -> None:
+    w.add_argument("spec", metavar="SPEC", help="sweep spec (TOML)")
+    w.add_argument("--out", required=True, metavar="DIR",
+                   help="output folder (required): results.csv, summary.json, the report")
+    w.add_argument("--executor", choices=("serial", "process", "dask"), default="process",
+                   help="serial, process (default: concurrent.futures, local) or dask")
+    w.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="worker processes (default: the CPU count)")
+    w.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="tcp://host:port of a running Dask scheduler (with --executor dask; default: a "
+                   "LocalCluster)")
+    w.add_argument("--limit", type=int, default=None, metavar="N",
+                   help="run only the first N scenarios (default: all)")
+    w.add_argument("--resume", action="store_true",
+                   help="keep the rows of DIR/journal.jsonl and run only the missing ones (default: off)")
+    add_quiet(w, "no progress line on stderr (default: off)", short=False)
+
+
+def run_sweep(args) -> int:
+    from ..studies.sweep import load_spec, run_sweep as sweep
+
+    spec = load_spec(args.spec)
+    s = sweep(spec, args.out, executor=args.executor, workers=args.workers,
+              scheduler=args.scheduler, limit=args.limit, resume=args.resume, quiet=args.quiet)
+    errors = sum(d["error"] for d in s["problems"].values())
+    for name, d in s["problems"].items():
+        print(f"{name}: base {d['base']}; {d['passed']} passed, {d['failed']} failed, "
+              f"{d['error']} error(s); {d['flipped']} flip(s)")
+    part = "" if s["complete"] else f" (partial: {s['rows']} of {s['scenarios']})"
+    print(f"{s['rows']} scenarios{part} in {s['timing']['wall_s']:.1f} s on {s['executor']}; "
+          f"wrote {args.out}/results.csv, summary.json, report.md, report.html")
+    return 1 if errors else 0
+
+
+# ------------------------------------------------------------------------------- bench
+def add_bench(b) -> None:
+    b.add_argument("--quick", action="store_true", help="small sizes: well under a minute")
+    b.add_argument("--repeat", type=int, default=5, help="timed runs per figure (median)")
+    b.add_argument("--out", default=None, metavar="FILE",
+                   help="also write Markdown to FILE and a PNG plot beside it (default: print "
+                   "only; the committed reports/benchmarks.md comes from a full run)")
+    add_common(b, json_help="print the rows and the machine as one JSON document")
+
+
+def run_bench(args) -> int:
+    from dataclasses import asdict
+    from pathlib import Path
+
+    from ..model.io import dumps
+    from ..report.export import check_out_file
+    from ..studies.bench import machine, run_bench as bench, write_markdown
+
+    if args.repeat < 1:
+        raise OptionError(f"--repeat: must be >= 1, found {args.repeat}")
+    if args.out:
+        check_out_file(args.out)
+        check_out_file(Path(args.out).with_suffix(".png"))
+    quiet = args.quiet or args.json
+    if not quiet:
+        print(f"{'group':<42} {'size':>9} {'method':<38} {'median':>12} (runs) speed-up  accuracy",
+              flush=True)
+    rows = bench(quick=args.quick, repeat=args.repeat,
+                 log=None if quiet else (lambda s: print(s, flush=True)))
+    if args.out:
+        write_markdown(rows, args.out, quick=args.quick, repeat=args.repeat)
+        say(args, f"wrote {args.out}")
+    if args.json:
+        print(dumps({"quick": args.quick, "repeat": args.repeat, "machine": machine(),
+                     "rows": [asdict(r) for r in rows]}))
+    return 0
+
+
+# ---------------------------------------------------------------------------- selftest
+def add_selftest(t) -> None:
+    t.add_argument("--count", type=int, default=100, help="number of problems (default 100)")
+    t.add_argument("--seed", type=int, default=0, help="campaign seed (default 0)")
+
+
+def run_selftest(args) -> int:
+    from ..studies.selftest import campaign
+
+    if args.count < 1:
+        raise OptionError(f"--count: must be >= 1, found {args.count}")
+    c = campaign(args.count, args.seed)
+    for f in c.failures:
+        print(f)
+    print(c.summary())
+    return 0 if c.passed else 1
