@@ -65,3 +65,15 @@ def test_duplicate_utility_grid_name_is_an_error_not_a_traceback(tmp_path, capsy
     err = capsys.readouterr()
     assert "utility_grid name 'UG1': duplicate name" in err.out + err.err
     assert "Traceback" not in err.out + err.err
+
+
+@pytest.mark.parametrize("where,reason", [("afile", "exists and is not a folder"),
+                                          ("afile/sub", "Not a directory")])
+def test_sweep_out_that_cannot_be_written_is_exit_2_before_any_work(tmp_path, capsys, where, reason):
+    (tmp_path / "afile").write_text("keep me")
+    spec = Path(__file__).resolve().parents[1] / "problems" / "sweeps" / "tiny.toml"
+    out = tmp_path / where
+    assert main(["sweep", str(spec), "--out", str(out), "--executor", "serial", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"--out {out}: cannot write the sweep's folder: {reason}" in err and "Traceback" not in err
+    assert (tmp_path / "afile").read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == ["afile"]

@@ -19,6 +19,25 @@ from .task import SIGNIFICANT, format_csv, key_id, result_columns, verdict
 __all__ = ["run_sweep"]
 
 
+def _out_folder(out: Path) -> Path:
+    """``out`` created (with its parents) and proved writable, before any work; an
+    OptionError naming the folder and the reason otherwise (a file in the way, a parent
+    that is a file, no permission)."""
+    import tempfile
+
+    try:
+        if out.exists() and not out.is_dir():
+            raise FileExistsError(0, "exists and is not a folder", str(out))
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".edopt-probe-"):
+            pass
+    except OSError as exc:
+        why = exc.strerror or type(exc).__name__
+        raise OptionError(f"--out {out}: cannot write the sweep's folder: {why}"
+                          + (f" ({exc.filename})" if exc.filename and str(exc.filename) != str(out) else "")) from None
+    return out
+
+
 def run_sweep(spec: SweepSpec, out, *, executor: str = DEFAULT_EXECUTOR,
               workers: int | None = None, scheduler: str | None = None,
               limit: int | None = None, resume: bool = False, quiet: bool = True,
@@ -54,13 +73,13 @@ def run_sweep(spec: SweepSpec, out, *, executor: str = DEFAULT_EXECUTOR,
     Raises
     ------
     OptionError
-        Bad executor, workers, limit or scheduler; a journal of another spec.
+        Bad executor, workers, limit or scheduler; a journal of another spec; an output
+        folder that cannot be created or written (checked before any scenario runs).
     """
     check_executor(executor, workers, scheduler)
     if limit is not None and limit < 0:
         raise OptionError(f"--limit: must be >= 0, found {limit}")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _out_folder(Path(out))
     jpath = out / "journal.jsonl"
     done = _open_journal(jpath, spec, resume)
     N = len(spec)
