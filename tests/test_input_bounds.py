@@ -67,7 +67,7 @@ def test_duplicate_utility_grid_name_is_an_error_not_a_traceback(tmp_path, capsy
     assert "Traceback" not in err.out + err.err
 
 
-@pytest.mark.parametrize("where,reason", [("afile", "exists and is not a folder"),
+@pytest.mark.parametrize("where,reason", [("afile", "exists and is not a directory"),
                                           ("afile/sub", "Not a directory")])
 def test_sweep_out_that_cannot_be_written_is_exit_2_before_any_work(tmp_path, capsys, where, reason):
     (tmp_path / "afile").write_text("keep me")
@@ -75,5 +75,17 @@ def test_sweep_out_that_cannot_be_written_is_exit_2_before_any_work(tmp_path, ca
     out = tmp_path / where
     assert main(["sweep", str(spec), "--out", str(out), "--executor", "serial", "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert f"--out {out}: cannot write the sweep's folder: {reason}" in err and "Traceback" not in err
+    assert f"edopt: error: --out: cannot write {out}: {reason}" in err and "Traceback" not in err
     assert (tmp_path / "afile").read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_a_single_input_error_is_one_line_and_several_one_line_each(tmp_path, capsys):
+    assert main(["solve", str(CASE1), "--at", "nan"]) == 2
+    assert capsys.readouterr().err == "edopt: error: time t = nan is outside [0, horizon = 1200.0]\n"
+    assert main(["report", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
+    assert capsys.readouterr().err == f"edopt: error: {tmp_path}: no problem files (*.toml) found\n"
+    text = CASE1.read_text().replace("K1 = 1.0", "K1 = -1.0").replace("K2 = 1.0", "K2 = -1.0")
+    assert main(["solve", str(_write(tmp_path, text))]) == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 2 and all(ln.startswith("edopt: error: ") for ln in lines)
+    assert "K1: must be a finite number > 0, found -1.0" in lines[0]

@@ -97,7 +97,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("edopt: interrupted", file=sys.stderr)
         return 130
-    except (ProblemError, OptionError, DesignError) as exc:
+    except ProblemError as exc:  # one line per issue, each greppable on its own
+        for issue in exc.issues:
+            print(f"edopt: error: {issue}", file=sys.stderr)
+        return 2
+    except (OptionError, DesignError) as exc:
         print(f"edopt: error: {exc}", file=sys.stderr)
         return 2
     except (SolverError, SimulationError) as exc:

@@ -27,13 +27,13 @@ def _out_folder(out: Path) -> Path:
 
     try:
         if out.exists() and not out.is_dir():
-            raise FileExistsError(0, "exists and is not a folder", str(out))
+            raise FileExistsError(0, "exists and is not a directory", str(out))
         out.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=out, prefix=".edopt-probe-"):
             pass
     except OSError as exc:
         why = exc.strerror or type(exc).__name__
-        raise OptionError(f"--out {out}: cannot write the sweep's folder: {why}"
+        raise OptionError(f"--out: cannot write {out}: {why}"
                           + (f" ({exc.filename})" if exc.filename and str(exc.filename) != str(out) else "")) from None
     return out
 
