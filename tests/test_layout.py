@@ -23,7 +23,7 @@ KNOWN_PRIVATE = {"edopt.cli.commands imports _assemble from edopt.run.agents.run
                  "edopt.run.agents.run imports _columns from edopt.run.sampled",
                  "edopt.run.agents.run imports _sample_step from edopt.run.sampled",
                  "edopt.studies.bench imports _propagate from edopt.run.dynamics"}
-KNOWN_LONG = {"edopt.model.problem", "edopt.model.io", "edopt.design.weights", "edopt.report.verification",
+KNOWN_LONG = {"edopt.model.problem", "edopt.model.io", "edopt.design.weights",
               "edopt.optimum.centralized", "edopt.run.saturate", "edopt.run.agents.run", "edopt.studies.sweep",
               "edopt.cli.commands"}
 

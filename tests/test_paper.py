@@ -8,10 +8,12 @@ import pytest
 
 from edopt import load_problem, parse_problem
 from edopt.cli.commands import main
-from edopt.paper import R_WT1, WT1, WT2, WT3, paper_case, perron_ratio, rounding_bounds
+from edopt.paper import R_WT1, WT1, WT2, WT3, paper_case, perron_ratio
 from edopt.design.plan import plan
-from edopt.report.verification import write_index, write_report
+from edopt.report.index import write_index
+from edopt.report.verification import write_report
 from edopt.run.simulate import simulate
+from edopt.verify.rounding import rounding_bounds
 from edopt.verify.verification import Check, SegmentVerification, Verification, verify
 
 from conftest import PAPER, ROOT
@@ -103,6 +105,7 @@ def test_case1_printed_separates_rounding_from_structure(printed1):
 def test_case4_printed_wt2_is_beyond_rounding(printed4):
     segs = printed4.plan.segments
     b = [rounding_bounds(printed4.problem, s) for s in segs]
+    assert printed4.rounding == tuple(b)  # verify carries them; the report only reads them
     assert segs[0].cert_omega.residual <= b[0].omega_residual  # (Wt1): rounding
     assert segs[2].cert_omega.residual <= b[2].omega_residual  # (Wt3): rounding
     assert segs[1].cert_omega.residual > 2 * b[1].omega_residual  # (Wt2): not

@@ -630,7 +630,8 @@ def _one_line(exc, keep: int = 3) -> str:
 
 def _cmd_report(args) -> int:
     from ..verify.checks import parse_tolerances
-    from ..report.verification import write_index, write_report
+    from ..report.index import write_index
+    from ..report.verification import write_report
 
     parse_tolerances(args.tol)  # bad options fail before any work
     if args.solver:

@@ -7,7 +7,7 @@ from ..util.lazy import lazy_exports
 # turn into the module once that is imported)
 _API = {
     'write_report': 'verification',
-    'write_index': 'verification',
+    'write_index': 'index',
     'write_sweep_report': 'sweep',
     'write_trajectory': 'export'}
 __getattr__, __dir__ = lazy_exports(__name__, _API)

@@ -17,71 +17,37 @@ the figures carry no dates or versions (``metadata``) and a fixed ``svg.hashsalt
 """
 from __future__ import annotations
 
-import base64
-import html
 import json
-import re
 from pathlib import Path
 
 import numpy as np
 
-from ..verify.checks import CHECKS
-from ..errors import OptionError
+from .blocks import Figure, Heading, HtmlStyle, Para, Quote, Table, Verdict, to_html, to_markdown
 from .figures import FIGURES, FORMATS, figure_notes, figures
+from .numbers import (NOISE_FACTOR, check_text, fmt, is_noise_check, noise_floor, round_json,
+                      value_text, where_text)
+from .weights import weight_blocks
+from ..errors import OptionError
 from ..model.io import to_jsonable, write_atomic
-from ..paper import PAPER_FIGURE_PANELS, errata, paper_case, rounding_bounds
+from ..paper import PAPER_FIGURE_PANELS, paper_case
+from ..verify.checks import CHECKS
 from ..verify.verification import Verification
 
-__all__ = ["write_report", "write_index", "verdict_sentence", "FIGURES", "FORMATS",
+__all__ = ["write_report", "verdict_sentence", "report_blocks", "html_style", "FIGURES", "FORMATS",
            "NOISE_FACTOR"]
 
-#: A check value below NOISE_FACTOR × its tolerance is reported as that bound.
-NOISE_FACTOR = 1e-3
 
-
-def _fmt(x) -> str:
-    if isinstance(x, (bool, np.bool_)):
-        return str(bool(x))
-    if x is None:
-        return "-"
-    x = float(x)
-    if not np.isfinite(x):
-        return "∞" if x > 0 else ("-∞" if x < 0 else "nan")
-    if x == 0:
-        return "0"
-    return f"{x:.3g}" if 1e-3 <= abs(x) < 1e5 else f"{x:.2e}"
-
-
-def _floor_of(tol) -> float | None:
-    return tol * NOISE_FACTOR if tol is not None and np.isfinite(tol) and tol > 0 else None
-
-
-def _noise(value, tol) -> bool:
-    """True when ``value`` is arithmetic noise: finite, non-zero, below NOISE_FACTOR × tol."""
-    f = _floor_of(tol)
-    return f is not None and np.isfinite(value) and 0 < abs(value) < f
-
-
-def _val(value, tol, unit="") -> str:
-    """A check value as printed: its 3-digit rounding, or "< bound" at the noise level."""
-    u = f" {unit}" if unit else ""
-    if _noise(value, tol):
-        return f"< {_floor_of(tol):.0e}{u}"
-    return _fmt(value) + u
-
-
-def _cval(c) -> str:
-    """A Check's value as printed (VF08's time is never floored)."""
-    tol = c.tolerance if CHECKS[c.code].tolerance is not None else None
-    return _val(c.value, tol, CHECKS[c.code].unit)
-
-
-def _is_noise_check(c) -> bool:
-    return CHECKS[c.code].tolerance is not None and _noise(c.value, c.tolerance)
-
-
-def _where(c) -> str:
-    return "" if _is_noise_check(c) else c.where
+def html_style(*, left: bool = False) -> HtmlStyle:
+    """The HTML look of the verification reports (cells aligned right) and of their index
+    (``left``)."""
+    align = "left" if left else "right"
+    return HtmlStyle("body{font-family:sans-serif;max-width:1000px;margin:auto;padding:1em}"
+                     "table{border-collapse:collapse;font-size:12px;margin:.5em 0}td,th{border:1px solid #ccc;"
+                     f"padding:2px 6px;text-align:{align}}}th{{text-align:left}}"
+                     ".pass{color:#070}.fail{color:#b00;font-weight:bold;background:#fdecea}"
+                     ".verdict{font-size:1.15em;padding:.5em;border-left:6px solid #888}"
+                     "blockquote{border-left:4px solid #ccc;margin:.5em 0;padding:.2em 1em;color:#333}"
+                     "figure{margin:1em 0}img,svg{max-width:100%;height:auto}")
 
 
 def _largest(ver: Verification, code: str):
@@ -100,33 +66,19 @@ def _in_seg(ver, s, c) -> str:
     """" in [400, 800) s" (" in every segment" when even the largest value is noise)."""
     if len(ver.segments) == 1:
         return ""
-    return " in every segment" if _is_noise_check(c) or c.value == 0 else f" in {_seg(s)}"
+    return " in every segment" if is_noise_check(c) or c.value == 0 else f" in {_seg(s)}"
 
 
 def _num(ver, code) -> str:
     """"VF01 = 0.459 $/kWh in [400, 800) s at SG5.DG3 (FAIL)" for the largest value."""
     s, c = _largest(ver, code)
-    w = _where(c)
+    w = where_text(c)
     verdict = "ignored" if c.ignored else ("pass" if c.passed else "**FAIL**")
-    return (f"{c.code} = {_cval(c)}" + _in_seg(ver, s, c) + (f" at {w}" if w else "")
-            + f" (tolerance {_fmt(c.tolerance)}: {verdict})")
+    return (f"{c.code} = {check_text(c)}" + _in_seg(ver, s, c) + (f" at {w}" if w else "")
+            + f" (tolerance {fmt(c.tolerance)}: {verdict})")
 
 
 # ------------------------------------------------------------------ content
-def _matrix_rows(M, names, digits=4):
-    return [[names[i]] + [("0" if x == 0 else f"{x:.{digits}f}") for x in row] for i, row in enumerate(M)]
-
-
-def _weight_tables(label, M, printed, names, in_force_is_printed=False) -> list:
-    """edopt's matrix, and the paper's printed one beside it when there is one."""
-    if in_force_is_printed:
-        return [("table", [f"{label} (paper, printed; in force)"] + list(names), _matrix_rows(M, names))]
-    out = [("table", [f"{label} (edopt)"] + list(names), _matrix_rows(M, names))]
-    if printed is not None and printed.shape == M.shape:
-        out.append(("table", [f"{label} (paper, printed)"] + list(names), _matrix_rows(printed, names)))
-    return out
-
-
 def _figure_paragraphs(ver: Verification, case) -> dict[str, str]:
     """One paragraph per figure: what to see and the number that proves it."""
     p = ver.problem
@@ -197,16 +149,16 @@ def _claim_rows(ver: Verification, case, bounds) -> tuple[list, list]:
                                            if rounding else "**fails**")
         if bad and not rounding:
             failed.append(part)
-        nums = "; ".join(f"{c.code} {_cval(c)}" + _in_seg(ver, s, c)
-                         + (f" at {_where(c)}" if _where(c) else "") for s, c in worst)
+        nums = "; ".join(f"{c.code} {check_text(c)}" + _in_seg(ver, s, c)
+                         + (f" at {where_text(c)}" if where_text(c) else "") for s, c in worst)
         rows.append([part.text, nums, verdict])
     return rows, failed
 
 
 def _rounding_blocks(ver: Verification, bounds) -> list:
     """Rounding level or structural: every failed check with a rounding bound, set against it."""
-    B = [("h3", "Rounding level or structural")]
-    B.append(("p", "The printed matrices carry 4 decimals, so every printed weight may be off by "
+    B = [Heading("Rounding level or structural", 3)]
+    B.append(Para("The printed matrices carry 4 decimals, so every printed weight may be off by "
                    "|δω| <= 5e-5. For each segment edopt bounds what that can explain: the "
                    "certificate residual ‖(𝒜∘δΩ)v‖∞/‖ρv‖∞ <= δ·max_i Σ_j a_ij v_j/‖ρv‖∞ (VF09, and "
                    "VF10 for R), and in steady state the MC error |δλ| <= δ F⁻¹𝒜v/ρ(𝒜) with "
@@ -223,18 +175,18 @@ def _rounding_blocks(ver: Verification, bounds) -> list:
                 continue
             ok = _at_rounding(s, c, b)
             why = "rounding level" if ok else "**structural**"
-            rows.append([_seg(s), c.code, c.name, _cval(c), _fmt(bd), why,
+            rows.append([_seg(s), c.code, c.name, check_text(c), fmt(bd), why,
                          "" if ok or c.value > bd else "within its bound, but the weights it "
                          "depends on (" + ", ".join(_DEPENDS[c.code]) + ") are not"])
             if ok:
                 accept[c.code] = max(accept.get(c.code, 0.0), bd)
     if not rows:
-        B.append(("p", "No check with a rounding bound fails."))
+        B.append(Para("No check with a rounding bound fails."))
         return B
-    B.append(("table", ["segment", "code", "check", "value", "rounding bound", "verdict", "note"], rows))
+    B.append(Table(["segment", "code", "check", "value", "rounding bound", "verdict", "note"], rows))
     if accept:
         opts = " ".join(f"--tol {k}={float(f'{v:.2g}'):.2g}" for k, v in sorted(accept.items()))
-        B.append(("p", "To accept the rounding-level deviations and keep the rest, verify this file "
+        B.append(Para("To accept the rounding-level deviations and keep the rest, verify this file "
                        f"with `{opts}` (each bound rounded to 2 digits; `--tol` takes a code or a "
                        "name). The structural failures remain failures."))
     return B
@@ -255,36 +207,20 @@ def _sim_sentence(ver: Verification) -> str:
     return s + f"; ground truth: cvxpy + {ver.solver} per segment."
 
 
-def _same(a, b) -> bool:
-    return a.shape == b.shape and bool(np.array_equal(a, b))
-
-
-def _blocks(ver: Verification, images_ext: str = "png") -> list:
-    p, tr = ver.problem, ver.trajectory
-    case = paper_case(p.name)
-    bounds = ([rounding_bounds(p, s) for s in ver.plan.segments]
-              if case is not None and case.printed and p.m <= 300 and p.mu <= 300 else None)
-    B = [("h1", f"edopt verification: {p.name}"), ("verdict", verdict_sentence(ver))]
+def _intro_blocks(ver: Verification, case) -> list:
+    """Title, verdict and the paper's claim."""
+    B = [Heading(f"edopt verification: {ver.problem.name}"), Verdict(verdict_sentence(ver), ver.passed)]
     if case is not None and case.claim:
-        B.append(("h2", "The paper's claim"))
-        B.append(("quote", case.claim))
+        B.append(Heading("The paper's claim", 2))
+        B.append(Quote(case.claim))
         if case.figures:
-            B.append(("p", f"The paper's figures for this case: {case.figures[0]} (MCs, DG outputs) "
-                           f"and {case.figures[1]} (χ, P_M, UG outputs, balance)."))
-    B.append(("h2", "What edopt ran"))
-    if case is not None and case.ran:
-        B.append(("p", case.ran))
-    ev = "; ".join(f"t = {e.time:g} s: " + ", ".join(
-        x for x in (("prices" if e.prices is not None else ""), ("loads" if e.loads is not None else ""),
-                    ("W" if e.W is not None else "")) if x) + f" change, weights {e.weights}"
-        for e in p.events) or "none"
-    B.append(("p", f"{p.description or p.name}. {p.n} DGs in {p.m} subgrids, {p.mu} utility grids; "
-                   f"{len(p.flex_edges)} inter-cluster edges, pinned subgrid(s): "
-                   f"{', '.join(np.array(p.subgrid_names)[p.pinned][:10])}; UG edges {len(p.ug_edges)}, "
-                   f"pinned UG(s): {', '.join(np.array(p.ug_names)[p.ug_pinned])}. K1 = {p.K1:g}, "
-                   f"K2 = {p.K2:g}, horizon {p.horizon:g} s. Events: {ev}."))
-    for note in (case.notes if case else ()):
-        B.append(("p", note))
+            B.append(Para(f"The paper's figures for this case: {case.figures[0]} (MCs, DG outputs) "
+                          f"and {case.figures[1]} (χ, P_M, UG outputs, balance)."))
+    return B
+
+
+def _choices(p, case) -> list[str]:
+    """The choices of edopt's that the results depend on."""
     choices = []
     if not (case is not None and case.printed):
         choices.append("R is designed for the UG targets Wᵀ P_M* of the optimum the scheme can reach "
@@ -299,120 +235,124 @@ def _blocks(ver: Verification, images_ext: str = "png") -> list:
     if any(e.weights == "fixed" for e in p.events):
         choices.append("weights marked `fixed` keep the previous segment's Ω and R (for the paper's "
                        "Cases 2 and 3 this is what the paper states)")
+    return choices
+
+
+def _ran_blocks(ver: Verification, case) -> list:
+    """What edopt ran: the problem, the notes, edopt's choices, the simulation, warnings."""
+    p, tr = ver.problem, ver.trajectory
+    B = [Heading("What edopt ran", 2)]
+    if case is not None and case.ran:
+        B.append(Para(case.ran))
+    ev = "; ".join(f"t = {e.time:g} s: " + ", ".join(
+        x for x in (("prices" if e.prices is not None else ""), ("loads" if e.loads is not None else ""),
+                    ("W" if e.W is not None else "")) if x) + f" change, weights {e.weights}"
+        for e in p.events) or "none"
+    B.append(Para(f"{p.description or p.name}. {p.n} DGs in {p.m} subgrids, {p.mu} utility grids; "
+                  f"{len(p.flex_edges)} inter-cluster edges, pinned subgrid(s): "
+                  f"{', '.join(np.array(p.subgrid_names)[p.pinned][:10])}; UG edges {len(p.ug_edges)}, "
+                  f"pinned UG(s): {', '.join(np.array(p.ug_names)[p.ug_pinned])}. K1 = {p.K1:g}, "
+                  f"K2 = {p.K2:g}, horizon {p.horizon:g} s. Events: {ev}."))
+    for note in (case.notes if case else ()):
+        B.append(Para(note))
+    choices = _choices(p, case)
     if choices:
-        B.append(("p", "Choices of edopt's that these results depend on: " + "; ".join(choices) + "."))
-    B.append(("p", _sim_sentence(ver)))
+        B.append(Para("Choices of edopt's that these results depend on: " + "; ".join(choices) + "."))
+    B.append(Para(_sim_sentence(ver)))
     for w in tr.warnings:
-        B.append(("p", f"**Warning:** {w}"))
+        B.append(Para(f"**Warning:** {w}"))
+    return B
 
-    if case is not None and case.claim:
-        B.append(("h2", "Results, claim by claim"))
-        rows, failed = _claim_rows(ver, case, bounds)
-        B.append(("table", ["the paper asserts", "largest value (segment, where)", "verdict"], rows))
-        if bounds is not None:
-            B += _rounding_blocks(ver, bounds)
-        if not failed:
-            rnd = any("rounding" in r[2] for r in rows)
-            B.append(("p", "**Verdict: the claim holds" + (" to the printed precision" if rnd else "")
-                           + "** in every segment of this run."))
-        else:
-            B.append(("p", "**Verdict: the claim does not hold in this run.** It fails on: "
-                           + "; ".join(f.text for f in failed) + ". " + case.refuted_note))
 
+def _claim_blocks(ver: Verification, case) -> list:
+    """The paper's claim, part by part, and (printed matrices) rounding level or structural."""
+    bounds = ver.rounding
+    B = [Heading("Results, claim by claim", 2)]
+    rows, failed = _claim_rows(ver, case, bounds)
+    B.append(Table(["the paper asserts", "largest value (segment, where)", "verdict"], rows))
+    if bounds is not None:
+        B += _rounding_blocks(ver, bounds)
+    if not failed:
+        rnd = any("rounding" in r[2] for r in rows)
+        B.append(Para("**Verdict: the claim holds" + (" to the printed precision" if rnd else "")
+                      + "** in every segment of this run."))
+    else:
+        B.append(Para("**Verdict: the claim does not hold in this run.** It fails on: "
+                      + "; ".join(f.text for f in failed) + ". " + case.refuted_note))
+    return B
+
+
+def _figure_blocks(ver: Verification, case, images_ext: str) -> list:
+    """Every figure with its paragraph (what to see, the number that proves it)."""
     notes = figure_notes(ver)
     paras = _figure_paragraphs(ver, case)
-    B.append(("h2", "Figures"))
+    B = [Heading("Figures", 2)]
     for key, cap in FIGURES.items():
         c = cap + (f". Coinciding curves: {notes[key]}." if notes.get(key) else ".")
-        B.append(("img", f"{key}.{images_ext}", c, cap))
-        B.append(("p", paras[key]))
+        B.append(Figure(f"{key}.{images_ext}", c, cap))
+        B.append(Para(paras[key]))
+    return B
 
-    B.append(("h2", "Communication weights in force"))
-    prev = None
-    for run in ver.plan.segments:
-        s = run.segment
-        c = run.cert_omega
-        B.append(("h3", f"Segment [{s.t_start:g}, {s.t_end:g}) s — weights: {s.weights}"))
-        B.append(("p", f"Ω: objective {run.omega.objective} ({run.omega.method}), ρ(𝒜) = {run.omega.rho:.10g}; "
-                       f"against this segment's target Wρ: residual {_val(c.residual, 1e-9)}, irreducible "
-                       f"{c.irreducible}, Hurwitz {c.hurwitz}, rate {_fmt(c.rate)} 1/s — certificate "
-                       f"{'ok' if c.ok else 'FAILS'}. R: objective {run.R.objective}, residual "
-                       f"{_val(run.cert_R.residual, 1e-9)} against Wᵀ P_M* — certificate "
-                       f"{'ok' if run.cert_R.ok else 'FAILS'}."))
-        Om = run.omega.weights.toarray()
-        R = run.R.weights.toarray()
-        pr_om = case.printed_omega(s.index) if case else None
-        pr_R = case.printed_R(s.index) if case else None
-        if prev is not None and _same(Om, prev[0]) and _same(R, prev[1]):
-            B.append(("p", f"Ω and R are the matrices of [{prev[2]}) s above (unchanged)."))
-            prev = (Om, R, prev[2])
-            continue
-        label = f"{s.t_start:g}, {s.t_end:g}"
-        om_given = run.omega.method == "given" and pr_om is not None and _same(Om, pr_om)
-        R_given = run.R.method == "given" and pr_R is not None and _same(R, pr_R)
-        if p.m <= 12:
-            if prev is not None and _same(Om, prev[0]):
-                B.append(("p", f"Ω is the matrix of [{prev[2]}) s above (unchanged)."))
-            else:
-                B += _weight_tables("Ω", Om, pr_om, p.subgrid_names, om_given)
-                if pr_om is not None and pr_om.shape == Om.shape and not om_given:
-                    dev = np.abs(Om - pr_om)
-                    i, j = np.unravel_index(int(np.argmax(dev)), dev.shape)
-                    B.append(("p", f"Largest deviation from the paper's printed Ω: {dev.max():.2e} at "
-                                   f"({p.subgrid_names[i]}, {p.subgrid_names[j]}) "
-                                   f"({'within' if dev.max() <= 0.5e-4 + 1e-12 else 'beyond'} its "
-                                   "4-decimal rounding)."))
-        if p.mu <= 12:
-            if prev is not None and _same(R, prev[1]):
-                B.append(("p", f"R is the matrix of [{prev[2]}) s above (unchanged)."))
-            else:
-                B += _weight_tables("R", R, pr_R, p.ug_names, R_given)
-                if pr_R is not None and pr_R.shape == R.shape:
-                    B.append(("p", case.R_note))
-        prev = (Om, R, label)
 
-    B.append(("h2", "Checks"))
-    B.append(("p", "Each segment's centralized optimum against the simulated state at the segment's end "
-                   f"(just before the next event). Codes are stable across versions. A value more than "
-                   f"{1 / NOISE_FACTOR:g}× below its tolerance is arithmetic noise and is shown as that "
-                   "bound, without its location."))
+def _check_blocks(ver: Verification) -> list:
+    """The table of every check of every segment."""
+    B = [Heading("Checks", 2)]
+    B.append(Para("Each segment's centralized optimum against the simulated state at the segment's end "
+                  f"(just before the next event). Codes are stable across versions. A value more than "
+                  f"{1 / NOISE_FACTOR:g}× below its tolerance is arithmetic noise and is shown as that "
+                  "bound, without its location."))
     rows = []
     for sv in ver.segments:
         for c in sv.checks:
             rows.append([f"[{sv.t_start:g}, {sv.t_end:g})", c.code, c.name,
-                         _cval(c),
-                         _fmt(c.tolerance), "ignored" if c.ignored else ("pass" if c.passed else "**FAIL**"),
-                         _where(c)])
-    B.append(("table", ["segment [s]", "code", "check", "value", "tolerance", "verdict", "worst at"], rows))
-    fails = ver.failures
-    B.append(("h2", "Findings"))
-    if not fails:
-        B.append(("p", "Every check passes: in every segment the distributed scheme reaches the centralized "
-                       "optimum (MC multi-consensus, DG outputs, exchange power, balance, UG allocation)."))
-    else:
-        for sv in ver.segments:
-            f = [c for c in sv.checks if not c.passed and not c.ignored]
-            if not f:
-                continue
-            why = ""
-            if sv.weights == "fixed":
-                why = (" The weights were kept from the previous segment (rule `fixed`); they were designed for "
-                       "the previous targets, so the Perron vector of 𝒜∘Ω (or G∘R) is no longer this segment's "
-                       "target and the consensus converges to the old direction scaled by the pinned agents' value.")
-            B.append(("p", f"Segment [{sv.t_start:g}, {sv.t_end:g}) s fails {len(f)} check(s): "
-                           + "; ".join(f"{c.code} {c.name} = {_cval(c)} "
-                                       f"(tolerance {_fmt(c.tolerance)})" + (f" at {c.where}" if c.where else "")
-                                       for c in f) + "." + why))
-        for u in ver.unreachable:
-            B.append(("p", f"**A limitation of the scheme, not a bug:** in [{u['t_start']:g}, {u['t_end']:g}) s "
-                           f"the coupled limits bind at the optimum ({'; '.join(u['binding']) or 'see VF13'}), so the "
-                           f"optimal price of {u['gamma_gap_at']} is γ = {u['gamma']:.6g} $/kWh instead of "
-                           f"W_jρ = {u['W_rho']:.6g} $/kWh (gap {u['gamma_gap']:.4g} $/kWh; P_M differs by up to "
-                           f"{u['P_M_gap']:.4g} kW). The scheme's MC targets are W_jρ by construction (eq. (ci)) "
-                           "and it has no input for these limits: it converges to the optimum without them "
-                           f"(cost {u['cost_scheme_target']:.6g} $/h there, {u['cost_optimum']:.6g} $/h at the "
-                           "constrained optimum, which that point violates)."))
+                         check_text(c),
+                         fmt(c.tolerance), "ignored" if c.ignored else ("pass" if c.passed else "**FAIL**"),
+                         where_text(c)])
+    B.append(Table(["segment [s]", "code", "check", "value", "tolerance", "verdict", "worst at"], rows))
     return B
+
+
+def _finding_blocks(ver: Verification) -> list:
+    """What fails, segment by segment, and why; the limits the scheme cannot reach."""
+    B = [Heading("Findings", 2)]
+    if not ver.failures:
+        B.append(Para("Every check passes: in every segment the distributed scheme reaches the centralized "
+                      "optimum (MC multi-consensus, DG outputs, exchange power, balance, UG allocation)."))
+        return B
+    for sv in ver.segments:
+        f = [c for c in sv.checks if not c.passed and not c.ignored]
+        if not f:
+            continue
+        why = ""
+        if sv.weights == "fixed":
+            why = (" The weights were kept from the previous segment (rule `fixed`); they were designed for "
+                   "the previous targets, so the Perron vector of 𝒜∘Ω (or G∘R) is no longer this segment's "
+                   "target and the consensus converges to the old direction scaled by the pinned agents' value.")
+        B.append(Para(f"Segment [{sv.t_start:g}, {sv.t_end:g}) s fails {len(f)} check(s): "
+                      + "; ".join(f"{c.code} {c.name} = {check_text(c)} "
+                                  f"(tolerance {fmt(c.tolerance)})" + (f" at {c.where}" if c.where else "")
+                                  for c in f) + "." + why))
+    for u in ver.unreachable:
+        B.append(Para(f"**A limitation of the scheme, not a bug:** in [{u['t_start']:g}, {u['t_end']:g}) s "
+                      f"the coupled limits bind at the optimum ({'; '.join(u['binding']) or 'see VF13'}), so the "
+                      f"optimal price of {u['gamma_gap_at']} is γ = {u['gamma']:.6g} $/kWh instead of "
+                      f"W_jρ = {u['W_rho']:.6g} $/kWh (gap {u['gamma_gap']:.4g} $/kWh; P_M differs by up to "
+                      f"{u['P_M_gap']:.4g} kW). The scheme's MC targets are W_jρ by construction (eq. (ci)) "
+                      "and it has no input for these limits: it converges to the optimum without them "
+                      f"(cost {u['cost_scheme_target']:.6g} $/h there, {u['cost_optimum']:.6g} $/h at the "
+                      "constrained optimum, which that point violates)."))
+    return B
+
+
+def report_blocks(ver: Verification, images_ext: str = "png") -> list:
+    """The report of one verification as blocks (:mod:`edopt.report.blocks`); figures are
+    named ``fig_*.{images_ext}``."""
+    case = paper_case(ver.problem.name)
+    B = _intro_blocks(ver, case) + _ran_blocks(ver, case)
+    if case is not None and case.claim:
+        B += _claim_blocks(ver, case)
+    return (B + _figure_blocks(ver, case, images_ext) + weight_blocks(ver, case)
+            + _check_blocks(ver) + _finding_blocks(ver))
 
 
 def verdict_sentence(ver: Verification) -> str:
@@ -422,128 +362,29 @@ def verdict_sentence(ver: Verification) -> str:
         v01 = max(x.check("VF01").value for x in ver.segments)
         return (f"PASSED: the distributed scheme reaches the centralized optimum in all {len(ver.segments)} "
                 f"segment(s); every check passes (largest MC error "
-                f"{_val(v01, ver.tolerances.get('VF01', 1e-6))} $/kWh, settling within "
-                f"{_fmt(ver.settling_time)} s).")
+                f"{value_text(v01, ver.tolerances.get('VF01', 1e-6))} $/kWh, settling within "
+                f"{fmt(ver.settling_time)} s).")
     n = len(ver.failures)
     segs = sorted({f"[{x.t_start:g}, {x.t_end:g}) s" for x, _ in ver.failures},
                   key=lambda t: float(t[1:].split(",")[0]))
     return (f"FAILED: {n} check(s) fail in segment(s) {', '.join(segs)}; worst: {c.code} {c.name} = "
-            f"{_fmt(c.value)} {CHECKS[c.code][1]} (tolerance {_fmt(c.tolerance)})"
+            f"{fmt(c.value)} {CHECKS[c.code][1]} (tolerance {fmt(c.tolerance)})"
             + (f" at {c.where}" if c.where else "") + f" in [{s.t_start:g}, {s.t_end:g}) s.")
 
 
-def _md(blocks, align_left=False) -> str:
-    out = []
-    for b in blocks:
-        kind = b[0]
-        if kind == "h1":
-            out.append(f"# {b[1]}\n")
-        elif kind == "h2":
-            out.append(f"## {b[1]}\n")
-        elif kind == "h3":
-            out.append(f"### {b[1]}\n")
-        elif kind == "verdict":
-            out.append(f"**{b[1]}**\n")
-        elif kind == "p":
-            out.append(b[1] + "\n")
-        elif kind == "quote":
-            out.append(f"> {b[1]}\n")
-        elif kind == "table":
-            head, rows = b[1], b[2]
-            out.append("| " + " | ".join(head) + " |")
-            out.append("|" + (":---|" if align_left else "---|") * len(head))
-            out += ["| " + " | ".join(str(x) for x in r) + " |" for r in rows]
-            out.append("")
-        elif kind == "img":
-            out.append(f"![{b[3] if len(b) > 3 else b[2]}]({b[1]})\n\n*{b[2]}*\n")
-    return "\n".join(out)
-
-
-def _inline_md(text: str) -> str:
-    t = html.escape(text)
-    t = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", t)
-    t = re.sub(r"\[(.+?)\]\((.+?)\)", r"<a href='\2'>\1</a>", t)
-    return re.sub(r"`(.+?)`", r"<code>\1</code>", t)
-
-
-_FAIL_CELLS = ("**FAIL**", "**FAILED**", "**fails**", "**structural**")
-
-
-def _svg_inline(data: bytes) -> str:
-    """An SVG document as an inline <svg> element (XML prolog and DOCTYPE dropped)."""
-    s = data.decode()
-    return s[s.index("<svg"):]
-
-
-def _html(blocks, images: dict[str, bytes], title: str, *, fmt: str = "png", left=False) -> str:
-    align = "left" if left else "right"
-    out = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
-           "<style>body{font-family:sans-serif;max-width:1000px;margin:auto;padding:1em}"
-           "table{border-collapse:collapse;font-size:12px;margin:.5em 0}td,th{border:1px solid #ccc;"
-           f"padding:2px 6px;text-align:{align}}}th{{text-align:left}}"
-           ".pass{color:#070}.fail{color:#b00;font-weight:bold;background:#fdecea}"
-           ".verdict{font-size:1.15em;padding:.5em;border-left:6px solid #888}"
-           "blockquote{border-left:4px solid #ccc;margin:.5em 0;padding:.2em 1em;color:#333}"
-           "figure{margin:1em 0}img,svg{max-width:100%;height:auto}</style></head><body>"]
-    for b in blocks:
-        kind = b[0]
-        if kind in ("h1", "h2", "h3"):
-            out.append(f"<{kind}>{html.escape(b[1])}</{kind}>")
-        elif kind == "verdict":
-            color = "#070" if b[1].startswith("PASSED") else "#b00"
-            out.append(f"<p class='verdict' style='border-color:{color}'>{_inline_md(b[1])}</p>")
-        elif kind == "p":
-            out.append(f"<p>{_inline_md(b[1])}</p>")
-        elif kind == "quote":
-            out.append(f"<blockquote>{_inline_md(b[1])}</blockquote>")
-        elif kind == "table":
-            out.append("<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in b[1]) + "</tr>")
-            for r in b[2]:
-                cells = []
-                for x in r:
-                    x = str(x)
-                    cls = " class='fail'" if x in _FAIL_CELLS else (" class='pass'" if x in ("pass", "PASSED") else "")
-                    inner = html.escape(x.strip("*")) if cls else _inline_md(x)
-                    cells.append(f"<td{cls}>{inner}</td>")
-                out.append("<tr>" + "".join(cells) + "</tr>")
-            out.append("</table>")
-        elif kind == "img":
-            key = b[1].rsplit(".", 1)[0]
-            data = images[key]
-            if fmt == "svg":
-                body = _svg_inline(data)
-            else:
-                body = (f"<img alt='{html.escape(b[3] if len(b) > 3 else b[2])}' "
-                        f"src='data:image/png;base64,{base64.b64encode(data).decode()}'>")
-            out.append(f"<figure>{body}<figcaption>{html.escape(b[2])}</figcaption></figure>")
-    out.append("</body></html>")
-    return "\n".join(out) + "\n"
-
-
-def _round(x, digits=6):
-    """Numbers rounded to ``digits`` significant digits, recursively (JSON output)."""
-    if isinstance(x, dict):
-        return {k: _round(v, digits) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_round(v, digits) for v in x]
-    if isinstance(x, float):
-        return float(f"{x:.{digits}g}")
-    return x
-
-
 def _report_dict(ver: Verification) -> dict:
-    """verification.json: ``ver.to_dict()`` as printed (rounded; noise as its bound)."""
+    """verification.json: ``ver.to_dict()`` as printed (rounded; noise as its bound), with
+    the rounding bounds the verification carries (paper cases run as printed)."""
     d = ver.to_dict()
     for sd, sv in zip(d["segments"], ver.segments, strict=True):
         for cd, c in zip(sd["checks"], sv.checks, strict=True):
-            if _is_noise_check(c):
-                cd["value"] = _floor_of(c.tolerance)
+            if is_noise_check(c):
+                cd["value"] = noise_floor(c.tolerance)
                 cd["bound"] = True
                 cd["where"] = ""
-    case = paper_case(ver.problem.name)
-    if case is not None and case.printed and ver.problem.m <= 300 and ver.problem.mu <= 300:
-        d["rounding_bounds"] = [rounding_bounds(ver.problem, s).to_dict() for s in ver.plan.segments]
-    return _round(to_jsonable(d))
+    if ver.rounding is not None:
+        d["rounding_bounds"] = [b.to_dict() for b in ver.rounding]
+    return round_json(to_jsonable(d))
 
 
 def write_report(ver: Verification, out, *, fmt: str = "png") -> Path:
@@ -567,60 +408,11 @@ def write_report(ver: Verification, out, *, fmt: str = "png") -> Path:
     html_images, html_fmt = images, fmt
     if fmt == "pdf":
         html_images, html_fmt = figures(ver, "png"), "png"
-    blocks = _blocks(ver, fmt)
+    blocks = report_blocks(ver, fmt)
     for key, data in images.items():
         write_atomic(out / f"{key}.{fmt}", data)
     write_atomic(out / "verification.json", json.dumps(_report_dict(ver), indent=1) + "\n")
-    write_atomic(out / "report.md", _md(blocks))
-    write_atomic(out / "report.html", _html(blocks, html_images, f"edopt verification: {ver.problem.name}",
-                                            fmt=html_fmt))
+    write_atomic(out / "report.md", to_markdown(blocks))
+    write_atomic(out / "report.html", to_html(blocks, f"edopt verification: {ver.problem.name}",
+                                              html_style(), images=html_images, fmt=html_fmt))
     return out
-
-
-def _worst_cell(ver: Verification) -> tuple[str, str]:
-    s, c = ver.worst()
-    ratio = c.value / c.tolerance if c.tolerance > 0 and np.isfinite(c.value) else np.inf
-    if ver.passed and ratio < NOISE_FACTOR:
-        return f"every check >= {1 / NOISE_FACTOR:g}× below its tolerance", "-"
-    return (f"{c.code} {c.name} in [{s.t_start:g}, {s.t_end:g}) s",
-            f"{_val(c.value, c.tolerance)} / {_fmt(c.tolerance)}")
-
-
-def write_index(entries: list[tuple[str, Verification, str]], out, *,
-                invalid: list[tuple[str, str]] = ()) -> None:
-    """index.md and index.html: one row per problem (verdict, worst check, settling time),
-    then, for the paper's cases, the section "Errata and gaps" (:func:`edopt.paper.errata`).
-
-    ``invalid`` holds ``(file, error)`` for files that could not be verified (a load or
-    design error): each is a row ``INVALID`` with its error, after the verified ones.
-    """
-    out = Path(out)
-    head = ["problem", "file", "verdict", "worst check", "value / tolerance", "settling [s]", "report"]
-    rows = []
-    for src, ver, rel in entries:
-        w, r = _worst_cell(ver)
-        rows.append([ver.problem.name, src, "PASSED" if ver.passed else "**FAILED**", w, r,
-                     _fmt(ver.settling_time), rel])
-    npass = sum(v.passed for _, v, _ in entries)
-    bad = [["-", src, "**INVALID**", " ".join(err.split()).replace("|", "\\|"), "", "", ""]
-           for src, err in invalid]
-    extra = f" {len(bad)} file(s) could not be verified (INVALID rows)." if bad else ""
-    blocks = [("h1", "edopt verification index"),
-              ("p", f"{npass} of {len(entries)} problem(s) pass every check.{extra} Regenerate the "
-                    "committed reports with `edopt report problems/paper --out reports/paper` and "
-                    "`edopt report problems/limits --out reports/limits` (they regenerate byte "
-                    "for byte; a test checks it).")]
-    tail = []
-    items = errata({v.problem.name: v for _, v, _ in entries})
-    if items:
-        tail.append(("h2", "Errata and gaps"))
-        tail.append(("p", "Typos and proof gaps found while running the paper as printed, each with "
-                          "its evidence (numbers from the reports above)."))
-        for k, (title, text) in enumerate(items, 1):
-            tail += [("h3", f"{k}. {title}"), ("p", text)]
-    md = _md(blocks + [("table", head, [r[:-1] + [f"[report]({r[-1]}/report.md)"] for r in rows] + bad)]
-             + tail, align_left=True)
-    write_atomic(out / "index.md", md)
-    body = _html(blocks + [("table", head, [r[:-1] + [f"[report]({r[-1]}/report.html)"] for r in rows] + bad)]
-                 + tail, {}, "edopt verification index", left=True)
-    write_atomic(out / "index.html", body)

@@ -10,6 +10,8 @@ _API = {
     'verify': 'verification',
     'Verification': 'verification',
     'Margins': 'margins',
+    'RoundingBounds': 'rounding',
+    'rounding_bounds': 'rounding',
     'CHECKS': 'checks',
     'DEFAULT_TOLERANCES': 'checks'}
 __getattr__, __dir__ = lazy_exports(__name__, _API)

@@ -20,6 +20,7 @@ import numpy as np
 
 from .checks import (CHECKS, DEFAULT_TOLERANCES, PHYSICAL, SETTLING_BAND, SegmentContext,
                      check_code, parse_tolerances)
+from .rounding import printed_rounding
 from ..errors import OptionError
 from ..model.problem import Problem
 from ..run.simulate import Trajectory
@@ -75,6 +76,8 @@ class Verification:
     ignored: tuple[str, ...]
     solver: str
     plan: object = field(default=None, repr=False)
+    #: per segment, what rounding the printed weights can explain (:mod:`.rounding`), or None
+    rounding: tuple | None = field(default=None, repr=False)
 
     @property
     def passed(self) -> bool:
@@ -185,5 +188,5 @@ def verify(plan, trajectory: Trajectory, *, tolerances: dict | None = None,
                                 code in ignored, where))
         segs.append(SegmentVerification(seg.index, seg.t_start, seg.t_end, seg.weights,
                                         tuple(checks), sp_.optimum))
-    return Verification(p, tuple(segs), tr, tol, ignored, pl.solver, pl)
+    return Verification(p, tuple(segs), tr, tol, ignored, pl.solver, pl, printed_rounding(pl))
 
