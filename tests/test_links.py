@@ -259,7 +259,9 @@ def test_generator_output_matches(tmp_path, monkeypatch):
 
 
 def test_report_link_table_matches_the_shipped_variants(runs):
-    from edopt.studies.comm import CommStudy, _link_table, failing_link, link_study
+    from edopt.report.blocks import to_markdown
+    from edopt.report.comm import link_blocks
+    from edopt.studies.comm import CommStudy, failing_link, link_study
 
     pair = failing_link(CASE1)
     assert pair == (SG("SG2"), SG("SG1"))
@@ -272,7 +274,7 @@ def test_report_link_table_matches_the_shipped_variants(runs):
         assert r["passed"] == s.passed == (r["rule"] in ("local", "redesign"))
     st = CommStudy(CASE1.name, 0, np.zeros(0), np.zeros(0), None, 0.0, 0.0, [], 0.0, [],
                    ("SG2", "SG1", 400.0), rows)
-    text = "\n".join(_link_table(st))
+    text = to_markdown(link_blocks(st))
     assert "| `local` |" in text and "| pass |" in text and "| fail |" in text
     assert "Reach the optimum: local, redesign; do not: fixed, renormalize." in text
 

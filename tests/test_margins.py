@@ -182,7 +182,8 @@ def test_cli_sampled_simulate_and_verify(capsys):
 
 def test_communication_report_renders_the_computed_study(tmp_path):
     """The report's numbers are the margins' and the verification's (rendering only)."""
-    from edopt.studies.comm import comm_study, render_comm_report
+    from edopt.report.comm import render_comm_report
+    from edopt.studies.comm import comm_study
 
     p = load_problem(PAPER / "case1.toml")
     pl = plan(p)
