@@ -8,15 +8,14 @@ scenarios whose verdict differs from the base problem's, per problem and axis va
 """
 from __future__ import annotations
 
-import base64
-import html
 import io
 from pathlib import Path
 
 import numpy as np
 
-from ..verify.checks import DEFAULT_TOLERANCES
+from .blocks import Figure, Heading, HtmlStyle, Para, Table, to_html, to_markdown
 from ..model.io import write_atomic
+from ..verify.checks import DEFAULT_TOLERANCES
 
 __all__ = ["write_sweep_report", "ERROR_CODES", "FLOOR"]
 
@@ -169,18 +168,30 @@ def _figures(spec, rows, base, summary) -> dict[str, tuple[bytes, str]]:
 
 
 # ------------------------------------------------------------------ content
-def _blocks(spec, rows, base, summary) -> list:
-    """The report as blocks: ("h", text), ("p", text), ("table", head, rows), ("fig", stem)."""
+#: The sweep report's HTML look.
+STYLE = HtmlStyle("body{font-family:sans-serif;max-width:1100px;margin:2em auto;}"
+                  "table{border-collapse:collapse;font-size:0.85em;margin:1em 0}"
+                  "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}"
+                  "td:first-child,th:first-child{text-align:left}img{max-width:100%}",
+                  sep="", markup=False)
+
+
+def _fig(stem, captions) -> list:
+    """The figure ``stem`` if it was drawn."""
+    return [Figure(f"{stem}.png", captions[stem])] if stem in captions else []
+
+
+def _verdict_blocks(spec, rows, base_v, summary, captions) -> list:
+    """Title, what ran, and the verdicts per problem."""
     problems = [p[0] for p in spec.problems]
-    base_v = {r["problem"]: r for r in base}
     n = len(rows)
-    b: list = [("h1", f"Scenario sweep `{spec.name}`")]
+    b: list = [Heading(f"Scenario sweep `{spec.name}`")]
     done = "complete" if summary["complete"] else f"PARTIAL: {n} of {summary['scenarios']}"
-    b.append(("p", f"{n} scenarios ({done}) over {len(problems)} problem(s); axes: "
-              + (", ".join(f"`{a}`" for a in spec.axes) or "none") + f"; seed {spec.seed}, "
-              f"{spec.samples} random draw(s) per grid point; spec `{spec.source}`. Executor: "
-              f"{summary['executor']}. A verdict is the verification's: every check of every "
-              "segment within its tolerance."))
+    b.append(Para(f"{n} scenarios ({done}) over {len(problems)} problem(s); axes: "
+                  + (", ".join(f"`{a}`" for a in spec.axes) or "none") + f"; seed {spec.seed}, "
+                  f"{spec.samples} random draw(s) per grid point; spec `{spec.source}`. Executor: "
+                  f"{summary['executor']}. A verdict is the verification's: every check of every "
+                  "segment within its tolerance."))
     head = ["problem", "base verdict", "base worst", "scenarios", "passed", "failed", "error",
             "flips"]
     tab = []
@@ -192,11 +203,14 @@ def _blocks(spec, rows, base, summary) -> list:
                     str(sum(d.get(k, 0) for k in ("passed", "failed", "error"))),
                     str(d.get("passed", 0)), str(d.get("failed", 0)), str(d.get("error", 0)),
                     str(d.get("flipped", 0))])
-    b += [("h2", "Verdicts"), ("table", head, tab), ("fig", "fig_verdicts")]
+    return b + [Heading("Verdicts", 2), Table(head, tab)] + _fig("fig_verdicts", captions)
 
-    b.append(("h2", "How far the errors move"))
-    b.append(("p", "Over every scenario of each problem (error rows left out): the smallest, "
-              "the median and the largest value of each error, beside the base problem's."))
+
+def _range_blocks(problems, rows, base_v) -> list:
+    """The smallest, median and largest value of each error per problem."""
+    b = [Heading("How far the errors move", 2),
+         Para("Over every scenario of each problem (error rows left out): the smallest, "
+              "the median and the largest value of each error, beside the base problem's.")]
     head = ["problem", "error", "base", "min", "median", "max"]
     tab = []
     for p in problems:
@@ -206,112 +220,84 @@ def _blocks(spec, rows, base, summary) -> list:
             tab.append([p, f"{code} [{unit}]", _g(base_v.get(p, {}).get(code)),
                         *([_g(np.min(v)), _g(np.median(v)), _g(np.max(v))] if len(v)
                           else ["–"] * 3)])
-    b.append(("table", head, tab))
+    return b + [Table(head, tab)]
 
-    for axis in spec.axes:
-        b.append(("h2", f"Axis `{axis}`"))
-        cat = _categorical(rows, axis, spec)
-        if not cat:  # continuous: three bins of equal count over the values drawn
-            xs = np.array([_x(r.get(axis)) for r in rows])
-            edges = np.nanquantile(xs, [0, 1 / 3, 2 / 3, 1]) if np.any(np.isfinite(xs)) \
-                else np.zeros(4)
-            binlab = [f"{edges[k]:.3g}–{edges[k + 1]:.3g}" for k in range(3)]
-            for r, x in zip(rows, xs):
-                r["_bin"] = "–" if not np.isfinite(x) else \
-                    binlab[min(max(int(np.searchsorted(edges, x, side="right")) - 1, 0), 2)]
-        if True:
-            key = (lambda r: _label(r.get(axis))) if cat else (lambda r: r["_bin"])
-            labels = sorted({_label(r.get(axis)) for r in rows},
-                            key=lambda s: (_num(s) if np.isfinite(_num(s)) else np.inf, s)) \
-                if cat else binlab
-            head = ["problem", "error"] + [f"{axis} = {lab}" if cat else f"{axis} in {lab}"
-                                           for lab in labels]
-            tab = []
-            for p in problems:
-                for code in ("VF01", "VF06"):
-                    cells = []
-                    for lab in labels:
-                        v = [_num(r.get(code)) for r in rows if r["problem"] == p
-                             and not r.get("error") and key(r) == lab]
-                        ok = sum(_verdict(r) == "passed" for r in rows if r["problem"] == p
-                                 and key(r) == lab)
-                        tot = sum(key(r) == lab for r in rows if r["problem"] == p)
-                        cells.append(f"{_g(np.median(v))} ({ok}/{tot} pass)" if v else "–")
-                    tab.append([p, f"{code} median", *cells])
-            b += [("p", "Median error per value, and how many scenarios pass." if cat else
-                   "Median error per third of the values drawn (equal counts; per-subgrid "
-                   "factors by their mean), and how many scenarios pass."),
-                  ("table", head, tab)]
-            for r in rows:
-                r.pop("_bin", None)
-        b.append(("fig", f"fig_axis_{axis}"))
 
-    b.append(("h2", "Scenarios that flip the verdict"))
+def _axis_blocks(spec, rows, problems, axis, captions) -> list:
+    """One axis: the median errors per value (or per third of the values drawn)."""
+    b = [Heading(f"Axis `{axis}`", 2)]
+    cat = _categorical(rows, axis, spec)
+    if not cat:  # continuous: three bins of equal count over the values drawn
+        xs = np.array([_x(r.get(axis)) for r in rows])
+        edges = np.nanquantile(xs, [0, 1 / 3, 2 / 3, 1]) if np.any(np.isfinite(xs)) \
+            else np.zeros(4)
+        binlab = [f"{edges[k]:.3g}–{edges[k + 1]:.3g}" for k in range(3)]
+        for r, x in zip(rows, xs):
+            r["_bin"] = "–" if not np.isfinite(x) else \
+                binlab[min(max(int(np.searchsorted(edges, x, side="right")) - 1, 0), 2)]
+    key = (lambda r: _label(r.get(axis))) if cat else (lambda r: r["_bin"])
+    labels = sorted({_label(r.get(axis)) for r in rows},
+                    key=lambda s: (_num(s) if np.isfinite(_num(s)) else np.inf, s)) \
+        if cat else binlab
+    head = ["problem", "error"] + [f"{axis} = {lab}" if cat else f"{axis} in {lab}"
+                                   for lab in labels]
+    tab = []
+    for p in problems:
+        for code in ("VF01", "VF06"):
+            cells = []
+            for lab in labels:
+                v = [_num(r.get(code)) for r in rows if r["problem"] == p
+                     and not r.get("error") and key(r) == lab]
+                ok = sum(_verdict(r) == "passed" for r in rows if r["problem"] == p
+                         and key(r) == lab)
+                tot = sum(key(r) == lab for r in rows if r["problem"] == p)
+                cells.append(f"{_g(np.median(v))} ({ok}/{tot} pass)" if v else "–")
+            tab.append([p, f"{code} median", *cells])
+    b += [Para("Median error per value, and how many scenarios pass." if cat else
+               "Median error per third of the values drawn (equal counts; per-subgrid "
+               "factors by their mean), and how many scenarios pass."),
+          Table(head, tab)]
+    for r in rows:
+        r.pop("_bin", None)
+    return b + _fig(f"fig_axis_{axis}", captions)
+
+
+def _flip_blocks(spec, rows, base_v, summary, captions) -> list:
+    """The scenarios that flip the verdict, those that raised, and the timing."""
+    n = len(rows)
+    b = [Heading("Scenarios that flip the verdict", 2)]
     flips = [r for r in rows if not r.get("error") and r["problem"] in base_v
              and _verdict(r) != _verdict(base_v[r["problem"]])]
-    b.append(("p", f"{len(flips)} of {n} scenarios reach another verdict than their base "
-              "problem" + (" (the first 40 below)." if len(flips) > 40 else ".")))
+    b.append(Para(f"{len(flips)} of {n} scenarios reach another verdict than their base "
+                  "problem" + (" (the first 40 below)." if len(flips) > 40 else ".")))
     if flips:
         head = ["scenario", "problem", *spec.axes, "verdict", "worst"]
-        b.append(("table", head, [[str(r["scenario"]), r["problem"],
-                                   *[_label(r.get(a)) for a in spec.axes], _verdict(r),
-                                   f"{r.get('worst_code')} {_g(r.get('worst_value'))}"]
-                                  for r in flips[:40]]))
-    b.append(("fig", "fig_flips"))
+        b.append(Table(head, [[str(r["scenario"]), r["problem"],
+                               *[_label(r.get(a)) for a in spec.axes], _verdict(r),
+                               f"{r.get('worst_code')} {_g(r.get('worst_value'))}"]
+                              for r in flips[:40]]))
+    b += _fig("fig_flips", captions)
     errs = [r for r in rows if r.get("error")]
     if errs:
-        b += [("h2", "Scenarios that raised"),
-              ("p", f"{len(errs)} scenario(s) ended with an error (the first 20 below)."),
-              ("table", ["scenario", "problem", "error"],
-               [[str(r["scenario"]), r["problem"], r["error"]] for r in errs[:20]])]
+        b += [Heading("Scenarios that raised", 2),
+              Para(f"{len(errs)} scenario(s) ended with an error (the first 20 below)."),
+              Table(["scenario", "problem", "error"],
+                    [[str(r["scenario"]), r["problem"], r["error"]] for r in errs[:20]])]
     t = summary["timing"]
-    b.append(("p", f"Timing (not in results.csv): {t['tasks_run']} task(s) run in "
-              f"{t['wall_s']:.1f} s, {t['tasks_from_journal']} from the journal."))
+    b.append(Para(f"Timing (not in results.csv): {t['tasks_run']} task(s) run in "
+                  f"{t['wall_s']:.1f} s, {t['tasks_from_journal']} from the journal."))
     return b
 
 
-def _md(blocks, captions) -> str:
-    out = []
-    for blk in blocks:
-        kind = blk[0]
-        if kind in ("h1", "h2"):
-            out.append(("# " if kind == "h1" else "## ") + blk[1])
-        elif kind == "p":
-            out.append(blk[1])
-        elif kind == "table":
-            head, rows = blk[1], blk[2]
-            out.append("| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n" +
-                       "\n".join("| " + " | ".join(c.replace("|", "\\|") for c in r) + " |"
-                                 for r in rows))
-        elif kind == "fig":
-            out.append(f"![{captions[blk[1]]}]({blk[1]}.png)\n\n*{captions[blk[1]]}*")
-    return "\n\n".join(out) + "\n"
-
-
-def _html(blocks, figs, title) -> str:
-    e = html.escape
-    out = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{e(title)}</title>"
-           "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;}"
-           "table{border-collapse:collapse;font-size:0.85em;margin:1em 0}"
-           "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}"
-           "td:first-child,th:first-child{text-align:left}img{max-width:100%}</style>"
-           "</head><body>"]
-    for blk in blocks:
-        kind = blk[0]
-        if kind in ("h1", "h2"):
-            out.append(f"<{kind}>{e(blk[1]).replace('`', '')}</{kind}>")
-        elif kind == "p":
-            out.append(f"<p>{e(blk[1]).replace('`', '')}</p>")
-        elif kind == "table":
-            out.append("<table><tr>" + "".join(f"<th>{e(h)}</th>" for h in blk[1]) + "</tr>"
-                       + "".join("<tr>" + "".join(f"<td>{e(c)}</td>" for c in r) + "</tr>"
-                                 for r in blk[2]) + "</table>")
-        elif kind == "fig":
-            data, cap = figs[blk[1]]
-            out.append(f"<figure><img alt='{e(cap)}' src='data:image/png;base64,"
-                       f"{base64.b64encode(data).decode()}'><figcaption>{e(cap)}"
-                       "</figcaption></figure>")
-    return "".join(out) + "</body></html>\n"
+def _blocks(spec, rows, base, summary, captions) -> list:
+    """The report as blocks (:mod:`edopt.report.blocks`); ``captions`` holds the figures
+    drawn (stem -> caption)."""
+    problems = [p[0] for p in spec.problems]
+    base_v = {r["problem"]: r for r in base}
+    b = _verdict_blocks(spec, rows, base_v, summary, captions) + _range_blocks(problems, rows, base_v)
+    for axis in spec.axes:
+        b += _axis_blocks(spec, rows, problems, axis, captions)
+    return b + _flip_blocks(spec, rows, base_v, summary, captions)
 
 
 def write_sweep_report(out, spec, rows: list[dict], base: list[dict], summary: dict) -> None:
@@ -329,10 +315,10 @@ def write_sweep_report(out, spec, rows: list[dict], base: list[dict], summary: d
     """
     out = Path(out)
     figs = _figures(spec, rows, base, summary) if rows else {}
-    blocks = [b for b in _blocks(spec, rows, base, summary)
-              if b[0] != "fig" or b[1] in figs]
     captions = {k: cap for k, (_, cap) in figs.items()}
+    blocks = _blocks(spec, rows, base, summary, captions)
     for stem, (data, _) in figs.items():
         write_atomic(out / f"{stem}.png", data)
-    write_atomic(out / "report.md", _md(blocks, captions))
-    write_atomic(out / "report.html", _html(blocks, figs, f"Sweep {spec.name}"))
+    write_atomic(out / "report.md", to_markdown(blocks))
+    write_atomic(out / "report.html", to_html(blocks, f"Sweep {spec.name}", STYLE,
+                                              images={k: d for k, (d, _) in figs.items()}))
