@@ -79,6 +79,56 @@ def _x(v) -> float:
 
 
 # ------------------------------------------------------------------ figures
+def _png(plt, fig) -> bytes:
+    """A figure as PNG bytes (no metadata), closed."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight",
+                metadata={"Software": None})
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _axis_figure(plt, spec, rows, axis, colors) -> tuple[bytes, str]:
+    """VF01 and VF06 of every scenario against one axis (by category or by value)."""
+    problems = [p[0] for p in spec.problems]
+    cat = _categorical(rows, axis, spec)
+    labels = sorted({_label(r.get(axis)) for r in rows if axis in r},
+                    key=lambda s: (_num(s) if np.isfinite(_num(s)) else np.inf, s))
+    fig, axs = plt.subplots(1, 2, figsize=(10, 3.6))
+    for ax, code in zip(axs, ("VF01", "VF06")):
+        for k, p in enumerate(problems):
+            rs = [r for r in rows if r["problem"] == p and not r.get("error")]
+            if not rs:
+                continue
+            y = np.maximum([_num(r.get(code)) for r in rs], FLOOR)
+            if cat:
+                x = np.array([labels.index(_label(r.get(axis))) for r in rs], float)
+                x += (k - (len(problems) - 1) / 2) * 0.6 / max(len(problems), 1)
+            else:
+                x = np.array([_x(r.get(axis)) for r in rs])
+            ax.scatter(x, y, s=12, color=colors[p], label=p, alpha=0.8)
+        tol = dict(spec.tolerances).get(code, DEFAULT_TOLERANCES.get(code))
+        if tol:
+            ax.axhline(tol, color="0.3", lw=0.8, ls="--")
+            ax.annotate(f"tolerance {tol:g}", (0.01, tol), xycoords=("axes fraction", "data"),
+                        fontsize=7, va="bottom", color="0.3")
+        ax.set_yscale("log")
+        if cat:
+            ax.set_xticks(range(len(labels)), labels, rotation=30 if len(labels) > 4 else 0,
+                          fontsize=8)
+        ax.set_xlabel(axis + (" (mean over subgrids)" if any(
+            isinstance(r.get(axis), (list, tuple)) and r.get(axis) and
+            not isinstance(r.get(axis)[0], str) for r in rows) else ""))
+        label, unit = ERROR_CODES[code]
+        ax.set_ylabel(f"{code} [{unit}]")
+        ax.set_title(label, fontsize=9)
+        ax.grid(alpha=0.3)
+    axs[1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False)
+    return (_png(plt, fig), f"MC error (VF01) and UG output error (VF06) of "
+                            f"every scenario against `{axis}` (values <= {FLOOR:g} "
+                            f"drawn at {FLOOR:g}; dashed: the tolerance)")
+
+
 def _figures(spec, rows, base, summary) -> dict[str, tuple[bytes, str]]:
     import matplotlib
     matplotlib.use("Agg")
@@ -88,13 +138,6 @@ def _figures(spec, rows, base, summary) -> dict[str, tuple[bytes, str]]:
     colors = {p: plt.get_cmap("tab10")(k % 10) for k, p in enumerate(problems)}
     base_v = {r["problem"]: _verdict(r) for r in base}
     out = {}
-
-    def png(fig) -> bytes:
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=110, bbox_inches="tight",
-                    metadata={"Software": None})
-        plt.close(fig)
-        return buf.getvalue()
 
     # verdict share per problem
     fig, ax = plt.subplots(figsize=(7, 0.45 * len(problems) + 1.2))
@@ -110,47 +153,12 @@ def _figures(spec, rows, base, summary) -> dict[str, tuple[bytes, str]]:
     ax.invert_yaxis()
     ax.set_xlabel("share of scenarios")
     ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=3, fontsize=8, frameon=False)
-    out["fig_verdicts"] = (png(fig), "Verdict share per problem (the base problem's verdict "
-                                     "at the right)")
+    out["fig_verdicts"] = (_png(plt, fig), "Verdict share per problem (the base problem's "
+                                           "verdict at the right)")
 
     # errors per axis value
     for axis in spec.axes:
-        cat = _categorical(rows, axis, spec)
-        labels = sorted({_label(r.get(axis)) for r in rows if axis in r},
-                        key=lambda s: (_num(s) if np.isfinite(_num(s)) else np.inf, s))
-        fig, axs = plt.subplots(1, 2, figsize=(10, 3.6))
-        for ax, code in zip(axs, ("VF01", "VF06")):
-            for k, p in enumerate(problems):
-                rs = [r for r in rows if r["problem"] == p and not r.get("error")]
-                if not rs:
-                    continue
-                y = np.maximum([_num(r.get(code)) for r in rs], FLOOR)
-                if cat:
-                    x = np.array([labels.index(_label(r.get(axis))) for r in rs], float)
-                    x += (k - (len(problems) - 1) / 2) * 0.6 / max(len(problems), 1)
-                else:
-                    x = np.array([_x(r.get(axis)) for r in rs])
-                ax.scatter(x, y, s=12, color=colors[p], label=p, alpha=0.8)
-            tol = dict(spec.tolerances).get(code, DEFAULT_TOLERANCES.get(code))
-            if tol:
-                ax.axhline(tol, color="0.3", lw=0.8, ls="--")
-                ax.annotate(f"tolerance {tol:g}", (0.01, tol), xycoords=("axes fraction", "data"),
-                            fontsize=7, va="bottom", color="0.3")
-            ax.set_yscale("log")
-            if cat:
-                ax.set_xticks(range(len(labels)), labels, rotation=30 if len(labels) > 4 else 0,
-                              fontsize=8)
-            ax.set_xlabel(axis + (" (mean over subgrids)" if any(
-                isinstance(r.get(axis), (list, tuple)) and r.get(axis) and
-                not isinstance(r.get(axis)[0], str) for r in rows) else ""))
-            label, unit = ERROR_CODES[code]
-            ax.set_ylabel(f"{code} [{unit}]")
-            ax.set_title(label, fontsize=9)
-            ax.grid(alpha=0.3)
-        axs[1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False)
-        out[f"fig_axis_{axis}"] = (png(fig), f"MC error (VF01) and UG output error (VF06) of "
-                                   f"every scenario against `{axis}` (values <= {FLOOR:g} "
-                                   f"drawn at {FLOOR:g}; dashed: the tolerance)")
+        out[f"fig_axis_{axis}"] = _axis_figure(plt, spec, rows, axis, colors)
 
     # flips relative to the base verdict
     flips = [(r, base_v.get(r["problem"])) for r in rows if not r.get("error")]
@@ -163,7 +171,7 @@ def _figures(spec, rows, base, summary) -> dict[str, tuple[bytes, str]]:
     ax.set_xlim(0, 1.1)
     ax.invert_yaxis()
     ax.set_xlabel("share of scenarios whose verdict differs from the base problem's")
-    out["fig_flips"] = (png(fig), "Scenarios that flip the verdict, per problem")
+    out["fig_flips"] = (_png(plt, fig), "Scenarios that flip the verdict, per problem")
     return out
 
 
