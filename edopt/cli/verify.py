@@ -109,7 +109,7 @@ def _report_one(args, f, name, tmp, prog) -> tuple:
 
 def run_report(args) -> int:
     from ..model.io import dumps
-    from ..report.verification import write_index
+    from ..report.index import write_index
 
     _check_options(args)
     listed = common.problem_paths(args.paths)
