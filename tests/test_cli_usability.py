@@ -94,7 +94,7 @@ def no_compute(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("computed before checking the output location / options")
     for target in ("edopt.design.plan.plan", "edopt.run.simulate.simulate",
-                   "edopt.optimum.centralized.solve_centralized"):
+                   "edopt.optimum.solve.solve_centralized"):
         monkeypatch.setattr(target, boom)
     monkeypatch.setattr(cli, "_verification", boom)
 
@@ -255,7 +255,7 @@ def test_qp_solvers_are_the_ones_that_solve_a_qp():
     """solvers_for('QP') against cvxpy itself: each installed solver on a 2-variable QP."""
     import cvxpy as cp
 
-    from edopt.optimum.centralized import solvers_for
+    from edopt.optimum.solvers import solvers_for
 
     x = cp.Variable(2)
     qp = cp.Problem(cp.Minimize(cp.sum_squares(x - np.array([1.0, -2.0]))), [x >= 0])
@@ -273,7 +273,7 @@ def test_qp_solvers_are_the_ones_that_solve_a_qp():
 
 
 def test_solver_that_cannot_solve_a_qp(capfd, no_compute):
-    from edopt.optimum.centralized import solvers_for
+    from edopt.optimum.solvers import solvers_for
     qp = ", ".join(solvers_for("QP"))
     if "SCIPY" in solvers_for("QP") or "SCIPY" not in solvers_for("LP"):
         pytest.skip("needs cvxpy's SCIPY interface (LP only)")
@@ -580,7 +580,7 @@ def test_cli_progress_on_stderr_off_with_quiet_and_json(capfd, cached, monkeypat
 
 
 def test_library_warnings_are_one_edopt_line(capfd, monkeypatch):
-    import edopt.optimum.centralized as cen
+    import edopt.optimum.solve as cen
     real = cen.solve_centralized
 
     def noisy(*a, **k):

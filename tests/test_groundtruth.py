@@ -12,7 +12,9 @@ import pytest
 from conftest import PAPER
 
 from edopt import load_problem, solve_centralized
-from edopt.optimum.centralized import SOLVER_OPTIONS, analytic_optimum, infeasibility
+from edopt.optimum.analytic import analytic_optimum
+from edopt.optimum.feasibility import infeasibility
+from edopt.optimum.solvers import SOLVER_OPTIONS
 from edopt.cli.commands import main
 from edopt.errors import SolverError
 from edopt.optimum.kkt import kkt_residuals, polish
@@ -220,7 +222,7 @@ def test_infeasible_coupled_problems_are_named_and_certified():
 
 
 def test_a_failing_solver_falls_through_to_the_next_route(monkeypatch):
-    import edopt.optimum.centralized as C
+    import edopt.optimum.solve as C
     p = _problem(0)
     a = analytic_optimum(p)
     real = C._cvxpy_point

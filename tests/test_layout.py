@@ -19,7 +19,7 @@ KNOWN_CYCLES = [["edopt.run.saturate", "edopt.run.dynamics"]]
 KNOWN_PRIVATE = ["edopt.cli.commands imports _assemble from edopt.run.agents.run",
                  "edopt.run.agents.run imports _Channels from edopt.run.sampled"]
 KNOWN_LONG = {"edopt.model.problem", "edopt.model.io", "edopt.design.weights", "edopt.report.verification",
-              "edopt.optimum.centralized", "edopt.run.saturate", "edopt.run.agents.run", "edopt.studies.sweep",
+              "edopt.run.saturate", "edopt.run.agents.run", "edopt.studies.sweep",
               "edopt.cli.commands"}
 
 

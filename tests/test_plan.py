@@ -61,7 +61,8 @@ weights = "redesign"
 def test_nothing_downstream_resolves_or_redesigns(monkeypatch):
     """simulate and verify read the plan: with the solver and the design disabled after
     the plan is built, the whole walk still runs."""
-    import edopt.optimum.centralized as c
+    import edopt.optimum.analytic as a
+    import edopt.optimum.solve as c
     import edopt.design.plan as plan_mod
     import edopt.design.weights as w
 
@@ -70,7 +71,7 @@ def test_nothing_downstream_resolves_or_redesigns(monkeypatch):
 
     def boom(*a, **k):
         raise AssertionError("called after the plan")
-    for mod, names in ((c, ("solve_centralized", "analytic_optimum")),
+    for mod, names in ((c, ("solve_centralized",)), (a, ("analytic_optimum",)),
                        (w, ("design_weights", "design_graph", "certify")),
                        (plan_mod, ("solve_centralized", "design_weights", "certify",
                                    "analytic_optimum"))):

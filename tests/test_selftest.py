@@ -22,7 +22,7 @@ def test_campaign_is_reproducible():
 
 def test_campaign_catches_a_wrong_ground_truth(monkeypatch):
     """With the analytic optimum shifted by 1 kW on one DG the ground-truth class fails."""
-    import edopt.optimum.centralized as c
+    import edopt.optimum.analytic as c
     real = c.analytic_optimum
 
     def shifted(p, **kw):

@@ -59,7 +59,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _qp_solvers() -> str:
-    from ..optimum.centralized import solvers_for
+    from ..optimum.solvers import solvers_for
     return ", ".join(solvers_for("QP"))
 
 
@@ -287,7 +287,7 @@ def _shown(args, n: int) -> int:
 
 def _check_solver(solver: str | None, kinds=("QP",)) -> None:
     """A named cvxpy solver must be installed and able to solve every kind (before work)."""
-    from ..optimum.centralized import solver_name
+    from ..optimum.solvers import solver_name
     for kind in kinds:
         solver_name(solver or "CLARABEL", kind)
 
@@ -458,7 +458,8 @@ def _cmd_validate(args) -> int:
 
 
 def _cmd_solve(args) -> int:
-    from ..optimum.centralized import analytic_optimum, solve_centralized
+    from ..optimum.analytic import analytic_optimum
+    from ..optimum.solve import solve_centralized
     from ..report.export import check_out_file, write_dispatch_csv
 
     if args.csv:

@@ -52,7 +52,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.sparse as sp
 
-from ..optimum.centralized import DispatchResult, analytic_optimum, solve_centralized
+from ..optimum.analytic import analytic_optimum
+from ..optimum.result import DispatchResult
+from ..optimum.solve import solve_centralized
 from ..errors import DesignError, OptionError
 from ..model.problem import Problem, Segment
 from .rows import waterfill

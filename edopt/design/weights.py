@@ -582,7 +582,8 @@ def _cvxpy_design(entry: Objective, rp: RowProblem, solver):
 
     import warnings
 
-    from ..optimum.centralized import SOLVER_OPTIONS, captured_output
+    from ..optimum.solvers import SOLVER_OPTIONS
+    from ..util.console import captured_output
     from ..errors import SolverError
 
     name = _cvxpy_solver(solver)
@@ -646,7 +647,7 @@ def design_weights(problem: Problem, *, t: float = 0.0, objective: str | None = 
     from the problem's ``[weights]`` table.  Explicit ``omega``/``R`` in the problem (or the segment's event)
     are certified, not designed.
     """
-    from ..optimum.centralized import analytic_optimum
+    from ..optimum.analytic import analytic_optimum
 
     seg = problem.segment_at(t)
     spec = problem.weights

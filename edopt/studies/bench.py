@@ -240,7 +240,8 @@ def _bench_fastest(sizes, repeat, rows, log):
 
 
 def _bench_centralized(sizes, repeat, rows, log):
-    from ..optimum.centralized import analytic_optimum, solve_centralized
+    from ..optimum.analytic import analytic_optimum
+    from ..optimum.solve import solve_centralized
     from ..model.io import load_problem
     from ..model.synth import random_problem
 

@@ -199,7 +199,8 @@ class _Run:
 
 
 def _ground_truth(p: Problem, i: int, run: _Run):
-    from ..optimum.centralized import analytic_optimum, solve_centralized
+    from ..optimum.analytic import analytic_optimum
+    from ..optimum.solve import solve_centralized
 
     run.count("ground-truth")
     a = analytic_optimum(p)
