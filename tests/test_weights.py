@@ -459,8 +459,38 @@ def test_registry_is_the_one_list_of_objectives():
     assert set(OBJECTIVES) == {n for n, o in REGISTRY.items() if o.cvxpy_form is not None}
     assert all(OBJECTIVES[n] == REGISTRY[n].kind in ("LP", "QP") for n in OBJECTIVES)
     assert REGISTRY["fastest"].kind == "spectral" and "fastest" not in OBJECTIVES
-    src = (PAPER.parents[1] / "edopt" / "design" / "weights.py").read_text()
-    assert src.count('"CLARABEL"') == 1  # DEFAULT_SOLVER
+
+
+# the packages that still spell the default solver out (the cli split and the studies take
+# DEFAULT_SOLVER from edopt.optimum.solvers when they are reworked); each entry goes then
+KNOWN_SOLVER_LITERALS = ("edopt/cli/", "edopt/studies/")
+
+
+def test_the_default_solver_is_one_constant():
+    """The literal "CLARABEL" occurs once in edopt/: optimum.solvers.DEFAULT_SOLVER, which
+    the plan and the weight design import.  Keys of the per-solver option tables
+    (SOLVER_OPTIONS, ROUTE_OPTIONS) are data and not counted."""
+    import ast
+    import inspect
+
+    from edopt.design import plan as plan_mod
+    from edopt.design import weights as wmod
+    from edopt.optimum import solve, solvers
+
+    root = PAPER.parents[1]
+    found = []
+    for f in sorted((root / "edopt").rglob("*.py")):
+        rel = f.relative_to(root).as_posix()
+        if rel.startswith(KNOWN_SOLVER_LITERALS):
+            continue
+        tree = ast.parse(f.read_text())
+        keys = {id(k) for n in ast.walk(tree) if isinstance(n, ast.Dict) for k in n.keys}
+        found += [(rel, n.lineno) for n in ast.walk(tree)
+                  if isinstance(n, ast.Constant) and n.value == "CLARABEL" and id(n) not in keys]
+    assert [rel for rel, _ in found] == ["edopt/optimum/solvers.py"], found
+    assert solvers.DEFAULT_SOLVER == "CLARABEL"
+    assert plan_mod.DEFAULT_SOLVER is wmod.DEFAULT_SOLVER is solvers.DEFAULT_SOLVER
+    assert inspect.signature(solve.solve_centralized).parameters["solver"].default is solvers.DEFAULT_SOLVER
 
 
 def test_a_new_objective_is_one_registry_entry(monkeypatch):

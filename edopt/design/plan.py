@@ -55,6 +55,7 @@ import scipy.sparse as sp
 from ..optimum.analytic import analytic_optimum
 from ..optimum.result import DispatchResult
 from ..optimum.solve import solve_centralized
+from ..optimum.solvers import DEFAULT_SOLVER  # the ground truth's default solver (re-exported)
 from ..errors import DesignError, OptionError
 from ..model.problem import Problem, Segment
 from .rows import waterfill
@@ -63,8 +64,6 @@ from .weights import (Certificate, GraphDesign, certify, design_graph, design_we
 
 __all__ = ["Plan", "SegmentPlan", "Decision", "plan", "with_ground_truth", "EIG_CHECK_MAX_PLAN", "DEFAULT_SOLVER"]
 
-#: The ground truth's default solver (the one place this literal lives for the pipeline).
-DEFAULT_SOLVER = "CLARABEL"
 #: Largest m for which the plan's certificates run the dense eigen checks (spectral
 #: abscissa, Perron vector); above it the certificate relies on irreducibility and
 #: reachability and says ``hurwitz = None``.  ``edopt weights`` checks up to 2000.

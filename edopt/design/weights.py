@@ -47,6 +47,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 from ..errors import DesignError, OptionError
 from ..model.problem import Problem
+from ..optimum.solvers import DEFAULT_SOLVER  # the cvxpy solver used when none is named (re-exported)
 from .rows import RowProblem, knapsack, min_norm_edges, waterfill
 from .spectra import DENSE_RHO_MAX, spectral_radius  # noqa: F401  (re-exported)
 
@@ -453,8 +454,6 @@ REGISTRY: dict[str, Objective] = {o.name: o for o in (
 )}
 #: The convex objectives (those with a cvxpy form), name -> "LP" or "QP", as before.
 OBJECTIVES: dict[str, str] = {n: o.kind for n, o in REGISTRY.items() if o.cvxpy_form is not None}
-#: The cvxpy solver used when none is named.
-DEFAULT_SOLVER = "CLARABEL"
 
 
 def design_graph(A, v, *, rho: float | None = None, objective: str = "min-norm",
