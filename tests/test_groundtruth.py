@@ -17,7 +17,8 @@ from edopt.optimum.feasibility import infeasibility
 from edopt.optimum.solvers import SOLVER_OPTIONS
 from edopt.cli.commands import main
 from edopt.errors import SolverError
-from edopt.optimum.kkt import kkt_residuals, polish
+from edopt.optimum.kkt import kkt_residuals
+from edopt.optimum.polish import polish
 from edopt.model.problem import Problem
 
 

@@ -4,8 +4,9 @@ polish and infeasibility certificates.  Imports ``edopt.model`` (and errors/util
 
 Modules: ``solvers`` (capabilities, per-solver options, THE default solver), ``build`` (the
 cvxpy model, not solved), ``result`` (:class:`DispatchResult`), ``solve`` (the routes as a
-list of steps → polish → accept), ``kkt`` (residuals and the active-set polish),
-``feasibility`` (infeasibility certificates), ``analytic`` (the closed-form optimum).
+list of steps → polish → accept), ``kkt`` (KKT residuals), ``polish`` (the active-set
+polish that makes a point exact), ``feasibility`` (infeasibility certificates),
+``analytic`` (the closed-form optimum).
 """
 from ..util.lazy import lazy_exports
 

@@ -3,7 +3,7 @@ only on edopt's own residuals.
 
 :func:`solve_centralized` never trusts a solver's word.  It solves with cvxpy at the
 solver's robust settings, takes the active set the returned point implies, solves the KKT
-system on that set exactly (:func:`edopt.optimum.kkt.polish`), and accepts the result only
+system on that set exactly (:func:`edopt.optimum.polish.polish`), and accepts the result only
 if edopt's own absolute residuals (:class:`~edopt.optimum.kkt.KKT`) are at rounding level;
 otherwise it tries the next route.  ``infeasible`` is returned only with a reason edopt has
 checked itself (:func:`~edopt.optimum.feasibility.infeasibility`).  The routes are a list
@@ -27,7 +27,8 @@ from ..model.problem import Problem, Segment
 from ..util.console import captured_output
 from .build import build_model
 from .feasibility import infeasibility
-from .kkt import KKT, KKT_RTOL, kkt_residuals, polish, start_from_point
+from .kkt import KKT, KKT_RTOL, kkt_residuals
+from .polish import polish, start_from_point
 from .result import DispatchResult
 from .solvers import DEFAULT_SOLVER, FALLBACK_SOLVERS, ROUTE_OPTIONS, solver_name
 
