@@ -22,8 +22,7 @@ KNOWN_PRIVATE = {'edopt.cli.run imports _assemble from edopt.run.agents.run',
     'edopt.run.agents.run imports _columns from edopt.run.sampled',
     'edopt.run.agents.run imports _sample_step from edopt.run.sampled',
     'edopt.studies.bench imports _propagate from edopt.run.dynamics'}
-KNOWN_LONG = {'edopt.optimum.centralized',
-    'edopt.run.agents.run',
+KNOWN_LONG = {'edopt.run.agents.run',
     'edopt.run.saturate'}
 
 

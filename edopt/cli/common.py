@@ -35,7 +35,7 @@ def problem_paths(paths) -> list[tuple[str, object, str | None]]:
 
 def check_solver(solver: str | None, kinds=("QP",)) -> None:
     """A named cvxpy solver must be installed and able to solve every kind (before work)."""
-    from ..optimum.centralized import solver_name
+    from ..optimum.solvers import solver_name
     for kind in kinds:
         solver_name(solver or default_solver(), kind)
 

@@ -131,7 +131,8 @@ def _solve_lines(args, p, r) -> list[str]:
 
 def run_solve(args) -> int:
     from ..model.io import dumps, load_problem
-    from ..optimum.centralized import analytic_optimum, solve_centralized
+    from ..optimum.analytic import analytic_optimum
+    from ..optimum.solve import solve_centralized
     from ..report.export import check_out_file, write_dispatch_csv
     from ..util.console import solver_output_off
 

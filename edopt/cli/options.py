@@ -72,13 +72,13 @@ class Parser(argparse.ArgumentParser):
 # ------------------------------------------------- what the API has (read when help prints)
 def qp_solvers() -> str:
     """The installed cvxpy solvers that take QPs, comma-separated (imports cvxpy)."""
-    from ..optimum.centralized import solvers_for
+    from ..optimum.solvers import solvers_for
     return ", ".join(solvers_for("QP"))
 
 
 def default_solver() -> str:
     """The API's default cvxpy solver (the CLI never names one itself)."""
-    from ..design.plan import DEFAULT_SOLVER
+    from ..optimum.solvers import DEFAULT_SOLVER
     return DEFAULT_SOLVER
 
 

@@ -23,7 +23,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.sparse as sp
 
-from ..optimum.centralized import DispatchResult, analytic_optimum, solve_centralized
+from ..optimum.analytic import analytic_optimum
+from ..optimum.result import DispatchResult
+from ..optimum.solve import solve_centralized
+from ..optimum.solvers import DEFAULT_SOLVER  # the ground truth's default solver (re-exported)
 from ..errors import DesignError
 from ..model.problem import Problem, Segment
 from .certificate import Certificate, certify
@@ -32,8 +35,6 @@ from .weights import GraphDesign
 
 __all__ = ["Plan", "SegmentPlan", "Decision", "plan", "with_ground_truth", "EIG_CHECK_MAX_PLAN", "DEFAULT_SOLVER"]
 
-#: The ground truth's default solver (the one place this literal lives for the pipeline).
-DEFAULT_SOLVER = "CLARABEL"
 #: Largest m for which the plan's certificates run the dense eigen checks (spectral
 #: abscissa, Perron vector); above it the certificate relies on irreducibility and
 #: reachability and says ``hurwitz = None``.  ``edopt weights`` checks up to 2000.

@@ -55,6 +55,7 @@ from ..model.problem import Problem
 from .certificate import EIG_CHECK_MAX, Certificate, certify, certify_edges  # noqa: F401  (re-exported)
 from .objectives import OBJECTIVES, REGISTRY, Objective  # noqa: F401  (re-exported)
 from .rows import RowProblem, edges_of, min_norm_edges
+from ..optimum.solvers import DEFAULT_SOLVER  # the cvxpy solver used when none is named (re-exported)
 from .spectra import DENSE_RHO_MAX, spectral_radius  # noqa: F401  (re-exported)
 
 __all__ = ["DEFAULT_SOLVER", "WeightDesign", "GraphDesign", "design_graph", "design_weights",
@@ -137,8 +138,6 @@ def min_norm(A, v, rho: float) -> sp.csr_array:
     return sp.csr_array((w, (rows, cols)), shape=A.shape)
 
 
-#: The cvxpy solver used when none is named.
-DEFAULT_SOLVER = "CLARABEL"
 
 
 def design_graph(A, v, *, rho: float | None = None, objective: str = "min-norm",
@@ -304,7 +303,8 @@ def _cvxpy_design(entry: Objective, rp: RowProblem, solver):
 
     import warnings
 
-    from ..optimum.centralized import SOLVER_OPTIONS, captured_output
+    from ..optimum.solvers import SOLVER_OPTIONS
+    from ..util.console import captured_output
     from ..errors import SolverError
 
     name = _cvxpy_solver(solver)
@@ -369,7 +369,7 @@ def design_weights(problem: Problem, *, t: float = 0.0, objective: str | None = 
     from the problem's ``[weights]`` table.  Explicit ``omega``/``R`` in the problem (or the segment's event)
     are certified, not designed.
     """
-    from ..optimum.centralized import analytic_optimum
+    from ..optimum.analytic import analytic_optimum
 
     seg = problem.segment_at(t)
     spec = problem.weights
