@@ -27,7 +27,7 @@ _API = {
     "Certificate": "design.weights", "WeightDesign": "design.weights", "design_weights": "design.weights",
     "design_graph": "design.weights", "certify": "design.weights", "spectral_radius": "design.weights",
     "Plan": "design.plan", "SegmentPlan": "design.plan", "Decision": "design.plan", "plan": "design.plan",
-    "Trajectory": "run.simulate", "simulate": "run.simulate", "simulate_sampled": "run.sampled",
+    "Trajectory": "run.trajectory", "simulate": "run.continuous", "simulate_sampled": "run.sampled",
     "run_agents": "run.agents.run",
     "Verification": "verify.verification", "margins": "verify.margins",
     "write_report": "report.verification",

@@ -29,7 +29,7 @@ from edopt.report.export import DISPATCH_CSV_COLUMNS, WEIGHTS_CSV_COLUMNS, atomi
 from edopt.errors import OptionError
 from edopt.design.plan import plan
 from edopt.util.progress import Progress
-from edopt.run.simulate import simulate
+from edopt.run.continuous import simulate
 from edopt.verify.verification import verify
 
 from conftest import PAPER, ROOT
@@ -83,7 +83,7 @@ def cached(monkeypatch, case1):
     state = {"ver": good}
     monkeypatch.setattr("edopt.report.verification.write_report", _light_report)
     monkeypatch.setattr(cli, "_verification", lambda p, args, progress=None: state["ver"])
-    monkeypatch.setattr("edopt.run.simulate.simulate", lambda *a, **k: tr)
+    monkeypatch.setattr("edopt.run.continuous.simulate", lambda *a, **k: tr)
     monkeypatch.setattr("edopt.design.plan.plan", lambda *a, **k: pl)
     return state
 
@@ -93,7 +93,7 @@ def no_compute(monkeypatch):
     """Fail the test if a command starts computing (output checks come first)."""
     def boom(*a, **k):
         raise AssertionError("computed before checking the output location / options")
-    for target in ("edopt.design.plan.plan", "edopt.run.simulate.simulate",
+    for target in ("edopt.design.plan.plan", "edopt.run.continuous.simulate",
                    "edopt.optimum.centralized.solve_centralized"):
         monkeypatch.setattr(target, boom)
     monkeypatch.setattr(cli, "_verification", boom)
@@ -564,7 +564,7 @@ def test_simulate_reports_progress_per_segment():
     p = load_problem(PAPER / "case3.toml")
     calls = []
     pl = plan(p, ground_truth=False)
-    from edopt.run.simulate import simulate as real_simulate
+    from edopt.run.continuous import simulate as real_simulate
     real_simulate(p, pl, dt=100.0, method="RK45", progress=lambda *a: calls.append(a))
     assert calls == [(k, 3, "simulate: segments") for k in range(4)]
 

@@ -199,7 +199,7 @@ def test_compare_shows_fastest_with_its_bound_and_the_fastest_settling(capsys):
 def test_shipped_case1_fastest_settles_faster_than_min_norm_and_the_printed_omega():
     from edopt.paper import WT1
     from edopt.design.plan import plan
-    from edopt.run.simulate import simulate
+    from edopt.run.continuous import simulate
     from edopt.verify.verification import verify
     from edopt.design.weights import certify
 

@@ -6,7 +6,7 @@ import pytest
 
 from edopt import OptionError, analytic_optimum, load_problem, solve_centralized
 from edopt.cli.commands import main
-from edopt.run.simulate import simulate
+from edopt.run.continuous import simulate
 import edopt
 from edopt.pipeline import verify_problem
 

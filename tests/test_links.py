@@ -23,7 +23,7 @@ from edopt.model.io import problem_to_toml
 from edopt.design.plan import plan
 from edopt.model.problem import Event, Problem
 from edopt.run.sampled import simulate_sampled
-from edopt.run.simulate import simulate
+from edopt.run.continuous import simulate
 from edopt.pipeline import verify_problem
 from edopt.verify.verification import verify
 
@@ -242,7 +242,7 @@ def test_table_form_and_shared_names_round_trip(write, case1_text, tmp_path):
 
 
 def test_closed_loop_uses_the_graph_in_force():
-    from edopt.run.dynamics import closed_loop
+    from edopt.run.loop import closed_loop
 
     p = load_problem(LINKS / "case1-link-fixed.toml")
     pl = plan(p, ground_truth=False)
@@ -322,7 +322,7 @@ def test_a_later_redesign_designs_on_the_graph_still_in_force():
 
     from edopt import parse_problem
     from edopt.design.plan import plan
-    from edopt.run.simulate import simulate
+    from edopt.run.continuous import simulate
     from edopt.verify.verification import verify
     from edopt.design.weights import spectral_radius
 

@@ -11,7 +11,7 @@ import scipy.sparse as sp
 
 from edopt import OptionError, load_problem
 from edopt.cli.commands import main
-from edopt.run.dynamics import closed_loop
+from edopt.run.loop import closed_loop
 from edopt.verify.margins import (Block, companion, frequency_sweep, full_companion, loop_blocks,
                            margins, spectral_radius_delayed)
 from edopt.design.plan import plan

@@ -11,7 +11,7 @@ from edopt.cli.commands import main
 from edopt.paper import R_WT1, WT1, WT2, WT3, paper_case, perron_ratio, rounding_bounds
 from edopt.design.plan import plan
 from edopt.report.verification import write_index, write_report
-from edopt.run.simulate import simulate
+from edopt.run.continuous import simulate
 from edopt.verify.verification import Check, SegmentVerification, Verification, verify
 
 from conftest import PAPER, ROOT

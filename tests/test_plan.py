@@ -8,7 +8,7 @@ from edopt import OptionError, load_problem
 from edopt.cli.commands import main
 from edopt.model.io import dumps
 from edopt.design.plan import plan, with_ground_truth
-from edopt.run.simulate import simulate
+from edopt.run.continuous import simulate
 from edopt.verify.verification import verify
 from edopt.pipeline import verify_problem
 

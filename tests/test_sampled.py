@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from edopt import OptionError, analytic_optimum, load_problem
-from edopt.run.dynamics import closed_loop
+from edopt.run.loop import closed_loop
 from edopt.verify.margins import margins
 from edopt.design.plan import plan
 from edopt.run.sampled import full_state, owners, simulate_sampled, split_loop

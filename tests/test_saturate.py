@@ -1,4 +1,4 @@
-"""The clipped loop propagated exactly (edopt.run.saturate) against independent answers."""
+"""The clipped loop propagated exactly (edopt.run.clipped) against independent answers."""
 from dataclasses import replace
 
 import numpy as np
@@ -8,10 +8,15 @@ import scipy.sparse as sp
 from scipy.optimize import brentq
 
 from edopt import OptionError
-from edopt.run.saturate import SwitchLog, _sign_pieces, propagate_saturated
-from edopt.run.dynamics import _propagate, _propagate_switched, closed_loop, integrate_ivp
+from edopt.run.clipped import SwitchLog, propagate_clipped
+from edopt.run.ivp import integrate_ivp
+from edopt.run.linear import propagate_linear
+from edopt.run.loop import closed_loop
+from edopt.run.taylor import sign_pieces
 from edopt.model.synth import random_problem
 from edopt.design.weights import design_weights
+
+from reference.switched import propagate_switched
 
 
 def power_loop(p):
@@ -42,7 +47,7 @@ def old_exact(p, Mp, gp, x0, rel):
                        Qflx @ sp.diags_array(sat) @ top, sp.csr_array((p.mu, N))])
         cg = np.concatenate([np.zeros(n), fol * sat * gtop, Qflx @ (sat * gtop), np.zeros(p.mu)])
         return (Mp + C).tocsr(), gp + cg
-    return _propagate_switched(p, mats, x0, rel, "dense")
+    return propagate_switched(p, mats, x0, rel, "dense")
 
 
 def limited(m, seed, pmax, pmin=0.0, horizon=1200.0):
@@ -56,7 +61,7 @@ def test_matches_solve_ivp_and_the_mode_switching_route(m, seed, pmax, pmin):
     p = limited(m, seed, pmax, pmin)
     Mp, gp, x0 = power_loop(p)
     rel = np.linspace(0.0, 40.0, 81)
-    X, log = propagate_saturated(p, Mp, gp, x0, rel)
+    X, log = propagate_clipped(p, Mp, gp, x0, rel)
     assert log.count > 0
     Y = integrate_ivp(Mp, gp, x0, rel, method="DOP853", rtol=1e-12, atol=1e-12, saturation=p)
     scale = np.abs(Y).max()
@@ -73,8 +78,8 @@ def test_without_limits_equals_the_linear_propagation():
     p = random_problem(3, seed=4)
     Mp, gp, x0 = power_loop(p)
     rel = np.array([0.0, 0.3, 1.0, 7.5, 20.0, 20.0, 60.0])
-    X, log = propagate_saturated(p, Mp, gp, x0, rel)
-    Z = _propagate(Mp, gp, x0, rel, "dense")
+    X, log = propagate_clipped(p, Mp, gp, x0, rel)
+    Z = propagate_linear(Mp, gp, x0, rel, "dense")
     assert log.count == 0
     assert np.abs(X - Z).max() <= 1e-10 * np.abs(Z).max()
 
@@ -93,7 +98,7 @@ def test_short_excursion_on_a_coarse_grid_is_found():
     p = _excursion()
     Mp, gp, x0 = power_loop(p)
     rel = np.linspace(0.0, p.horizon, 2401)  # the default grid: 10 s
-    X, log = propagate_saturated(p, Mp, gp, x0, rel)
+    X, log = propagate_clipped(p, Mp, gp, x0, rel)
     # reference switch times: roots of the exact P̂_5(t) (dense expm of the MC block)
     n = p.n
     aug = np.zeros((n + 1, n + 1))
@@ -128,7 +133,7 @@ def test_random_problem_250_with_limits_runs():
     p = random_problem(250, limits=True, horizon=200.0)
     Mp, gp, x0 = power_loop(p)
     rel = np.linspace(0.0, 200.0, 401)
-    X, log = propagate_saturated(p, Mp, gp, x0, rel)
+    X, log = propagate_clipped(p, Mp, gp, x0, rel)
     assert log.count > 100 and np.all(np.isfinite(X))
     # a spot check of the state at 5 s against solve_ivp of the clipped loop
     Y = integrate_ivp(Mp, gp, x0, rel[:11], method="DOP853", rtol=1e-11, atol=1e-11,
@@ -145,7 +150,7 @@ def test_sign_pieces_finds_every_sign_change_of_a_random_polynomial():
     for q in range(k):
         c = np.polynomial.polynomial.polyfromroots(roots[q])
         C[:len(c), q] = c
-    it, s0, sg = _sign_pieces(C, np.zeros(k), h, np.full(k, 1e-15))
+    it, s0, sg = sign_pieces(C, np.zeros(k), h, np.full(k, 1e-15))
     for q in range(k):
         sel = it == q
         order = np.argsort(s0[sel])
@@ -162,12 +167,12 @@ def test_bad_input_is_named():
     p = limited(2, 0, 30.0)
     Mp, gp, x0 = power_loop(p)
     with pytest.raises(OptionError, match="method"):
-        propagate_saturated(p, Mp, gp, x0, np.array([0.0, 1.0]), method="euler")
+        propagate_clipped(p, Mp, gp, x0, np.array([0.0, 1.0]), method="euler")
     with pytest.raises(OptionError, match="rel"):
-        propagate_saturated(p, Mp, gp, x0, np.array([1.0, 0.5]))
+        propagate_clipped(p, Mp, gp, x0, np.array([1.0, 0.5]))
     with pytest.raises(OptionError, match="not the all-active closed loop"):
-        propagate_saturated(p, Mp, gp + 1.0, x0, np.array([0.0, 1.0]))
-    assert isinstance(propagate_saturated(p, Mp, gp, x0, np.array([0.0]))[1], SwitchLog)
+        propagate_clipped(p, Mp, gp + 1.0, x0, np.array([0.0, 1.0]))
+    assert isinstance(propagate_clipped(p, Mp, gp, x0, np.array([0.0]))[1], SwitchLog)
 
 
 def _mc_path(p, Mp, gp, x0, dt, T):
@@ -189,7 +194,7 @@ def test_a_late_crossing_is_found_after_a_quiet_stretch(monkeypatch):
     """DG 0 reaches a limit only at ~400 s on its slow approach (3.8 kW from its final value):
     the switch-free tail is certified only once no DG can reach a limit, so the switch is
     found exactly and the tail starts after it."""
-    from edopt.run import saturate
+    from edopt.run import clipped
     p0 = random_problem(20, seed=2)
     Mp, gp, x0 = power_loop(p0)
     Ph, aug = _mc_path(p0, Mp, gp, x0, 1.0, p0.horizon)
@@ -203,14 +208,14 @@ def test_a_late_crossing_is_found_after_a_quiet_stretch(monkeypatch):
     assert np.all(np.sign(Ph[:tc, k] - target) != side)  # never beyond it before ~400 s
     p = replace(p0, p_min=p_min, p_max=p_max)
     calls = []
-    real_tail = saturate._ClippedLoop._tail
+    real_tail = clipped.ClippedLoop._tail
 
     def spy(self, x, active, ts, out, progress):
         calls.append((len(ts), bool(active[k])))
         return real_tail(self, x, active, ts, out, progress)
-    monkeypatch.setattr(saturate._ClippedLoop, "_tail", spy)
+    monkeypatch.setattr(clipped.ClippedLoop, "_tail", spy)
     rel = np.linspace(0.0, p.horizon, 241)
-    X, log = propagate_saturated(p, Mp, gp, x0, rel)
+    X, log = propagate_clipped(p, Mp, gp, x0, rel)
     z0 = np.append(x0[:p.n], 1.0)
     root = brentq(lambda t: (sla.expm(aug * t) @ z0)[k] - target, tc - 1.0, tc + 1.0, xtol=1e-12)
     assert log.count == 1 and log.dgs[0] == k
@@ -224,16 +229,16 @@ def test_a_late_crossing_is_found_after_a_quiet_stretch(monkeypatch):
 def test_shared_and_per_subgrid_propagators_agree(monkeypatch):
     """Identical subgrids share one propagator (GEMM, UG through μ templates); the
     per-subgrid stacks (einsum) must give the same states and switches."""
-    from edopt.run import saturate
+    from edopt.run import clipped, subgrids
     p = limited(12, 3, 40.0)
     Mp, gp, x0 = power_loop(p)
     rel = np.linspace(0.0, 60.0, 61)
     out = {}
     for share in (1, 10**9):
-        monkeypatch.setattr(saturate, "SHARE_MIN", share)
-        loop = saturate._ClippedLoop(p, Mp, gp)
-        assert all(b.shared == (share == 1) for b in loop.batches)
-        out[share] = propagate_saturated(p, Mp, gp, x0, rel)
+        monkeypatch.setattr(subgrids, "SHARE_MIN", share)
+        loop = clipped.ClippedLoop(p, Mp, gp)
+        assert all(b.shared == (share == 1) for b in loop.systems.batches)
+        out[share] = propagate_clipped(p, Mp, gp, x0, rel)
     (X1, l1), (X2, l2) = out[1], out[10**9]
     assert l1.count == l2.count > 0
     np.testing.assert_allclose(l1.times, l2.times, atol=1e-9)
@@ -243,16 +248,16 @@ def test_shared_and_per_subgrid_propagators_agree(monkeypatch):
 def test_tail_krylov_from_a_nearly_stationary_state():
     """The tail's Krylov propagation from a state close to equilibrium (where an augmented
     start vector [x; 1] looks like an invariant subspace) against dense expm."""
-    from edopt.run.saturate import _krylov_rows
+    from edopt.run.krylov import krylov_windows
     p = random_problem(40, seed=1)
     Mp, gp, x0 = power_loop(p)
-    x = _propagate(Mp, gp, x0, np.array([400.0]), "dense")[:, 0]
+    x = propagate_linear(Mp, gp, x0, np.array([400.0]), "dense")[:, 0]
     assert np.abs(Mp @ x + gp).max() < 1e-4 * np.abs(x).max()
     ts = np.linspace(0.0, 800.0, 161)
-    ref = _propagate(Mp, gp, x, ts, "dense")
+    ref = propagate_linear(Mp, gp, x, ts, "dense")
     out = np.empty((len(ts), len(x)))
     seen = []
-    assert _krylov_rows(Mp, gp, x, ts, out, seen.append)
+    assert krylov_windows(Mp, gp, x, ts, out, seen.append)
     assert np.abs(out.T - ref).max() <= 1e-10 * np.abs(ref).max()
     assert seen[-1] == 1.0
 
@@ -262,7 +267,7 @@ def test_progress_is_reported_every_two_percent():
     Mp, gp, x0 = power_loop(p)
     rel = np.linspace(0.0, p.horizon, 241)
     seen = []
-    X, log = propagate_saturated(p, Mp, gp, x0, rel, progress=seen.append)
+    X, log = propagate_clipped(p, Mp, gp, x0, rel, progress=seen.append)
     assert log.count > 0
     f = np.array(seen)
     assert f[-1] == 1.0 and np.all(np.diff(f) >= 0) and np.all((f >= 0) & (f <= 1))

@@ -4,7 +4,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from edopt import DesignError, analytic_optimum, load_problem, parse_problem
-from edopt.run.simulate import closed_loop, simulate
+from edopt.run.continuous import simulate
+from edopt.run.loop import closed_loop
 from edopt.model.synth import random_problem
 import edopt
 
@@ -234,7 +235,7 @@ def test_single_subgrid_cannot_be_designed():
 def test_mode_matrices_equal_closed_loop_with_active_set():
     """The switched route's cheap per-mode update equals closed_loop(..., active) transformed."""
     import scipy.sparse as sp
-    from edopt.run.dynamics import mode_matrices, power_coordinates
+    from edopt.run.loop import mode_matrices, power_coordinates
     from edopt.design.weights import design_weights
     p = load_problem(PAPER / "case1.toml")
     d = design_weights(p)

@@ -21,7 +21,7 @@ from edopt.cli.commands import main
 from edopt.errors import OptionError, ProblemError
 from edopt.model.io import load_problem
 from edopt.design.plan import plan
-from edopt.run.simulate import simulate
+from edopt.run.continuous import simulate
 from edopt.studies.sweep import (AXES, format_csv, load_spec, parse_spec, result_columns, run_sweep,
                          run_task, scenario, scenario_problem, scenario_seed)
 from edopt.verify.verification import verify

@@ -152,7 +152,7 @@ def _add_weights(sub):
 
 
 def _add_simulate(sub):
-    from ..run.dynamics import METHODS
+    from ..run.propagate import METHODS
     s = sub.add_parser("simulate", help="simulate the closed-loop consensus scheme",
                        description="Simulate the closed-loop distributed scheme over the "
                        "problem's horizon (exact propagation between events).",

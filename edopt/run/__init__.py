@@ -8,6 +8,6 @@ from ..util.lazy import lazy_exports
 # public name → submodule; a name equal to a submodule's is not re-exported (it would
 # turn into the module once that is imported)
 _API = {
-    'Trajectory': 'simulate', 'simulate_sampled': 'sampled', 'run_agents': 'agents.run'}
+    'Trajectory': 'trajectory', 'simulate_sampled': 'sampled', 'run_agents': 'agents.run'}
 __getattr__, __dir__ = lazy_exports(__name__, _API)
 __all__ = list(_API)

@@ -1,5 +1,5 @@
 """The execution-model registry: the one place that maps a model's name to the function
-that runs a plan and returns a :class:`~edopt.run.simulate.Trajectory`.
+that runs a plan and returns a :class:`~edopt.run.trajectory.Trajectory`.
 
 A new execution model is one entry here (plus its module and tests); the pipeline, the CLI
 and the sweeps look models up by name.  Every model takes ``(problem, plan, **options)``
@@ -25,7 +25,7 @@ class Model(NamedTuple):
 
 
 MODELS = {
-    "continuous": Model("simulate", "simulate",
+    "continuous": Model("continuous", "simulate",
                         "the closed loop in continuous time, propagated exactly (eqs. (lam1), (ci), (pm1), (agg))"),
     "sampled": Model("sampled", "simulate_sampled",
                      "sampled agents with period h over delayed, lossy links"),

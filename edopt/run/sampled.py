@@ -84,10 +84,11 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .dynamics import closed_loop
+from .loop import closed_loop
 from ..errors import OptionError
 from ..model.problem import Problem
-from .simulate import LIMIT_TOL, SegmentRun, Trajectory, run_inputs
+from .continuous import run_inputs
+from .trajectory import LIMIT_TOL, SegmentRun, Trajectory
 
 __all__ = ["simulate_sampled", "SampledTrajectory", "split_loop", "owners",
            "full_state", "DIVERGENCE_FACTOR", "CHECK_EVERY"]

@@ -265,10 +265,12 @@ def _bench_centralized(sizes, repeat, rows, log):
 
 
 def _bench_simulate(sizes, repeat, rows, log):
-    from ..run.dynamics import _propagate, closed_loop, integrate_ivp, power_coordinates
+    from ..run.ivp import integrate_ivp
+    from ..run.linear import propagate_linear
+    from ..run.loop import closed_loop, power_coordinates
     from ..model.io import load_problem
     from ..design.plan import plan
-    from ..run.simulate import simulate
+    from ..run.continuous import simulate
     from ..model.synth import random_problem
 
     here = _PROBLEMS / "paper" / "case1.toml"
@@ -295,7 +297,7 @@ def _bench_simulate(sizes, repeat, rows, log):
         if sat is None:
             meth = "dense" if tr.method == "dense" else "krylov"
             rel = t_eval - t_eval[0]
-            tp, npr, Xp = _time(lambda: _propagate(Mp, gp, x0, rel, meth), repeat)
+            tp, npr, Xp = _time(lambda: propagate_linear(Mp, gp, x0, rel, meth), repeat)
             errp = float(np.abs(Xp - X_exact).max())
             ours = Row("simulation over the horizon", N, f"edopt exact propagation ({meth})", tp, npr,
                        f"{label}; max |Δ| vs simulate() {errp:.1e} kW")
@@ -425,7 +427,7 @@ def write_markdown(rows: list[Row], path, *, quick: bool, repeat: int) -> None:
 
 def _bench_saturated(sizes, repeat, rows, log):
     """Simulation with DG limits (issue 12): edopt's exact clipped-loop propagation
-    (:func:`edopt.saturate.propagate_saturated`) beside ``solve_ivp`` RK45 on the same
+    (:func:`edopt.run.clipped.propagate_clipped`) beside ``solve_ivp`` RK45 on the same
     clipped loop, same output grid (horizon/240), same run.  Paper Case 1 with its limits
     (p_min = 0, p_max = 120 kW) and with p_max = 60 kW; in full mode also m subgrids × 4 DGs
     of ``random_problem`` with p_max = 30 kW (about 40 % of the DGs at p_max at the optimum,
@@ -434,10 +436,11 @@ def _bench_saturated(sizes, repeat, rows, log):
     ["saturated"]`` if given, else [1000, 10 000] in full mode and none in quick mode."""
     from dataclasses import replace
 
-    from ..run.dynamics import closed_loop, integrate_ivp, power_coordinates
+    from ..run.ivp import integrate_ivp
+    from ..run.loop import closed_loop, power_coordinates
     from ..model.io import load_problem
     from ..design.plan import plan
-    from ..run.saturate import propagate_saturated
+    from ..run.clipped import propagate_clipped
     from ..model.synth import random_problem
 
     root = _PROBLEMS
@@ -462,7 +465,7 @@ def _bench_saturated(sizes, repeat, rows, log):
         span = seg.t_end - seg.t_start
         rel = np.linspace(0.0, span, 241)
         N = len(x0)
-        te, ne, (X, sw) = _time(lambda: propagate_saturated(p, Mp, gp, x0, rel), repeat)
+        te, ne, (X, sw) = _time(lambda: propagate_clipped(p, Mp, gp, x0, rel), repeat)
         acc = f"{label}; {sw.count} switches"
         if N > RK45_SATURATED_MAX:  # RK45 on the clipped loop: ~850 s for the first 60 s alone
             new = [Row("simulation with DG limits (clipped loop)", N, "solve_ivp RK45 (rtol = atol = 1e-8)",

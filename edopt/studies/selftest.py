@@ -315,7 +315,7 @@ def _steady_state(p: Problem, pl, i: int, run: _Run):
 
     if p.n > STEADY_N_MAX:
         return
-    from ..run.dynamics import closed_loop
+    from ..run.loop import closed_loop
     s0 = pl.segments[0]
     M, _ = closed_loop(p, s0.segment, s0.omega, s0.R)
     ev = np.linalg.eigvals(M.toarray())

@@ -10,6 +10,9 @@ starts and after each unit; ``None`` (the default everywhere) means no reporting
 :class:`Progress` is the command line's reporter: it stays silent for runs shorter than
 ``delay`` seconds, rewrites one line on a terminal and writes at most one line per
 ``interval`` seconds elsewhere (a log file).
+
+Inside one unit, a long computation may report its fraction done, ``fn(fraction)`` with
+0 <= fraction <= 1; :class:`Fraction` throttles such a callable to one call per percent.
 """
 from __future__ import annotations
 
@@ -17,7 +20,7 @@ import sys
 import time
 from typing import Callable, Protocol, TextIO
 
-__all__ = ["ProgressCallback", "Progress", "report"]
+__all__ = ["ProgressCallback", "Progress", "Fraction", "report"]
 
 
 class ProgressCallback(Protocol):
@@ -28,6 +31,21 @@ def report(progress: ProgressCallback | None, done: int, total: int, what: str) 
     """Call ``progress`` if there is one (the library's side of the protocol)."""
     if progress is not None:
         progress(done, total, what)
+
+
+class Fraction:
+    """``fn(fraction)`` called each time the fraction done has grown by ``step`` (1 %), and
+    once more at the end (``force=True``); the fraction is clipped to [0, 1].  ``fn`` None:
+    a silent reporter.
+    """
+
+    def __init__(self, fn: Callable[[float], None] | None, step: float = 0.01):
+        self.fn, self.step, self.last = fn, step, -1.0
+
+    def __call__(self, f: float, force: bool = False) -> None:
+        if self.fn is not None and (force or f >= self.last + self.step):
+            self.last = f
+            self.fn(min(1.0, max(0.0, float(f))))
 
 
 class Progress:

@@ -22,7 +22,7 @@ from .checks import (CHECKS, DEFAULT_TOLERANCES, PHYSICAL, SETTLING_BAND, Segmen
                      check_code, parse_tolerances)
 from ..errors import OptionError
 from ..model.problem import Problem
-from ..run.simulate import Trajectory
+from ..run.trajectory import Trajectory
 
 __all__ = ["CHECKS", "DEFAULT_TOLERANCES", "SETTLING_BAND", "Check", "SegmentVerification",
            "Verification", "verify", "parse_tolerances"]

@@ -922,9 +922,9 @@ def _assemble(p: Problem, plan, sched: Schedule, histories: dict[str, list], tra
               wall: float, processes: int):
     """The Trajectory from every agent's recorded rows (the schedule's columns, labelled
     as :func:`edopt.sampled.simulate_sampled` labels them)."""
-    from ..dynamics import invariant
+    from ..loop import invariant
     from ..sampled import _Channels
-    from ..simulate import LIMIT_TOL, SegmentRun, Trajectory
+    from ..trajectory import LIMIT_TOL, SegmentRun, Trajectory
 
     rows = sched.rows()
     where = {kp: c for c, kp in enumerate(rows)}
@@ -1319,7 +1319,7 @@ def run_agents(problem: Problem, plan, *, sample: float, delay: int = 0, loss: f
     """
     t0 = time.perf_counter()
     p = problem
-    from ..simulate import run_inputs
+    from ..continuous import run_inputs
 
     run_inputs(p, plan, times=times, dt=dt)  # the same checks as the other models
     if transport not in ("sim", "tcp"):

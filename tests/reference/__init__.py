@@ -1,0 +1,1 @@
+"""Independent oracles the tests compare edopt against (not part of the package)."""
