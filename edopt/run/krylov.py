@@ -152,7 +152,7 @@ def krylov_windows(M, g: np.ndarray, x: np.ndarray, ts: np.ndarray, out: np.ndar
         if used is None:
             if c1 - c0 == 1:
                 return False
-            W /= 2
+            W = min(W, float(ts[c1 - 1] - base)) / 2  # an infinite window halves too
             continue
         z = out[c1 - 1]
         base = float(ts[c1 - 1])
