@@ -14,16 +14,14 @@ STAGES = ("model", "optimum", "design", "run", "verify", "pipeline", "report", "
 BASE = ("errors", "paper", "util")
 MAX_LINES = 600
 # what the layout move left to its seam commits; each entry goes when its seam lands
-KNOWN_CYCLES = [['edopt.run.saturate', 'edopt.run.dynamics']]
+KNOWN_CYCLES = []
 KNOWN_PRIVATE = {'edopt.cli.run imports _assemble from edopt.run.agents.run',
     'edopt.run.agents.run imports _Channels from edopt.run.sampled',
     'edopt.run.agents.run imports _Segment from edopt.run.sampled',
     'edopt.run.agents.run imports _check_options from edopt.run.sampled',
     'edopt.run.agents.run imports _columns from edopt.run.sampled',
-    'edopt.run.agents.run imports _sample_step from edopt.run.sampled',
-    'edopt.studies.bench imports _propagate from edopt.run.dynamics'}
-KNOWN_LONG = {'edopt.run.agents.run',
-    'edopt.run.saturate'}
+    'edopt.run.agents.run imports _sample_step from edopt.run.sampled'}
+KNOWN_LONG = {'edopt.run.agents.run'}
 
 
 def _modules() -> dict[str, Path]:
@@ -57,7 +55,7 @@ def _imports(name: str, path: Path):
 
 def _resolve(mod: str, names, modules) -> list[str]:
     """Modules an import statement reaches: ``from edopt.run import simulate`` may name a
-    submodule ``edopt.run.simulate`` or a name of ``edopt.run``."""
+    submodule ``edopt.run.continuous`` or a name of ``edopt.run``."""
     return [f"{mod}.{n}" if f"{mod}.{n}" in modules else mod for n in names] or [mod]
 
 

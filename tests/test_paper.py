@@ -12,7 +12,7 @@ from edopt.paper import R_WT1, WT1, WT2, WT3, paper_case, perron_ratio
 from edopt.design.plan import plan
 from edopt.report.index import write_index
 from edopt.report.verification import write_report
-from edopt.run.simulate import simulate
+from edopt.run.continuous import simulate
 from edopt.verify.rounding import rounding_bounds
 from edopt.verify.verification import Check, SegmentVerification, Verification, verify
 

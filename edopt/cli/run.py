@@ -33,7 +33,7 @@ AGENTS = dict(help="run the scheme as message-passing agents (mango-agents)",
 
 
 def _methods() -> str:
-    from ..run.dynamics import METHODS
+    from ..run.propagate import METHODS
     return "one of " + ", ".join(METHODS)
 
 
