@@ -27,7 +27,8 @@ from edopt.run.agents.run import links, loss_mask, make_schedule, run_agents  # 
 from edopt.errors import OptionError  # noqa: E402
 from edopt.model.io import write_problem  # noqa: E402
 from edopt.design.plan import plan  # noqa: E402
-from edopt.run.sampled import _Channels, full_state, simulate_sampled  # noqa: E402
+from edopt.run.kernel import Channels  # noqa: E402
+from edopt.run.sampled import full_state, simulate_sampled  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "problems" / "paper"
@@ -129,7 +130,7 @@ def test_sim_redesign_and_fresh_seed():
 def test_links_and_draws_are_the_sampled_models():
     p = edopt.load_problem(CASE1)
     L = links(p)
-    assert len(L) == _Channels(p).n_links == len(set(L))
+    assert len(L) == Channels(p).n_links == len(set(L))
     pinned = int(p.ug_pinned.sum())
     assert sum(s.startswith("vpp/") for _, s in L) == pinned * p.m
     # lost where a raw 64-bit PCG64 draw, as a fraction of 2^64, is below p

@@ -17,11 +17,6 @@ MAX_LINES = 600
 # what the layout move left to its seam commits; each entry goes when its seam lands
 KNOWN_CYCLES = [["edopt.run.saturate", "edopt.run.dynamics"]]
 KNOWN_PRIVATE = {"edopt.cli.commands imports _assemble from edopt.run.agents.run",
-                 "edopt.run.agents.run imports _Channels from edopt.run.sampled",
-                 "edopt.run.agents.run imports _Segment from edopt.run.sampled",
-                 "edopt.run.agents.run imports _check_options from edopt.run.sampled",
-                 "edopt.run.agents.run imports _columns from edopt.run.sampled",
-                 "edopt.run.agents.run imports _sample_step from edopt.run.sampled",
                  "edopt.studies.bench imports _propagate from edopt.run.dynamics"}
 KNOWN_LONG = {"edopt.model.problem", "edopt.model.io", "edopt.design.weights", "edopt.report.verification",
               "edopt.optimum.centralized", "edopt.run.saturate", "edopt.run.agents.run", "edopt.studies.sweep",

@@ -4,6 +4,8 @@
 scheme as a network of sampled agents and returns the same :class:`Trajectory` layout as
 :func:`edopt.simulate.simulate` (a :class:`SampledTrajectory`, with
 ``execution = {"model": "sampled", "sample": h, "delay": d, "loss": p, "seed": s}``).
+Its message structure, step coefficients and sample grid are :mod:`edopt.run.kernel`'s,
+shared with the mango agents (:mod:`edopt.run.agents`).
 
 Agents and what they own (state x = [λ, χ, P_M, P_UG] of :mod:`edopt.dynamics`):
 
@@ -85,8 +87,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from .dynamics import closed_loop
-from ..errors import OptionError
 from ..model.problem import Problem
+from .kernel import (Channels, SegmentStep, by_channel, channel_matrix, check_options,
+                     loss_threshold, output_columns, sample_bounds)
 from .simulate import LIMIT_TOL, SegmentRun, Trajectory, run_inputs
 
 __all__ = ["simulate_sampled", "SampledTrajectory", "split_loop", "owners",
@@ -96,8 +99,6 @@ __all__ = ["simulate_sampled", "SampledTrajectory", "split_loop", "owners",
 DIVERGENCE_FACTOR = 1e6
 #: Steps between divergence checks (each a max over the state).
 CHECK_EVERY = 8
-#: Relative tolerance when placing event times and the horizon on the sample grid.
-_GRID_TOL = 1e-9
 
 
 @dataclass(frozen=True, eq=False)
@@ -149,115 +150,7 @@ def split_loop(problem: Problem, seg, omega, R):
     return M_loc, M_nb, g
 
 
-# ----------------------------------------------------------------------------- channels
-class _Channels:
-    """Fixed message structure of a problem: one channel per (receiver row, sender state)
-    on every edge of the communication graphs, whatever its weight (weights change at
-    events, the links do not).  Each block is a CSR pattern (indptr, indices) whose
-    columns are sender states; ``link`` maps each channel to its link (agent pair)."""
-
-    def __init__(self, p: Problem):
-        n, m, mu = p.n, p.m, p.mu
-        fol = ~p.is_flexible
-        e = p.intra_edges
-        fe = p.flex_edges
-        ue = p.ug_edges
-        n_intra, n_flex, n_ug = len(e), len(fe), len(ue)
-        pinned_k = np.flatnonzero(p.ug_pinned)
-        # λ rows: followers hear intra in-neighbours (L̃); flexible agents hear flexible ones
-        lam_fol = fol[e[:, 0]] if n_intra else np.zeros(0, bool)
-        lam_rows = np.concatenate([e[lam_fol, 0], p.flexible[fe[:, 0]]])
-        lam_cols = np.concatenate([e[lam_fol, 1], p.flexible[fe[:, 1]]])
-        lam_link = np.concatenate([np.flatnonzero(lam_fol), n_intra + np.arange(n_flex)])
-        lam_kind = np.concatenate([np.zeros(lam_fol.sum(), np.int64), 1 + np.arange(n_flex)])
-        # χ rows (n + m): a follower's χ_i row, or the flexible agent's P_M,j row (n + j)
-        chi_rows = np.where(fol[e[:, 0]], e[:, 0], n + p.dg_subgrid[e[:, 0]]) if n_intra else \
-            np.zeros(0, np.int64)
-        self.lam = _pattern(lam_rows, lam_cols, lam_link, n, extra=lam_kind)
-        self.chi = _pattern(chi_rows, e[:, 1] if n_intra else np.zeros(0, np.int64),
-                            np.arange(n_intra), n + m)
-        self.ug = _pattern(ue[:, 0], ue[:, 1], n_intra + n_flex + np.arange(n_ug), mu,
-                           extra=np.arange(n_ug))
-        rr = np.repeat(pinned_k, m)
-        cc = np.tile(np.arange(m), len(pinned_k))
-        self.ref = _pattern(rr, cc, n_intra + n_flex + n_ug + np.arange(len(rr)), mu)
-        self.n_links = n_intra + n_flex + n_ug + len(rr)
-        self.fe, self.ue = fe, ue
-        self.out_deg = np.bincount(e[:, 1], minlength=n).astype(float) if n_intra else np.zeros(n)
-        self.in_deg = np.bincount(e[:, 0], minlength=n).astype(float) if n_intra else np.zeros(n)
-
-
-def _pattern(rows, cols, link, n_rows, extra=None):
-    """Channels sorted by (row, col) as a CSR pattern: (indptr, indices, link, extra)."""
-    rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
-    order = np.lexsort((cols, rows))
-    rows, cols, link = rows[order], cols[order], np.asarray(link, np.int64)[order]
-    indptr = np.zeros(n_rows + 1, np.int64)
-    np.cumsum(np.bincount(rows, minlength=n_rows), out=indptr[1:])
-    ex = None if extra is None else np.asarray(extra)[order]
-    return {"indptr": indptr, "indices": cols, "link": link, "extra": ex, "n_rows": n_rows}
-
-
-def _csr(pat, data, n_cols):
-    """The CSR matrix of a channel pattern with per-channel values ``data``; explicit zeros
-    are kept, so the pattern (and the summation order) is the same in every segment."""
-    return sp.csr_array((np.asarray(data, float), pat["indices"], pat["indptr"]),
-                        shape=(pat["n_rows"], n_cols))
-
-
-def _by_channel(pat):
-    """The same pattern with column j = channel j (for the lossy path: same order)."""
-    k = len(pat["indices"])
-    return {**pat, "indices": np.arange(k, dtype=np.int64)}
-
-
-class _Segment:
-    """The per-segment step data: local diagonals, message matrices, constant terms."""
-
-    def __init__(self, p: Problem, ch: _Channels, sp_):
-        seg, om, R = sp_.segment, sp_.omega, sp_.R
-        K1, K2 = p.K1, p.K2
-        fol = ~p.is_flexible
-        deg = ch.in_deg
-        # λ: flexible rows −K1(1 + b_j) λ_f, followers −K1 deg_i λ_i (eqs. (MC), (MC0))
-        self.lam_loc = np.where(fol, -K1 * deg, 0.0)
-        self.lam_loc[p.flexible] = -K1 * (1.0 + p.pinned)
-        self.g_lam = np.zeros(p.n)
-        self.g_lam[p.flexible] = K1 * p.pinned * seg.target_prices
-        W_om = sp.csr_array(om.weights)
-        kind = ch.lam["extra"]
-        fe = ch.fe
-        A_seg, G_seg = p.adjacency(seg)
-        # a link that is down carries no message in this segment: its channel's weight is 0
-        # (the pattern stays, so the summation order is the same in every segment)
-        wf = np.asarray(W_om[fe[:, 0], fe[:, 1]]).ravel() * \
-            np.asarray(sp.csr_array(A_seg)[fe[:, 0], fe[:, 1]]).ravel() if len(fe) else np.zeros(0)
-        lam_data = np.where(kind == 0, K1, 0.0)
-        flex = kind > 0
-        lam_data[flex] = K1 * wf[kind[flex] - 1] / om.rho
-        self.lam_data = lam_data
-        # χ rows: followers −K2 deg_i χ_i + K2 Σ χ_l (eq. (pm2)); P_M,j: −K2 (deg_f χ_f
-        # − Σ χ_l) (eq. (ER1))
-        self.chi_loc = np.where(fol, -K2 * deg, 0.0)
-        self.pm_loc = -K2 * deg[p.flexible]
-        self.chi_data = np.full(len(ch.chi["indices"]), K2)
-        # UG: −K2(1 + h_k) P_UG,k + K2/ρ(G) Σ r P_UG,l + K2 h_k W_kᵀ P_M (eqs. (agg), (ci2))
-        self.ug_loc = -K2 * (1.0 + p.ug_pinned)
-        ue = ch.ue
-        W_R = sp.csr_array(R.weights)
-        wr = np.asarray(W_R[ue[:, 0], ue[:, 1]]).ravel() * \
-            np.asarray(sp.csr_array(G_seg)[ue[:, 0], ue[:, 1]]).ravel() if len(ue) else np.zeros(0)
-        self.ug_data = K2 * wr[ch.ug["extra"]] / R.rho if len(ue) else np.zeros(0)
-        rows = np.repeat(np.arange(p.mu), np.diff(ch.ref["indptr"]))
-        self.ref_data = K2 * seg.W[ch.ref["indices"], rows]
-
-
 # --------------------------------------------------------------------------- the run
-def _sample_step(t: float, h: float) -> int:
-    """The first sample index k with k h >= t (within the grid tolerance)."""
-    return int(math.ceil(t / h - _GRID_TOL * max(1.0, t / h)))
-
-
 def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
                      loss: float = 0.0, seed=None, times=(), dt: float | None = None) -> SampledTrajectory:
     """Run the plan's scheme as sampled agents with delayed, lossy links (module doc).
@@ -292,7 +185,7 @@ def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
     """
     t_wall = time.perf_counter()
     p = problem
-    h = _check_options(sample, delay, loss, seed)
+    h = check_options(sample, delay, loss, seed)
     d = int(delay)
     loss = float(loss)
     plan, times, dt = run_inputs(p, plan, times=times, dt=dt)
@@ -302,20 +195,13 @@ def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
     seed_used = int(ss.entropy) if seed is None else seed
 
     n, m, mu = p.n, p.m, p.mu
-    K = _sample_step(p.horizon, h)
-    bounds = [0] + [_sample_step(s.segment.t_end, h) for s in plan.segments[:-1]] + [K]
-    for s, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
-        if b <= a:
-            raise OptionError(f"sample h = {h:g} s: the events at t = "
-                              f"{plan.segments[s].segment.t_start:g} s and "
-                              f"{plan.segments[s].segment.t_end:g} s fall in one sample step; "
-                              "choose a smaller h")
-    cols = _columns(bounds, stride, times, h)
+    bounds = sample_bounds([s.segment for s in plan.segments], p.horizon, h)
+    cols = output_columns(bounds, stride, times, h)
     T = len(cols)
     out_t = np.array([c[1] for c in cols])
     out = {nm: np.empty((sz, T)) for nm, sz in (("lam", n), ("chi", n), ("pm", m), ("ug", mu))}
 
-    ch = _Channels(p)
+    ch = Channels(p)
     fol = ~p.is_flexible
     inv2a = 1.0 / (2 * p.alpha)
     beta, lo, hi = p.beta, p.p_min, p.p_max
@@ -340,7 +226,7 @@ def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
         copies = [v[pt["indices"]].copy() for v, pt in zip((lam, chi, ug, pm), pats)]
         links = [pt["link"] for pt in pats]
         bitgen = rng.bit_generator
-        lost_below = np.uint64(min(int(loss * 2.0 ** 64), 2 ** 64 - 1))
+        lost_below = loss_threshold(loss)
         arrive = np.empty(ch.n_links, bool)
         gathered = [np.empty(len(pt["indices"])) for pt in pats]
         masks = [np.empty(len(pt["indices"]), bool) for pt in pats]
@@ -377,15 +263,15 @@ def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
                 dd = seg.loads - prev.loads
                 bufs[1][cur] += np.where(fol, dd, 0.0)
                 bufs[2][cur] += p.subgrid_sum(np.where(p.is_flexible, dd, 0.0))
-        S = _Segment(p, ch, sp_)
-        datas = (h * S.lam_data, h * S.chi_data, h * S.ug_data, h * S.ref_data)
+        F = SegmentStep(p, ch, sp_).folded(h)
+        datas = (F.lam_in, F.chi_in, F.ug_in, F.ref_in)
         if lossy:
-            mats = [_csr(_by_channel(pt), dat, len(pt["indices"])) for pt, dat in zip(pats, datas)]
+            mats = [channel_matrix(by_channel(pt), dat, len(pt["indices"])) for pt, dat in zip(pats, datas)]
         else:
-            mats = [_csr(pt, dat, nc) for pt, dat, nc in zip(pats, datas, (n, n, mu, m))]
+            mats = [channel_matrix(pt, dat, nc) for pt, dat, nc in zip(pats, datas, (n, n, mu, m))]
         Mlam, Mchi, Mug, Mref = mats
-        h_lam_loc, h_g = 1.0 + h * S.lam_loc, h * S.g_lam
-        h_chi_loc, h_pm_loc, h_ug_loc = 1.0 + h * S.chi_loc, h * S.pm_loc, 1.0 + h * S.ug_loc
+        h_lam_loc, h_g = F.lam_self, F.g
+        h_chi_loc, h_pm_loc, h_ug_loc = F.chi_self, F.pm_self, F.ug_self
         k_end = bounds[s_idx + 1]
         inv_start = None
         drift = 0.0
@@ -488,52 +374,6 @@ def _growth(incs) -> float:
     if k1 <= k0 or not (a > 0) or not math.isfinite(b):
         return math.inf
     return float((b / a) ** (1.0 / (k1 - k0)))
-
-
-def _columns(bounds, stride, times, h):
-    """Output columns (step, label time, segment) in time order (module docstring)."""
-    nseg = len(bounds) - 1
-    req = []
-    for t in times:
-        kk = int(math.floor(t / h + _GRID_TOL * max(1.0, t / h)))
-        req.append((kk, t, abs(t - kk * h) <= _GRID_TOL * max(1.0, t)))
-    cols = []
-    for s in range(nseg):
-        a, b = bounds[s], bounds[s + 1]
-        steps = {a, b} | set(range(-(-a // stride) * stride, b, stride))
-        extra: dict[int, list] = {}
-        for kk, t, on_grid in req:
-            if on_grid and a <= kk <= b:
-                steps.add(kk)
-            elif not on_grid and (a <= kk < b or (s == nseg - 1 and kk >= b)):
-                kk = min(kk, b)
-                steps.add(kk)
-                extra.setdefault(kk, []).append(t)
-        for kk in sorted(steps):
-            cols.append((kk, kk * h, s))
-            cols += [(kk, t, s) for t in sorted(extra.get(kk, ()))]
-    return cols
-
-
-def _check_options(sample, delay, loss, seed) -> float:
-    try:
-        h = float(sample)
-    except (TypeError, ValueError):
-        raise OptionError(f"sample: expected a number of seconds, found {sample!r}") from None
-    if not (math.isfinite(h) and h > 0):
-        raise OptionError(f"sample: must be a finite number > 0 [s], found {sample!r}")
-    if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay < 0:
-        raise OptionError(f"delay: must be a whole number of steps >= 0, found {delay!r}")
-    try:
-        pl = float(loss)
-    except (TypeError, ValueError):
-        raise OptionError(f"loss: expected a probability, found {loss!r}") from None
-    if not 0 <= pl < 1:
-        raise OptionError(f"loss: must be a probability in [0, 1), found {loss!r}")
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))
-                             or seed < 0):
-        raise OptionError(f"seed: must be a whole number >= 0, found {seed!r}")
-    return h
 
 
 def full_state(tr: Trajectory) -> np.ndarray:

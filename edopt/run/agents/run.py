@@ -198,9 +198,9 @@ def make_schedule(p: Problem, *, sample: float, delay: int = 0, loss: float = 0.
     ``max_columns``).  A ``seed`` of None draws fresh entropy, recorded in the schedule so
     every process (and a repeated run) uses the same draws.
     """
-    from ..sampled import _check_options, _columns, _sample_step
+    from ..kernel import check_options, output_columns, sample_bounds, sample_index
 
-    h = _check_options(sample, delay, loss, seed)
+    h = check_options(sample, delay, loss, seed)
     d, loss = int(delay), float(loss)
     seed_given = seed is not None
     seed = int(seed) if seed_given else int(np.random.SeedSequence().entropy)
@@ -211,18 +211,12 @@ def make_schedule(p: Problem, *, sample: float, delay: int = 0, loss: float = 0.
     dt = p.horizon / max_columns if dt is None else float(dt)
     if not (math.isfinite(dt) and dt > 0):
         raise OptionError(f"dt must be a finite number > 0, found {dt!r}")
-    K = _sample_step(p.horizon, h)
+    K = sample_index(p.horizon, h)
     if K < 1:
         raise OptionError(f"sample: the horizon {p.horizon:g} s has no sample step")
-    segs = p.segments
-    bounds = [0] + [_sample_step(s.t_end, h) for s in segs[:-1]] + [K]
-    for s, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
-        if b <= a:
-            raise OptionError(f"sample h = {h:g} s: the events at t = {segs[s].t_start:g} s "
-                              f"and {segs[s].t_end:g} s fall in one sample step; "
-                              "choose a smaller h")
+    bounds = sample_bounds(p.segments, p.horizon, h)
     stride = max(int(round(dt / h)), 1)
-    cols = tuple((int(k), float(t), int(s)) for k, t, s in _columns(bounds, stride, times, h))
+    cols = tuple((int(k), float(t), int(s)) for k, t, s in output_columns(bounds, stride, times, h))
     return Schedule(h, d, loss, seed, K, tuple(bounds[1:-1]), cols, seed_given)
 
 
@@ -234,9 +228,9 @@ def _segment_rows(p: Problem, ch, sp_, h: float) -> dict[str, dict]:
     Coefficients are lists of [source, coefficient] in the sampled model's summation order
     (sender state index), so an agent's sums round as the sparse products do.
     """
-    from ..sampled import _Segment
+    from ..kernel import SegmentStep
 
-    S = _Segment(p, ch, sp_)
+    S = SegmentStep(p, ch, sp_)
     n = p.n
     lam_d, chi_d = h * S.lam_data, h * S.chi_data
     ug_d, ref_d = h * S.ug_data, h * S.ref_data
@@ -273,12 +267,12 @@ def build_specs(p: Problem, plan, sched: Schedule) -> dict[str, dict]:
     the step in force at t = 0, who it hears and who hears it.  The VPP gets every
     segment's rows, which it sends at the events.
     """
-    from ..sampled import _Channels
+    from ..kernel import Channels
 
     ids = agent_ids(p)
     init = p.initial
     h = sched.sample
-    ch = _Channels(p)
+    ch = Channels(p)
     out_links: dict[str, list] = {a: [] for a in ids}
     in_links: dict[str, list[str]] = {a: [] for a in ids}
     for r, s in links(p):
@@ -923,7 +917,7 @@ def _assemble(p: Problem, plan, sched: Schedule, histories: dict[str, list], tra
     """The Trajectory from every agent's recorded rows (the schedule's columns, labelled
     as :func:`edopt.sampled.simulate_sampled` labels them)."""
     from ..dynamics import invariant
-    from ..sampled import _Channels
+    from ..kernel import Channels
     from ..simulate import LIMIT_TOL, SegmentRun, Trajectory
 
     rows = sched.rows()
@@ -952,7 +946,7 @@ def _assemble(p: Problem, plan, sched: Schedule, histories: dict[str, list], tra
     segcol = np.array([s for _, _, s in sched.columns])
     # the invariant with the estimator mass in flight, as edopt.sampled counts it:
     # h K2 Σ_{s=k−d}^{k−1} 𝒬ᵀ(o∘χ[s]) minus its value for the initial history
-    o = _Channels(p).out_deg
+    o = Channels(p).out_deg
     d = sched.delay
     held = p.Q.T @ (o[:, None] * flight) - d * (p.Q.T @ (o * p.initial.chi))[:, None]
     held *= sched.sample * p.K2
