@@ -1,4 +1,4 @@
-"""The scheme as mango agents (edopt.run.agents.run) against its specification, the sampled model.
+"""The scheme as mango agents (edopt.run.agents) against its specification, the sampled model.
 
 :func:`edopt.run.sampled.simulate_sampled` (tested in tests/test_sampled.py against
 x[k+1] = (I + hM)x[k] + hg and the delayed iteration) defines what the agents compute:
@@ -23,7 +23,7 @@ import pytest
 pytest.importorskip("mango")
 
 import edopt  # noqa: E402
-from edopt.run.agents.run import links, loss_mask, make_schedule, run_agents  # noqa: E402
+from edopt.run.agents import links, loss_mask, make_schedule, run_agents  # noqa: E402
 from edopt.errors import OptionError  # noqa: E402
 from edopt.model.io import write_problem  # noqa: E402
 from edopt.design.plan import plan  # noqa: E402

@@ -16,10 +16,9 @@ BASE = ("errors", "paper", "util")
 MAX_LINES = 600
 # what the layout move left to its seam commits; each entry goes when its seam lands
 KNOWN_CYCLES = [["edopt.run.saturate", "edopt.run.dynamics"]]
-KNOWN_PRIVATE = {"edopt.cli.commands imports _assemble from edopt.run.agents.run",
-                 "edopt.studies.bench imports _propagate from edopt.run.dynamics"}
+KNOWN_PRIVATE = {"edopt.studies.bench imports _propagate from edopt.run.dynamics"}
 KNOWN_LONG = {"edopt.model.problem", "edopt.model.io", "edopt.design.weights", "edopt.report.verification",
-              "edopt.optimum.centralized", "edopt.run.saturate", "edopt.run.agents.run", "edopt.studies.sweep",
+              "edopt.optimum.centralized", "edopt.run.saturate", "edopt.studies.sweep",
               "edopt.cli.commands"}
 
 

@@ -856,7 +856,7 @@ def _agents_fault_message(fault) -> str:
 def _cmd_agents(args) -> int:
     from pathlib import Path
 
-    from ..run.agents.run import DEFAULT_TIMEOUT, AgentRun, _assemble, make_schedule, run_agents, serve
+    from ..run.agents import DEFAULT_TIMEOUT, AgentRun, assemble_trajectory, make_schedule, run_agents, serve
     from ..report.export import write_trajectory
     from ..model.io import to_jsonable, write_atomic
     from ..design.plan import plan
@@ -909,7 +909,7 @@ def _cmd_agents(args) -> int:
                   f"({res['sent']} messages sent, {res['dropped']} dropped) in "
                   f"{res['wall_time']:.3f} s; the VPP's host has the results")
             return 0
-        tr = _assemble(p, pl, sched, res["histories"], "tcp", res["wall_time"], res["hosts"])
+        tr = assemble_trajectory(p, pl, sched, res["histories"], "tcp", res["wall_time"], res["hosts"])
         run = AgentRun(tr, "tcp", res["hosts"], res["sent_total"], res["lost_total"],
                        res["dropped_total"], res["wall_time"], sched, run_time=res["wall_time"])
         d = run.to_dict(args.at)
