@@ -193,120 +193,176 @@ def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
     ss = np.random.SeedSequence(seed)
     rng = np.random.Generator(np.random.PCG64(ss))
     seed_used = int(ss.entropy) if seed is None else seed
-
-    n, m, mu = p.n, p.m, p.mu
     bounds = sample_bounds([s.segment for s in plan.segments], p.horizon, h)
-    cols = output_columns(bounds, stride, times, h)
-    T = len(cols)
-    out_t = np.array([c[1] for c in cols])
-    out = {nm: np.empty((sz, T)) for nm, sz in (("lam", n), ("chi", n), ("pm", m), ("ug", mu))}
+    run = _SampledRun(p, plan, h, d, loss, rng, output_columns(bounds, stride, times, h))
+    for s_idx, sp_ in enumerate(plan.segments):
+        if run.run_segment(s_idx, sp_, bounds[s_idx + 1]):
+            break
+    execution = {"model": "sampled", "sample": h, "delay": d, "loss": loss, "seed": seed_used}
+    return run.trajectory(plan, execution, t_wall)
 
-    ch = Channels(p)
-    fol = ~p.is_flexible
-    inv2a = 1.0 / (2 * p.alpha)
-    beta, lo, hi = p.beta, p.p_min, p.p_max
-    flexible = p.flexible
-    init = p.initial
-    lam, chi = np.array(init.lam, float), np.array(init.chi, float)
-    pm, ug = np.array(init.P_M, float), np.array(init.P_UG, float)
-    P = np.clip(lam * inv2a - beta * inv2a, lo, hi)  # as in the step (same rounding)
-    scale = max(1.0, *(float(np.max(np.abs(v), initial=0.0)) for v in (lam, chi, pm, ug)),
-                *(float(np.max(np.abs(np.concatenate([s.reachable.P, s.reachable.P_M,
-                                                       s.reachable.P_UG]))))
-                  for s in plan.segments))
-    bound = DIVERGENCE_FACTOR * scale
-    # ring buffers: row k % L holds x[k]; the d + 1 most recent states plus the one being
-    # computed (L = d + 2, so the new, current and delayed rows never alias); the history
-    # before t = 0 is the initial state
-    L = d + 2
-    bufs = [np.repeat(v[None, :], L, axis=0) for v in (lam, chi, pm, ug)]
-    lossy = loss > 0
-    pats = (ch.lam, ch.chi, ch.ug, ch.ref)
-    if lossy:
-        copies = [v[pt["indices"]].copy() for v, pt in zip((lam, chi, ug, pm), pats)]
-        links = [pt["link"] for pt in pats]
-        bitgen = rng.bit_generator
-        lost_below = loss_threshold(loss)
-        arrive = np.empty(ch.n_links, bool)
-        gathered = [np.empty(len(pt["indices"])) for pt in pats]
-        masks = [np.empty(len(pt["indices"]), bool) for pt in pats]
-    limited = p.has_dg_limits
-    binv = beta * inv2a
-    # in-flight estimator mass h K2 Σ_{s=k−d}^{k−1} 𝒬ᵀ(o∘χ[s]) (module docstring)
-    o = ch.out_deg
-    hist0 = d * p.subgrid_sum(o * chi)
 
-    def inflight(k):
+class _SampledRun:
+    """One sampled run's state: the ring buffers of x[k], the clipped outputs, the loss
+    draws' buffers, the output columns filled so far and the divergence record."""
+
+    def __init__(self, p: Problem, plan, h: float, d: int, loss: float, rng, cols):
+        n, m, mu = p.n, p.m, p.mu
+        self.p, self.plan, self.h, self.d = p, plan, h, d
+        self.cols, self.T, self.col, self.k = cols, len(cols), 0, 0
+        self.out_t = np.array([c[1] for c in cols])
+        self.out = {nm: np.empty((sz, self.T))
+                    for nm, sz in (("lam", n), ("chi", n), ("pm", m), ("ug", mu))}
+        self.ch = ch = Channels(p)
+        init = p.initial
+        lam, chi = np.array(init.lam, float), np.array(init.chi, float)
+        pm, ug = np.array(init.P_M, float), np.array(init.P_UG, float)
+        self.inv2a = 1.0 / (2 * p.alpha)
+        self.P = np.clip(lam * self.inv2a - p.beta * self.inv2a, p.p_min, p.p_max)  # as in the step
+        scale = max(1.0, *(float(np.max(np.abs(v), initial=0.0)) for v in (lam, chi, pm, ug)),
+                    *(float(np.max(np.abs(np.concatenate([s.reachable.P, s.reachable.P_M,
+                                                           s.reachable.P_UG]))))
+                      for s in plan.segments))
+        self.bound = DIVERGENCE_FACTOR * scale
+        # ring buffers: row k % L holds x[k]; the d + 1 most recent states plus the one being
+        # computed (L = d + 2, so the new, current and delayed rows never alias); the history
+        # before t = 0 is the initial state
+        self.L = d + 2
+        self.bufs = [np.repeat(v[None, :], self.L, axis=0) for v in (lam, chi, pm, ug)]
+        self.pats = pats = (ch.lam, ch.chi, ch.ug, ch.ref)
+        self.lossy = loss > 0
+        if self.lossy:
+            self.copies = [v[pt["indices"]].copy() for v, pt in zip((lam, chi, ug, pm), pats)]
+            self.links = [pt["link"] for pt in pats]
+            self.bitgen = rng.bit_generator
+            self.lost_below = loss_threshold(loss)
+            self.arrive = np.empty(ch.n_links, bool)
+            self.gathered = [np.empty(len(pt["indices"])) for pt in pats]
+            self.masks = [np.empty(len(pt["indices"]), bool) for pt in pats]
+        # in-flight estimator mass h K2 Σ_{s=k−d}^{k−1} 𝒬ᵀ(o∘χ[s]) (module docstring)
+        self.hist0 = d * p.subgrid_sum(ch.out_deg * chi)
+        self.runs, self.sat_any = [], np.zeros(n, bool)
+        self.incs: deque = deque(maxlen=6)
+        self.diverged_at, self.growth = None, None
+        self.P_new = np.empty(n)
+
+    def inflight(self, k):
+        """The estimator mass in flight at step k, minus its value for the initial history."""
+        d, p = self.d, self.p
         if d == 0:
             return 0.0
-        s = np.zeros(m)
+        s = np.zeros(p.m)
         for j in range(1, d + 1):
-            s += p.subgrid_sum(o * bufs[1][(k - j) % L])
-        return h * p.K2 * (s - hist0)
+            s += p.subgrid_sum(self.ch.out_deg * self.bufs[1][(k - j) % self.L])
+        return self.h * p.K2 * (s - self.hist0)
 
-    col = 0
-    runs, sat_any = [], np.zeros(n, bool)
-    incs: deque = deque(maxlen=6)
-    diverged_at, growth = None, None
-    k = 0
-    P_new = np.empty(n)
-    dP = np.empty(n)
-    dP_fol = np.empty(n)
-    folf = fol.astype(float)
-    pm_fix = np.empty(m)
-    for s_idx, sp_ in enumerate(plan.segments):
-        seg = sp_.segment
-        cur = k % L
+    def inject_loads(self, seg):
+        """A load step at the segment's first step: injected locally (simulate.py)."""
+        p, cur = self.p, self.k % self.L
         if seg.index > 0:
             prev = p.segments[seg.index - 1]
-            if seg.loads is not prev.loads:  # load step: local injection (simulate.py)
+            if seg.loads is not prev.loads:
                 dd = seg.loads - prev.loads
-                bufs[1][cur] += np.where(fol, dd, 0.0)
-                bufs[2][cur] += p.subgrid_sum(np.where(p.is_flexible, dd, 0.0))
-        F = SegmentStep(p, ch, sp_).folded(h)
+                self.bufs[1][cur] += np.where(~p.is_flexible, dd, 0.0)
+                self.bufs[2][cur] += p.subgrid_sum(np.where(p.is_flexible, dd, 0.0))
+
+    def matrices(self, F):
+        """The segment's message matrices (λ, χ, UG, relay); lossy: one column per channel."""
+        p = self.p
         datas = (F.lam_in, F.chi_in, F.ug_in, F.ref_in)
-        if lossy:
-            mats = [channel_matrix(by_channel(pt), dat, len(pt["indices"])) for pt, dat in zip(pats, datas)]
-        else:
-            mats = [channel_matrix(pt, dat, nc) for pt, dat, nc in zip(pats, datas, (n, n, mu, m))]
-        Mlam, Mchi, Mug, Mref = mats
+        if self.lossy:
+            return [channel_matrix(by_channel(pt), dat, len(pt["indices"]))
+                    for pt, dat in zip(self.pats, datas)]
+        return [channel_matrix(pt, dat, nc)
+                for pt, dat, nc in zip(self.pats, datas, (p.n, p.n, p.mu, p.m))]
+
+    def received(self, old):
+        """With loss, the values the receivers use at this step: of the delayed row ``old``
+        of x, the messages that arrive (a message is lost when a raw 64-bit draw falls
+        below p·2^64), else the last copy received; in the order (λ, χ, P_UG, P_M)."""
+        rows = [b[old] for b in self.bufs]
+        delayed = (rows[0], rows[1], rows[3], rows[2])
+        np.greater_equal(self.bitgen.random_raw(self.ch.n_links), self.lost_below, out=self.arrive)
+        for i_, (v, pt) in enumerate(zip(delayed, self.pats)):
+            np.take(self.arrive, self.links[i_], out=self.masks[i_])
+            np.take(v, pt["indices"], out=self.gathered[i_])
+            np.copyto(self.copies[i_], self.gathered[i_], where=self.masks[i_])
+        return self.copies
+
+    def next_record(self, s_idx) -> int:
+        """The step of the next output column of segment ``s_idx`` (−1: none left)."""
+        c = self.col
+        return self.cols[c][0] if c < self.T and self.cols[c][2] == s_idx else -1
+
+    def record(self, k, s_idx, cur, P, loads) -> int:
+        """Fill the output columns of step k (the state current at t_k) and the drift;
+        returns the step of the next column (:meth:`next_record`)."""
+        p, out, cols = self.p, self.out, self.cols
+        lam, chi, pm, ug = (b[cur] for b in self.bufs)
+        while self.col < self.T and cols[self.col][0] == k and cols[self.col][2] == s_idx:
+            col = self.col
+            out["lam"][:, col], out["chi"][:, col] = lam, chi
+            out["pm"][:, col], out["ug"][:, col] = pm, ug
+            Ph = (lam - p.beta) * self.inv2a
+            self.sat_any |= (Ph > p.p_max + LIMIT_TOL) | (Ph < p.p_min - LIMIT_TOL)
+            inv = p.subgrid_sum(chi - (loads - P)) + pm + self.inflight(k)
+            if self.inv_start is None:
+                self.inv_start = inv
+            self.drift = max(self.drift, float(np.max(np.abs(inv - self.inv_start), initial=0.0)))
+            self.col += 1
+        return self.next_record(s_idx)
+
+    def diverged(self, k, s_idx, nxt, cur) -> bool:
+        """Check x[k] (row ``nxt``; x[k−1] is row ``cur``) against the bound; on divergence
+        the stopped state (the last finite one) becomes the run's last column."""
+        new = [b[nxt] for b in self.bufs]
+        now = [b[cur] for b in self.bufs]
+        big = max(float(np.max(np.abs(v), initial=0.0)) for v in new)
+        inc = max(float(np.max(np.abs(a - b), initial=0.0)) for a, b in zip(new, now))
+        self.incs.append((k, inc))
+        if math.isfinite(big) and big <= self.bound:
+            return False
+        self.diverged_at = k * self.h
+        self.growth = _growth(self.incs)
+        state = new if math.isfinite(big) else now
+        col = self.col
+        self.cols = self.cols[:col] + [(k, k * self.h, s_idx)]
+        for nm, v in zip(("lam", "chi", "pm", "ug"), state):
+            self.out[nm][:, col] = v
+        self.T = self.col = col + 1
+        self.out_t = np.array([c[1] for c in self.cols])
+        return True
+
+    def run_segment(self, s_idx, sp_, k_end) -> bool:
+        """Step through one segment up to step ``k_end``; True when the run diverged."""
+        p, h, d, L, bufs = self.p, self.h, self.d, self.L, self.bufs
+        n, flexible, lo, hi = p.n, p.flexible, p.p_min, p.p_max
+        inv2a, binv, limited = self.inv2a, p.beta * self.inv2a, p.has_dg_limits
+        folf = (~p.is_flexible).astype(float)
+        dP, dP_fol, pm_fix = np.empty(n), np.empty(n), np.empty(p.m)
+        self.inject_loads(sp_.segment)
+        F = SegmentStep(p, self.ch, sp_).folded(h)
+        Mlam, Mchi, Mug, Mref = self.matrices(F)
         h_lam_loc, h_g = F.lam_self, F.g
         h_chi_loc, h_pm_loc, h_ug_loc = F.chi_self, F.pm_self, F.ug_self
-        k_end = bounds[s_idx + 1]
-        inv_start = None
-        drift = 0.0
-        loads = seg.loads
+        self.inv_start, self.drift = None, 0.0
+        loads, k, P, P_new = sp_.segment.loads, self.k, self.P, self.P_new
+        lossy, rec, stopped = self.lossy, self.next_record(s_idx), False
         while True:
             cur = k % L
             lam, chi, pm, ug = (b[cur] for b in bufs)
-            # record the columns of step k (the state current at t_k)
-            while col < T and cols[col][0] == k and cols[col][2] == s_idx:
-                out["lam"][:, col], out["chi"][:, col] = lam, chi
-                out["pm"][:, col], out["ug"][:, col] = pm, ug
-                Ph = (lam - beta) * inv2a
-                sat_any |= (Ph > hi + LIMIT_TOL) | (Ph < lo - LIMIT_TOL)
-                inv = p.subgrid_sum(chi - (loads - P)) + pm + inflight(k)
-                if inv_start is None:
-                    inv_start = inv
-                drift = max(drift, float(np.max(np.abs(inv - inv_start), initial=0.0)))
-                col += 1
+            if k == rec:
+                rec = self.record(k, s_idx, cur, P, loads)
             if k >= k_end:
                 break
-            old, nxt = (k - d) % L, (k + 1) % L
-            lam_d, chi_d, pm_d, ug_d = (b[old] for b in bufs)
+            nxt = (k + 1) % L
             lam_n, chi_n, pm_n, ug_n = (b[nxt] for b in bufs)
             if lossy:
-                # a message is lost when a raw 64-bit draw falls below p·2^64
-                np.greater_equal(bitgen.random_raw(ch.n_links), lost_below, out=arrive)
-                for i_, (v, pt) in enumerate(zip((lam_d, chi_d, ug_d, pm_d), pats)):
-                    np.take(arrive, links[i_], out=masks[i_])
-                    np.take(v, pt["indices"], out=gathered[i_])
-                    np.copyto(copies[i_], gathered[i_], where=masks[i_])
-                nb_lam, nb_chi = Mlam @ copies[0], Mchi @ copies[1]
-                nb_ug = Mug @ copies[2] + Mref @ copies[3]
+                r_lam, r_chi, r_ug, r_pm = self.received((k - d) % L)
             else:
-                nb_lam, nb_chi = Mlam @ lam_d, Mchi @ chi_d
-                nb_ug = Mug @ ug_d + Mref @ pm_d
+                r_lam, r_chi, r_pm, r_ug = (b[(k - d) % L] for b in bufs)
+            nb_lam, nb_chi = Mlam @ r_lam, Mchi @ r_chi
+            nb_ug = Mug @ r_ug + Mref @ r_pm
             # λ: own state current, neighbours' received (h folded into the messages)
             np.multiply(h_lam_loc, lam, out=lam_n)
             lam_n += nb_lam
@@ -331,41 +387,39 @@ def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
             ug_n += nb_ug
             k += 1
             P, P_new = P_new, P
-            if k % CHECK_EVERY == 0 or k == k_end:
-                big = max(float(np.max(np.abs(v), initial=0.0)) for v in (lam_n, chi_n, pm_n, ug_n))
-                inc = max(float(np.max(np.abs(a - b), initial=0.0))
-                          for a, b in ((lam_n, lam), (chi_n, chi), (pm_n, pm), (ug_n, ug)))
-                incs.append((k, inc))
-                if not (math.isfinite(big) and big <= bound):
-                    diverged_at = k * h
-                    growth = _growth(incs)
-                    state = (lam_n, chi_n, pm_n, ug_n)
-                    if not math.isfinite(big):  # keep the last finite state
-                        state = (lam, chi, pm, ug)
-                    # the stopped state becomes the run's last column
-                    cols = cols[:col] + [(k, k * h, s_idx)]
-                    for nm, v in zip(("lam", "chi", "pm", "ug"), state):
-                        out[nm][:, col] = v
-                    T = col = col + 1
-                    out_t = np.array([c[1] for c in cols])
-                    break
-        x_end = np.concatenate([b[k % L] for b in bufs]) if diverged_at is None else \
-            np.concatenate([out[nm][:, T - 1] for nm in ("lam", "chi", "pm", "ug")])
-        runs.append(SegmentRun(sp_, drift, x_end))
-        if diverged_at is not None:
-            for rest in plan.segments[s_idx + 1:]:
-                runs.append(SegmentRun(rest, drift, x_end.copy()))
-            break
-    lam_o, chi_o, pm_o, ug_o = (out[nm][:, :T].copy() if T < out[nm].shape[1] else out[nm]
-                                for nm in ("lam", "chi", "pm", "ug"))
-    execution = {"model": "sampled", "sample": h, "delay": d, "loss": loss, "seed": seed_used}
-    warnings = tuple(plan.warnings)
-    if diverged_at is not None:
-        warnings += (f"sampled run diverged: stopped at t = {diverged_at:g} s (max|x| > "
-                     f"{bound:.3g}), error growing ×{growth:.6g} per step",)
-    return SampledTrajectory(p, out_t.copy(), lam_o, chi_o, pm_o, ug_o, tuple(runs), warnings,
-                             "sampled", time.perf_counter() - t_wall, int(sat_any.sum()), 0,
-                             plan, execution, diverged_at, growth, bound, k)
+            if (k % CHECK_EVERY == 0 or k == k_end) and self.diverged(k, s_idx, nxt, cur):
+                stopped = True
+                break
+        self.k, self.P, self.P_new = k, P, P_new
+        self.finish_segment(s_idx, sp_, stopped)
+        return stopped
+
+    def finish_segment(self, s_idx, sp_, stopped):
+        """The segment's run record (its drift and end state); after a divergence every
+        later segment gets the stopped state."""
+        if not stopped:
+            x_end = np.concatenate([b[self.k % self.L] for b in self.bufs])
+            self.runs.append(SegmentRun(sp_, self.drift, x_end))
+            return
+        x_end = np.concatenate([self.out[nm][:, self.T - 1] for nm in ("lam", "chi", "pm", "ug")])
+        self.runs.append(SegmentRun(sp_, self.drift, x_end))
+        for rest in self.plan.segments[s_idx + 1:]:
+            self.runs.append(SegmentRun(rest, self.drift, x_end.copy()))
+
+    def trajectory(self, plan, execution: dict, t_wall: float) -> SampledTrajectory:
+        """The run as a :class:`SampledTrajectory` (the columns filled, the divergence)."""
+        T = self.T
+        lam_o, chi_o, pm_o, ug_o = (self.out[nm][:, :T].copy() if T < self.out[nm].shape[1]
+                                    else self.out[nm] for nm in ("lam", "chi", "pm", "ug"))
+        warnings = tuple(plan.warnings)
+        if self.diverged_at is not None:
+            warnings += (f"sampled run diverged: stopped at t = {self.diverged_at:g} s (max|x| > "
+                         f"{self.bound:.3g}), error growing ×{self.growth:.6g} per step",)
+        return SampledTrajectory(self.p, self.out_t.copy(), lam_o, chi_o, pm_o, ug_o,
+                                 tuple(self.runs), warnings, "sampled",
+                                 time.perf_counter() - t_wall, int(self.sat_any.sum()), 0,
+                                 plan, execution, self.diverged_at, self.growth, self.bound,
+                                 self.k)
 
 
 def _growth(incs) -> float:
