@@ -15,13 +15,8 @@ BASE = ("errors", "paper", "util")
 MAX_LINES = 600
 # what the layout move left to its seam commits; each entry goes when its seam lands
 KNOWN_CYCLES = []
-KNOWN_PRIVATE = {'edopt.cli.run imports _assemble from edopt.run.agents.run',
-    'edopt.run.agents.run imports _Channels from edopt.run.sampled',
-    'edopt.run.agents.run imports _Segment from edopt.run.sampled',
-    'edopt.run.agents.run imports _check_options from edopt.run.sampled',
-    'edopt.run.agents.run imports _columns from edopt.run.sampled',
-    'edopt.run.agents.run imports _sample_step from edopt.run.sampled'}
-KNOWN_LONG = {'edopt.run.agents.run'}
+KNOWN_PRIVATE = set()
+KNOWN_LONG = set()
 
 
 def _modules() -> dict[str, Path]:

@@ -240,7 +240,7 @@ def _serve(args, p, pl, timeout) -> int:
     from pathlib import Path
 
     from ..model.io import dumps, to_jsonable, write_atomic
-    from ..run.agents.run import AgentRun, _assemble, make_schedule, serve
+    from ..run.agents import AgentRun, assemble_trajectory, make_schedule, serve
 
     if not args.host:
         raise OptionError("--serve needs --host NAME (this host's name in the address file)")
@@ -267,7 +267,7 @@ def _serve(args, p, pl, timeout) -> int:
               f"({res['sent']} messages sent, {res['dropped']} dropped) in "
               f"{res['wall_time']:.3f} s; the VPP's host has the results")
         return 0
-    tr = _assemble(p, pl, sched, res["histories"], "tcp", res["wall_time"], res["hosts"])
+    tr = assemble_trajectory(p, pl, sched, res["histories"], "tcp", res["wall_time"], res["hosts"])
     run = AgentRun(tr, "tcp", res["hosts"], res["sent_total"], res["lost_total"],
                    res["dropped_total"], res["wall_time"], sched, run_time=res["wall_time"])
     d = run.to_dict(args.at)
@@ -278,7 +278,7 @@ def _serve(args, p, pl, timeout) -> int:
 def run_agents(args) -> int:
     from ..design.plan import plan
     from ..model.io import load_problem
-    from ..run.agents.run import DEFAULT_TIMEOUT, run_agents as run_scheme
+    from ..run.agents import DEFAULT_TIMEOUT, run_agents as run_scheme
 
     p = load_problem(args.file)
     timeout = DEFAULT_TIMEOUT if args.timeout is None else args.timeout

@@ -4,6 +4,8 @@
 scheme as a network of sampled agents and returns the same :class:`Trajectory` layout as
 :func:`edopt.simulate.simulate` (a :class:`SampledTrajectory`, with
 ``execution = {"model": "sampled", "sample": h, "delay": d, "loss": p, "seed": s}``).
+Its message structure, step coefficients and sample grid are :mod:`edopt.run.kernel`'s,
+shared with the mango agents (:mod:`edopt.run.agents`).
 
 Agents and what they own (state x = [λ, χ, P_M, P_UG] of :mod:`edopt.dynamics`):
 
@@ -85,9 +87,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from .loop import closed_loop
-from ..errors import OptionError
 from ..model.problem import Problem
 from .continuous import run_inputs
+from .kernel import (Channels, SegmentStep, by_channel, channel_matrix, check_options,
+                     loss_threshold, output_columns, sample_bounds)
 from .trajectory import LIMIT_TOL, SegmentRun, Trajectory
 
 __all__ = ["simulate_sampled", "SampledTrajectory", "split_loop", "owners",
@@ -97,8 +100,6 @@ __all__ = ["simulate_sampled", "SampledTrajectory", "split_loop", "owners",
 DIVERGENCE_FACTOR = 1e6
 #: Steps between divergence checks (each a max over the state).
 CHECK_EVERY = 8
-#: Relative tolerance when placing event times and the horizon on the sample grid.
-_GRID_TOL = 1e-9
 
 
 @dataclass(frozen=True, eq=False)
@@ -150,115 +151,7 @@ def split_loop(problem: Problem, seg, omega, R):
     return M_loc, M_nb, g
 
 
-# ----------------------------------------------------------------------------- channels
-class _Channels:
-    """Fixed message structure of a problem: one channel per (receiver row, sender state)
-    on every edge of the communication graphs, whatever its weight (weights change at
-    events, the links do not).  Each block is a CSR pattern (indptr, indices) whose
-    columns are sender states; ``link`` maps each channel to its link (agent pair)."""
-
-    def __init__(self, p: Problem):
-        n, m, mu = p.n, p.m, p.mu
-        fol = ~p.is_flexible
-        e = p.intra_edges
-        fe = p.flex_edges
-        ue = p.ug_edges
-        n_intra, n_flex, n_ug = len(e), len(fe), len(ue)
-        pinned_k = np.flatnonzero(p.ug_pinned)
-        # λ rows: followers hear intra in-neighbours (L̃); flexible agents hear flexible ones
-        lam_fol = fol[e[:, 0]] if n_intra else np.zeros(0, bool)
-        lam_rows = np.concatenate([e[lam_fol, 0], p.flexible[fe[:, 0]]])
-        lam_cols = np.concatenate([e[lam_fol, 1], p.flexible[fe[:, 1]]])
-        lam_link = np.concatenate([np.flatnonzero(lam_fol), n_intra + np.arange(n_flex)])
-        lam_kind = np.concatenate([np.zeros(lam_fol.sum(), np.int64), 1 + np.arange(n_flex)])
-        # χ rows (n + m): a follower's χ_i row, or the flexible agent's P_M,j row (n + j)
-        chi_rows = np.where(fol[e[:, 0]], e[:, 0], n + p.dg_subgrid[e[:, 0]]) if n_intra else \
-            np.zeros(0, np.int64)
-        self.lam = _pattern(lam_rows, lam_cols, lam_link, n, extra=lam_kind)
-        self.chi = _pattern(chi_rows, e[:, 1] if n_intra else np.zeros(0, np.int64),
-                            np.arange(n_intra), n + m)
-        self.ug = _pattern(ue[:, 0], ue[:, 1], n_intra + n_flex + np.arange(n_ug), mu,
-                           extra=np.arange(n_ug))
-        rr = np.repeat(pinned_k, m)
-        cc = np.tile(np.arange(m), len(pinned_k))
-        self.ref = _pattern(rr, cc, n_intra + n_flex + n_ug + np.arange(len(rr)), mu)
-        self.n_links = n_intra + n_flex + n_ug + len(rr)
-        self.fe, self.ue = fe, ue
-        self.out_deg = np.bincount(e[:, 1], minlength=n).astype(float) if n_intra else np.zeros(n)
-        self.in_deg = np.bincount(e[:, 0], minlength=n).astype(float) if n_intra else np.zeros(n)
-
-
-def _pattern(rows, cols, link, n_rows, extra=None):
-    """Channels sorted by (row, col) as a CSR pattern: (indptr, indices, link, extra)."""
-    rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
-    order = np.lexsort((cols, rows))
-    rows, cols, link = rows[order], cols[order], np.asarray(link, np.int64)[order]
-    indptr = np.zeros(n_rows + 1, np.int64)
-    np.cumsum(np.bincount(rows, minlength=n_rows), out=indptr[1:])
-    ex = None if extra is None else np.asarray(extra)[order]
-    return {"indptr": indptr, "indices": cols, "link": link, "extra": ex, "n_rows": n_rows}
-
-
-def _csr(pat, data, n_cols):
-    """The CSR matrix of a channel pattern with per-channel values ``data``; explicit zeros
-    are kept, so the pattern (and the summation order) is the same in every segment."""
-    return sp.csr_array((np.asarray(data, float), pat["indices"], pat["indptr"]),
-                        shape=(pat["n_rows"], n_cols))
-
-
-def _by_channel(pat):
-    """The same pattern with column j = channel j (for the lossy path: same order)."""
-    k = len(pat["indices"])
-    return {**pat, "indices": np.arange(k, dtype=np.int64)}
-
-
-class _Segment:
-    """The per-segment step data: local diagonals, message matrices, constant terms."""
-
-    def __init__(self, p: Problem, ch: _Channels, sp_):
-        seg, om, R = sp_.segment, sp_.omega, sp_.R
-        K1, K2 = p.K1, p.K2
-        fol = ~p.is_flexible
-        deg = ch.in_deg
-        # λ: flexible rows −K1(1 + b_j) λ_f, followers −K1 deg_i λ_i (eqs. (MC), (MC0))
-        self.lam_loc = np.where(fol, -K1 * deg, 0.0)
-        self.lam_loc[p.flexible] = -K1 * (1.0 + p.pinned)
-        self.g_lam = np.zeros(p.n)
-        self.g_lam[p.flexible] = K1 * p.pinned * seg.target_prices
-        W_om = sp.csr_array(om.weights)
-        kind = ch.lam["extra"]
-        fe = ch.fe
-        A_seg, G_seg = p.adjacency(seg)
-        # a link that is down carries no message in this segment: its channel's weight is 0
-        # (the pattern stays, so the summation order is the same in every segment)
-        wf = np.asarray(W_om[fe[:, 0], fe[:, 1]]).ravel() * \
-            np.asarray(sp.csr_array(A_seg)[fe[:, 0], fe[:, 1]]).ravel() if len(fe) else np.zeros(0)
-        lam_data = np.where(kind == 0, K1, 0.0)
-        flex = kind > 0
-        lam_data[flex] = K1 * wf[kind[flex] - 1] / om.rho
-        self.lam_data = lam_data
-        # χ rows: followers −K2 deg_i χ_i + K2 Σ χ_l (eq. (pm2)); P_M,j: −K2 (deg_f χ_f
-        # − Σ χ_l) (eq. (ER1))
-        self.chi_loc = np.where(fol, -K2 * deg, 0.0)
-        self.pm_loc = -K2 * deg[p.flexible]
-        self.chi_data = np.full(len(ch.chi["indices"]), K2)
-        # UG: −K2(1 + h_k) P_UG,k + K2/ρ(G) Σ r P_UG,l + K2 h_k W_kᵀ P_M (eqs. (agg), (ci2))
-        self.ug_loc = -K2 * (1.0 + p.ug_pinned)
-        ue = ch.ue
-        W_R = sp.csr_array(R.weights)
-        wr = np.asarray(W_R[ue[:, 0], ue[:, 1]]).ravel() * \
-            np.asarray(sp.csr_array(G_seg)[ue[:, 0], ue[:, 1]]).ravel() if len(ue) else np.zeros(0)
-        self.ug_data = K2 * wr[ch.ug["extra"]] / R.rho if len(ue) else np.zeros(0)
-        rows = np.repeat(np.arange(p.mu), np.diff(ch.ref["indptr"]))
-        self.ref_data = K2 * seg.W[ch.ref["indices"], rows]
-
-
 # --------------------------------------------------------------------------- the run
-def _sample_step(t: float, h: float) -> int:
-    """The first sample index k with k h >= t (within the grid tolerance)."""
-    return int(math.ceil(t / h - _GRID_TOL * max(1.0, t / h)))
-
-
 def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
                      loss: float = 0.0, seed=None, times=(), dt: float | None = None) -> SampledTrajectory:
     """Run the plan's scheme as sampled agents with delayed, lossy links (module doc).
@@ -293,7 +186,7 @@ def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
     """
     t_wall = time.perf_counter()
     p = problem
-    h = _check_options(sample, delay, loss, seed)
+    h = check_options(sample, delay, loss, seed)
     d = int(delay)
     loss = float(loss)
     plan, times, dt = run_inputs(p, plan, times=times, dt=dt)
@@ -301,127 +194,176 @@ def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
     ss = np.random.SeedSequence(seed)
     rng = np.random.Generator(np.random.PCG64(ss))
     seed_used = int(ss.entropy) if seed is None else seed
+    bounds = sample_bounds([s.segment for s in plan.segments], p.horizon, h)
+    run = _SampledRun(p, plan, h, d, loss, rng, output_columns(bounds, stride, times, h))
+    for s_idx, sp_ in enumerate(plan.segments):
+        if run.run_segment(s_idx, sp_, bounds[s_idx + 1]):
+            break
+    execution = {"model": "sampled", "sample": h, "delay": d, "loss": loss, "seed": seed_used}
+    return run.trajectory(plan, execution, t_wall)
 
-    n, m, mu = p.n, p.m, p.mu
-    K = _sample_step(p.horizon, h)
-    bounds = [0] + [_sample_step(s.segment.t_end, h) for s in plan.segments[:-1]] + [K]
-    for s, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
-        if b <= a:
-            raise OptionError(f"sample h = {h:g} s: the events at t = "
-                              f"{plan.segments[s].segment.t_start:g} s and "
-                              f"{plan.segments[s].segment.t_end:g} s fall in one sample step; "
-                              "choose a smaller h")
-    cols = _columns(bounds, stride, times, h)
-    T = len(cols)
-    out_t = np.array([c[1] for c in cols])
-    out = {nm: np.empty((sz, T)) for nm, sz in (("lam", n), ("chi", n), ("pm", m), ("ug", mu))}
 
-    ch = _Channels(p)
-    fol = ~p.is_flexible
-    inv2a = 1.0 / (2 * p.alpha)
-    beta, lo, hi = p.beta, p.p_min, p.p_max
-    flexible = p.flexible
-    init = p.initial
-    lam, chi = np.array(init.lam, float), np.array(init.chi, float)
-    pm, ug = np.array(init.P_M, float), np.array(init.P_UG, float)
-    P = np.clip(lam * inv2a - beta * inv2a, lo, hi)  # as in the step (same rounding)
-    scale = max(1.0, *(float(np.max(np.abs(v), initial=0.0)) for v in (lam, chi, pm, ug)),
-                *(float(np.max(np.abs(np.concatenate([s.reachable.P, s.reachable.P_M,
-                                                       s.reachable.P_UG]))))
-                  for s in plan.segments))
-    bound = DIVERGENCE_FACTOR * scale
-    # ring buffers: row k % L holds x[k]; the d + 1 most recent states plus the one being
-    # computed (L = d + 2, so the new, current and delayed rows never alias); the history
-    # before t = 0 is the initial state
-    L = d + 2
-    bufs = [np.repeat(v[None, :], L, axis=0) for v in (lam, chi, pm, ug)]
-    lossy = loss > 0
-    pats = (ch.lam, ch.chi, ch.ug, ch.ref)
-    if lossy:
-        copies = [v[pt["indices"]].copy() for v, pt in zip((lam, chi, ug, pm), pats)]
-        links = [pt["link"] for pt in pats]
-        bitgen = rng.bit_generator
-        lost_below = np.uint64(min(int(loss * 2.0 ** 64), 2 ** 64 - 1))
-        arrive = np.empty(ch.n_links, bool)
-        gathered = [np.empty(len(pt["indices"])) for pt in pats]
-        masks = [np.empty(len(pt["indices"]), bool) for pt in pats]
-    limited = p.has_dg_limits
-    binv = beta * inv2a
-    # in-flight estimator mass h K2 Σ_{s=k−d}^{k−1} 𝒬ᵀ(o∘χ[s]) (module docstring)
-    o = ch.out_deg
-    hist0 = d * p.subgrid_sum(o * chi)
+class _SampledRun:
+    """One sampled run's state: the ring buffers of x[k], the clipped outputs, the loss
+    draws' buffers, the output columns filled so far and the divergence record."""
 
-    def inflight(k):
+    def __init__(self, p: Problem, plan, h: float, d: int, loss: float, rng, cols):
+        n, m, mu = p.n, p.m, p.mu
+        self.p, self.plan, self.h, self.d = p, plan, h, d
+        self.cols, self.T, self.col, self.k = cols, len(cols), 0, 0
+        self.out_t = np.array([c[1] for c in cols])
+        self.out = {nm: np.empty((sz, self.T))
+                    for nm, sz in (("lam", n), ("chi", n), ("pm", m), ("ug", mu))}
+        self.ch = ch = Channels(p)
+        init = p.initial
+        lam, chi = np.array(init.lam, float), np.array(init.chi, float)
+        pm, ug = np.array(init.P_M, float), np.array(init.P_UG, float)
+        self.inv2a = 1.0 / (2 * p.alpha)
+        self.P = np.clip(lam * self.inv2a - p.beta * self.inv2a, p.p_min, p.p_max)  # as in the step
+        scale = max(1.0, *(float(np.max(np.abs(v), initial=0.0)) for v in (lam, chi, pm, ug)),
+                    *(float(np.max(np.abs(np.concatenate([s.reachable.P, s.reachable.P_M,
+                                                           s.reachable.P_UG]))))
+                      for s in plan.segments))
+        self.bound = DIVERGENCE_FACTOR * scale
+        # ring buffers: row k % L holds x[k]; the d + 1 most recent states plus the one being
+        # computed (L = d + 2, so the new, current and delayed rows never alias); the history
+        # before t = 0 is the initial state
+        self.L = d + 2
+        self.bufs = [np.repeat(v[None, :], self.L, axis=0) for v in (lam, chi, pm, ug)]
+        self.pats = pats = (ch.lam, ch.chi, ch.ug, ch.ref)
+        self.lossy = loss > 0
+        if self.lossy:
+            self.copies = [v[pt["indices"]].copy() for v, pt in zip((lam, chi, ug, pm), pats)]
+            self.links = [pt["link"] for pt in pats]
+            self.bitgen = rng.bit_generator
+            self.lost_below = loss_threshold(loss)
+            self.arrive = np.empty(ch.n_links, bool)
+            self.gathered = [np.empty(len(pt["indices"])) for pt in pats]
+            self.masks = [np.empty(len(pt["indices"]), bool) for pt in pats]
+        # in-flight estimator mass h K2 Σ_{s=k−d}^{k−1} 𝒬ᵀ(o∘χ[s]) (module docstring)
+        self.hist0 = d * p.subgrid_sum(ch.out_deg * chi)
+        self.runs, self.sat_any = [], np.zeros(n, bool)
+        self.incs: deque = deque(maxlen=6)
+        self.diverged_at, self.growth = None, None
+        self.P_new = np.empty(n)
+
+    def inflight(self, k):
+        """The estimator mass in flight at step k, minus its value for the initial history."""
+        d, p = self.d, self.p
         if d == 0:
             return 0.0
-        s = np.zeros(m)
+        s = np.zeros(p.m)
         for j in range(1, d + 1):
-            s += p.subgrid_sum(o * bufs[1][(k - j) % L])
-        return h * p.K2 * (s - hist0)
+            s += p.subgrid_sum(self.ch.out_deg * self.bufs[1][(k - j) % self.L])
+        return self.h * p.K2 * (s - self.hist0)
 
-    col = 0
-    runs, sat_any = [], np.zeros(n, bool)
-    incs: deque = deque(maxlen=6)
-    diverged_at, growth = None, None
-    k = 0
-    P_new = np.empty(n)
-    dP = np.empty(n)
-    dP_fol = np.empty(n)
-    folf = fol.astype(float)
-    pm_fix = np.empty(m)
-    for s_idx, sp_ in enumerate(plan.segments):
-        seg = sp_.segment
-        cur = k % L
+    def inject_loads(self, seg):
+        """A load step at the segment's first step: injected locally (simulate.py)."""
+        p, cur = self.p, self.k % self.L
         if seg.index > 0:
             prev = p.segments[seg.index - 1]
-            if seg.loads is not prev.loads:  # load step: local injection (simulate.py)
+            if seg.loads is not prev.loads:
                 dd = seg.loads - prev.loads
-                bufs[1][cur] += np.where(fol, dd, 0.0)
-                bufs[2][cur] += p.subgrid_sum(np.where(p.is_flexible, dd, 0.0))
-        S = _Segment(p, ch, sp_)
-        datas = (h * S.lam_data, h * S.chi_data, h * S.ug_data, h * S.ref_data)
-        if lossy:
-            mats = [_csr(_by_channel(pt), dat, len(pt["indices"])) for pt, dat in zip(pats, datas)]
-        else:
-            mats = [_csr(pt, dat, nc) for pt, dat, nc in zip(pats, datas, (n, n, mu, m))]
-        Mlam, Mchi, Mug, Mref = mats
-        h_lam_loc, h_g = 1.0 + h * S.lam_loc, h * S.g_lam
-        h_chi_loc, h_pm_loc, h_ug_loc = 1.0 + h * S.chi_loc, h * S.pm_loc, 1.0 + h * S.ug_loc
-        k_end = bounds[s_idx + 1]
-        inv_start = None
-        drift = 0.0
-        loads = seg.loads
+                self.bufs[1][cur] += np.where(~p.is_flexible, dd, 0.0)
+                self.bufs[2][cur] += p.subgrid_sum(np.where(p.is_flexible, dd, 0.0))
+
+    def matrices(self, F):
+        """The segment's message matrices (λ, χ, UG, relay); lossy: one column per channel."""
+        p = self.p
+        datas = (F.lam_in, F.chi_in, F.ug_in, F.ref_in)
+        if self.lossy:
+            return [channel_matrix(by_channel(pt), dat, len(pt["indices"]))
+                    for pt, dat in zip(self.pats, datas)]
+        return [channel_matrix(pt, dat, nc)
+                for pt, dat, nc in zip(self.pats, datas, (p.n, p.n, p.mu, p.m))]
+
+    def received(self, old):
+        """With loss, the values the receivers use at this step: of the delayed row ``old``
+        of x, the messages that arrive (a message is lost when a raw 64-bit draw falls
+        below p·2^64), else the last copy received; in the order (λ, χ, P_UG, P_M)."""
+        rows = [b[old] for b in self.bufs]
+        delayed = (rows[0], rows[1], rows[3], rows[2])
+        np.greater_equal(self.bitgen.random_raw(self.ch.n_links), self.lost_below, out=self.arrive)
+        for i_, (v, pt) in enumerate(zip(delayed, self.pats)):
+            np.take(self.arrive, self.links[i_], out=self.masks[i_])
+            np.take(v, pt["indices"], out=self.gathered[i_])
+            np.copyto(self.copies[i_], self.gathered[i_], where=self.masks[i_])
+        return self.copies
+
+    def next_record(self, s_idx) -> int:
+        """The step of the next output column of segment ``s_idx`` (−1: none left)."""
+        c = self.col
+        return self.cols[c][0] if c < self.T and self.cols[c][2] == s_idx else -1
+
+    def record(self, k, s_idx, cur, P, loads) -> int:
+        """Fill the output columns of step k (the state current at t_k) and the drift;
+        returns the step of the next column (:meth:`next_record`)."""
+        p, out, cols = self.p, self.out, self.cols
+        lam, chi, pm, ug = (b[cur] for b in self.bufs)
+        while self.col < self.T and cols[self.col][0] == k and cols[self.col][2] == s_idx:
+            col = self.col
+            out["lam"][:, col], out["chi"][:, col] = lam, chi
+            out["pm"][:, col], out["ug"][:, col] = pm, ug
+            Ph = (lam - p.beta) * self.inv2a
+            self.sat_any |= (Ph > p.p_max + LIMIT_TOL) | (Ph < p.p_min - LIMIT_TOL)
+            inv = p.subgrid_sum(chi - (loads - P)) + pm + self.inflight(k)
+            if self.inv_start is None:
+                self.inv_start = inv
+            self.drift = max(self.drift, float(np.max(np.abs(inv - self.inv_start), initial=0.0)))
+            self.col += 1
+        return self.next_record(s_idx)
+
+    def diverged(self, k, s_idx, nxt, cur) -> bool:
+        """Check x[k] (row ``nxt``; x[k−1] is row ``cur``) against the bound; on divergence
+        the stopped state (the last finite one) becomes the run's last column."""
+        new = [b[nxt] for b in self.bufs]
+        now = [b[cur] for b in self.bufs]
+        big = max(float(np.max(np.abs(v), initial=0.0)) for v in new)
+        inc = max(float(np.max(np.abs(a - b), initial=0.0)) for a, b in zip(new, now))
+        self.incs.append((k, inc))
+        if math.isfinite(big) and big <= self.bound:
+            return False
+        self.diverged_at = k * self.h
+        self.growth = _growth(self.incs)
+        state = new if math.isfinite(big) else now
+        col = self.col
+        self.cols = self.cols[:col] + [(k, k * self.h, s_idx)]
+        for nm, v in zip(("lam", "chi", "pm", "ug"), state):
+            self.out[nm][:, col] = v
+        self.T = self.col = col + 1
+        self.out_t = np.array([c[1] for c in self.cols])
+        return True
+
+    def run_segment(self, s_idx, sp_, k_end) -> bool:
+        """Step through one segment up to step ``k_end``; True when the run diverged."""
+        p, h, d, L, bufs = self.p, self.h, self.d, self.L, self.bufs
+        n, flexible, lo, hi = p.n, p.flexible, p.p_min, p.p_max
+        inv2a, binv, limited = self.inv2a, p.beta * self.inv2a, p.has_dg_limits
+        folf = (~p.is_flexible).astype(float)
+        dP, dP_fol, pm_fix = np.empty(n), np.empty(n), np.empty(p.m)
+        self.inject_loads(sp_.segment)
+        F = SegmentStep(p, self.ch, sp_).folded(h)
+        Mlam, Mchi, Mug, Mref = self.matrices(F)
+        h_lam_loc, h_g = F.lam_self, F.g
+        h_chi_loc, h_pm_loc, h_ug_loc = F.chi_self, F.pm_self, F.ug_self
+        self.inv_start, self.drift = None, 0.0
+        loads, k, P, P_new = sp_.segment.loads, self.k, self.P, self.P_new
+        lossy, rec, stopped = self.lossy, self.next_record(s_idx), False
         while True:
             cur = k % L
             lam, chi, pm, ug = (b[cur] for b in bufs)
-            # record the columns of step k (the state current at t_k)
-            while col < T and cols[col][0] == k and cols[col][2] == s_idx:
-                out["lam"][:, col], out["chi"][:, col] = lam, chi
-                out["pm"][:, col], out["ug"][:, col] = pm, ug
-                Ph = (lam - beta) * inv2a
-                sat_any |= (Ph > hi + LIMIT_TOL) | (Ph < lo - LIMIT_TOL)
-                inv = p.subgrid_sum(chi - (loads - P)) + pm + inflight(k)
-                if inv_start is None:
-                    inv_start = inv
-                drift = max(drift, float(np.max(np.abs(inv - inv_start), initial=0.0)))
-                col += 1
+            if k == rec:
+                rec = self.record(k, s_idx, cur, P, loads)
             if k >= k_end:
                 break
-            old, nxt = (k - d) % L, (k + 1) % L
-            lam_d, chi_d, pm_d, ug_d = (b[old] for b in bufs)
+            nxt = (k + 1) % L
             lam_n, chi_n, pm_n, ug_n = (b[nxt] for b in bufs)
             if lossy:
-                # a message is lost when a raw 64-bit draw falls below p·2^64
-                np.greater_equal(bitgen.random_raw(ch.n_links), lost_below, out=arrive)
-                for i_, (v, pt) in enumerate(zip((lam_d, chi_d, ug_d, pm_d), pats)):
-                    np.take(arrive, links[i_], out=masks[i_])
-                    np.take(v, pt["indices"], out=gathered[i_])
-                    np.copyto(copies[i_], gathered[i_], where=masks[i_])
-                nb_lam, nb_chi = Mlam @ copies[0], Mchi @ copies[1]
-                nb_ug = Mug @ copies[2] + Mref @ copies[3]
+                r_lam, r_chi, r_ug, r_pm = self.received((k - d) % L)
             else:
-                nb_lam, nb_chi = Mlam @ lam_d, Mchi @ chi_d
-                nb_ug = Mug @ ug_d + Mref @ pm_d
+                r_lam, r_chi, r_pm, r_ug = (b[(k - d) % L] for b in bufs)
+            nb_lam, nb_chi = Mlam @ r_lam, Mchi @ r_chi
+            nb_ug = Mug @ r_ug + Mref @ r_pm
             # λ: own state current, neighbours' received (h folded into the messages)
             np.multiply(h_lam_loc, lam, out=lam_n)
             lam_n += nb_lam
@@ -446,41 +388,39 @@ def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
             ug_n += nb_ug
             k += 1
             P, P_new = P_new, P
-            if k % CHECK_EVERY == 0 or k == k_end:
-                big = max(float(np.max(np.abs(v), initial=0.0)) for v in (lam_n, chi_n, pm_n, ug_n))
-                inc = max(float(np.max(np.abs(a - b), initial=0.0))
-                          for a, b in ((lam_n, lam), (chi_n, chi), (pm_n, pm), (ug_n, ug)))
-                incs.append((k, inc))
-                if not (math.isfinite(big) and big <= bound):
-                    diverged_at = k * h
-                    growth = _growth(incs)
-                    state = (lam_n, chi_n, pm_n, ug_n)
-                    if not math.isfinite(big):  # keep the last finite state
-                        state = (lam, chi, pm, ug)
-                    # the stopped state becomes the run's last column
-                    cols = cols[:col] + [(k, k * h, s_idx)]
-                    for nm, v in zip(("lam", "chi", "pm", "ug"), state):
-                        out[nm][:, col] = v
-                    T = col = col + 1
-                    out_t = np.array([c[1] for c in cols])
-                    break
-        x_end = np.concatenate([b[k % L] for b in bufs]) if diverged_at is None else \
-            np.concatenate([out[nm][:, T - 1] for nm in ("lam", "chi", "pm", "ug")])
-        runs.append(SegmentRun(sp_, drift, x_end))
-        if diverged_at is not None:
-            for rest in plan.segments[s_idx + 1:]:
-                runs.append(SegmentRun(rest, drift, x_end.copy()))
-            break
-    lam_o, chi_o, pm_o, ug_o = (out[nm][:, :T].copy() if T < out[nm].shape[1] else out[nm]
-                                for nm in ("lam", "chi", "pm", "ug"))
-    execution = {"model": "sampled", "sample": h, "delay": d, "loss": loss, "seed": seed_used}
-    warnings = tuple(plan.warnings)
-    if diverged_at is not None:
-        warnings += (f"sampled run diverged: stopped at t = {diverged_at:g} s (max|x| > "
-                     f"{bound:.3g}), error growing ×{growth:.6g} per step",)
-    return SampledTrajectory(p, out_t.copy(), lam_o, chi_o, pm_o, ug_o, tuple(runs), warnings,
-                             "sampled", time.perf_counter() - t_wall, int(sat_any.sum()), 0,
-                             plan, execution, diverged_at, growth, bound, k)
+            if (k % CHECK_EVERY == 0 or k == k_end) and self.diverged(k, s_idx, nxt, cur):
+                stopped = True
+                break
+        self.k, self.P, self.P_new = k, P, P_new
+        self.finish_segment(s_idx, sp_, stopped)
+        return stopped
+
+    def finish_segment(self, s_idx, sp_, stopped):
+        """The segment's run record (its drift and end state); after a divergence every
+        later segment gets the stopped state."""
+        if not stopped:
+            x_end = np.concatenate([b[self.k % self.L] for b in self.bufs])
+            self.runs.append(SegmentRun(sp_, self.drift, x_end))
+            return
+        x_end = np.concatenate([self.out[nm][:, self.T - 1] for nm in ("lam", "chi", "pm", "ug")])
+        self.runs.append(SegmentRun(sp_, self.drift, x_end))
+        for rest in self.plan.segments[s_idx + 1:]:
+            self.runs.append(SegmentRun(rest, self.drift, x_end.copy()))
+
+    def trajectory(self, plan, execution: dict, t_wall: float) -> SampledTrajectory:
+        """The run as a :class:`SampledTrajectory` (the columns filled, the divergence)."""
+        T = self.T
+        lam_o, chi_o, pm_o, ug_o = (self.out[nm][:, :T].copy() if T < self.out[nm].shape[1]
+                                    else self.out[nm] for nm in ("lam", "chi", "pm", "ug"))
+        warnings = tuple(plan.warnings)
+        if self.diverged_at is not None:
+            warnings += (f"sampled run diverged: stopped at t = {self.diverged_at:g} s (max|x| > "
+                         f"{self.bound:.3g}), error growing ×{self.growth:.6g} per step",)
+        return SampledTrajectory(self.p, self.out_t.copy(), lam_o, chi_o, pm_o, ug_o,
+                                 tuple(self.runs), warnings, "sampled",
+                                 time.perf_counter() - t_wall, int(self.sat_any.sum()), 0,
+                                 plan, execution, self.diverged_at, self.growth, self.bound,
+                                 self.k)
 
 
 def _growth(incs) -> float:
@@ -489,52 +429,6 @@ def _growth(incs) -> float:
     if k1 <= k0 or not (a > 0) or not math.isfinite(b):
         return math.inf
     return float((b / a) ** (1.0 / (k1 - k0)))
-
-
-def _columns(bounds, stride, times, h):
-    """Output columns (step, label time, segment) in time order (module docstring)."""
-    nseg = len(bounds) - 1
-    req = []
-    for t in times:
-        kk = int(math.floor(t / h + _GRID_TOL * max(1.0, t / h)))
-        req.append((kk, t, abs(t - kk * h) <= _GRID_TOL * max(1.0, t)))
-    cols = []
-    for s in range(nseg):
-        a, b = bounds[s], bounds[s + 1]
-        steps = {a, b} | set(range(-(-a // stride) * stride, b, stride))
-        extra: dict[int, list] = {}
-        for kk, t, on_grid in req:
-            if on_grid and a <= kk <= b:
-                steps.add(kk)
-            elif not on_grid and (a <= kk < b or (s == nseg - 1 and kk >= b)):
-                kk = min(kk, b)
-                steps.add(kk)
-                extra.setdefault(kk, []).append(t)
-        for kk in sorted(steps):
-            cols.append((kk, kk * h, s))
-            cols += [(kk, t, s) for t in sorted(extra.get(kk, ()))]
-    return cols
-
-
-def _check_options(sample, delay, loss, seed) -> float:
-    try:
-        h = float(sample)
-    except (TypeError, ValueError):
-        raise OptionError(f"sample: expected a number of seconds, found {sample!r}") from None
-    if not (math.isfinite(h) and h > 0):
-        raise OptionError(f"sample: must be a finite number > 0 [s], found {sample!r}")
-    if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay < 0:
-        raise OptionError(f"delay: must be a whole number of steps >= 0, found {delay!r}")
-    try:
-        pl = float(loss)
-    except (TypeError, ValueError):
-        raise OptionError(f"loss: expected a probability, found {loss!r}") from None
-    if not 0 <= pl < 1:
-        raise OptionError(f"loss: must be a probability in [0, 1), found {loss!r}")
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))
-                             or seed < 0):
-        raise OptionError(f"seed: must be a whole number >= 0, found {seed!r}")
-    return h
 
 
 def full_state(tr: Trajectory) -> np.ndarray:
