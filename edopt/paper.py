@@ -173,7 +173,7 @@ _CASES = {
         (WT1,), claim=_CLAIM1, figures=_FIG[1],
         ran="Not the paper's design: Case 1 with Ω and R by edopt's objective `fastest` (issue "
             "17), the largest rate K1·(−abscissa) of (𝒜∘Ω)/ρ − I − B over every Ω with "
-            "(𝒜∘Ω)v = ρv and 0.03 <= ω (edopt.fastest, certified optimal by its Collatz–Wielandt "
+            "(𝒜∘Ω)v = ρv and 0.03 <= ω (edopt.design.fastest, certified optimal by its Collatz–Wielandt "
             "bound), to show how much faster the same scheme settles than with the min-norm "
             "weights of eq. (Wm) (`case1`). The paper's printed Ω is shown beside it for "
             "comparison, not as a target. " + R_EDOPT),

@@ -128,16 +128,16 @@ def add_solver(parser, help=None) -> None:
 
 
 def add_tolerances(parser) -> None:
-    """``--tol NAME=VALUE`` and ``--ignore CODE``, repeatable (edopt.checks)."""
+    """``--tol NAME=VALUE`` and ``--ignore CODE``, repeatable (edopt.verify.checks)."""
     parser.add_argument("--tol", action="append", default=[], metavar="NAME=VALUE",
                         help="override a tolerance (code VF01 or name mc_consensus); repeatable "
-                        "(default: edopt.checks' defaults)")
+                        "(default: edopt.verify.checks' defaults)")
     parser.add_argument("--ignore", action="append", default=[], metavar="CODE",
                         help="do not count a check toward the verdict; repeatable (default: none)")
 
 
 def add_sampled(parser, *, required: bool = False) -> None:
-    """``--sample/--delay/--loss/--seed``: the sampled execution model (edopt.sampled).
+    """``--sample/--delay/--loss/--seed``: the sampled execution model (edopt.run.sampled).
 
     ``required=False`` (simulate, verify): without ``--sample`` the continuous loop runs;
     ``required=True`` (agents): the agents always run in sampled rounds.
@@ -149,7 +149,7 @@ def add_sampled(parser, *, required: bool = False) -> None:
     else:
         parser.add_argument("--sample", type=float, default=None, metavar="H",
                             help="run sampled agents with period H [s] over delayed, lossy links "
-                            "(edopt.sampled) instead of the continuous loop (default: continuous)")
+                            "(edopt.run.sampled) instead of the continuous loop (default: continuous)")
     w = "" if required else "with --sample: "
     parser.add_argument("--delay", type=int, default=0, metavar="D",
                         help=f"{w}link delay in whole steps (default: 0)")

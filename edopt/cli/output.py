@@ -50,7 +50,7 @@ def shown(args, n: int) -> int:
 
 
 def out_dir(path):
-    """The output folder's atomic writer (see :func:`edopt.export.atomic_dir`), or None."""
+    """The output folder's atomic writer (see :func:`edopt.report.export.atomic_dir`), or None."""
     from ..report.export import atomic_dir
     return atomic_dir(path) if path else contextlib.nullcontext(None)
 

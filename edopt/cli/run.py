@@ -20,7 +20,7 @@ SIMULATE = dict(help="simulate the closed-loop consensus scheme",
                 epilog=EXIT.format(ok="simulated", fail="the propagation failed"))
 MARGINS = dict(help="exact step and delay margins of the sampled scheme",
                description="For each segment's linear loop: the largest stable sampling step, "
-               "the delay margin at a step, and the continuous-time delay margin (edopt.margins).",
+               "the delay margin at a step, and the continuous-time delay margin (edopt.verify.margins).",
                epilog=EXIT.format(ok="computed", fail="(not used: margins are findings, not "
                                   "failures)"))
 AGENTS = dict(help="run the scheme as message-passing agents (mango-agents)",

@@ -16,9 +16,9 @@ Protasov's spectral simplex method (Math. Program. 156, 2016) and of the (select
 method of Cvetković & Protasov (arXiv:1807.05099; Math. Program. 2021).
 
 Algorithm (selective greedy for the minimum).  From a feasible Ω⁰ (the bounded min-norm
-design), repeat: compute the Perron vector x > 0 of T(Ωᵏ) (:func:`~edopt.spectra.perron_root`,
+design), repeat: compute the Perron vector x > 0 of T(Ωᵏ) (:func:`~edopt.design.spectra.perron_root`,
 warm-started); in each row minimise ω_i·x over P_i — a fractional knapsack by the ratio
-x_j / v_j, O(deg log deg), :func:`~edopt.rows.knapsack` — and replace row i only when this
+x_j / v_j, O(deg log deg), :func:`~edopt.design.rows.knapsack` — and replace row i only when this
 lowers ω_i·x by more than a relative 1e-12 (the *selective* rule: a row that is already a
 minimiser is kept, so ties never make the iteration oscillate).
 

@@ -6,7 +6,7 @@ scheme can reach (the optimum *without* the limits on P_M and on the UG outputs,
 the scheme cannot see), the targets Wρ (eq. (MCc)) and Wᵀ P_M*, the communication
 weights Ω and R chosen by the event's weight rule, their certificates against this
 segment's own targets, and every decision with its reason.  Every execution model
-(the continuous loop of :mod:`edopt.simulate`, later sampled or message-passing agents)
+(the continuous loop of :mod:`edopt.run.continuous`, later sampled or message-passing agents)
 runs *the same* plan; verification reads its optimum; nothing downstream re-solves or
 re-designs.
 

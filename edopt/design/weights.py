@@ -129,7 +129,7 @@ def min_norm(A, v, rho: float) -> sp.csr_array:
     """The min-norm Ω of eq. (opti1) in closed form, O(|E|), without checks or certificate.
 
     Equals the paper's M̂⁺ρv (eq. (Wm)); :func:`design_graph` is the checked, certified
-    entry point.  For timing against :func:`edopt.lemma.min_norm_pinv`.
+    entry point.  For timing against :func:`edopt.design.lemma.min_norm_pinv`.
     """
     A = sp.csr_array(A, dtype=float)
     rows, cols = edges_of(A)
@@ -362,7 +362,7 @@ def design_weights(problem: Problem, *, t: float = 0.0, objective: str | None = 
     """Design Ω (target Wρ on 𝒜, pinned B, gain K1) and R (target Wᵀ P_M* on G, pinned ℋ,
     gain K2) for the data in force at t.
 
-    P_M* is the centralized optimum of that data (:func:`~edopt.centralized.analytic_optimum`)
+    P_M* is the centralized optimum of that data (:func:`~edopt.optimum.analytic.analytic_optimum`)
     unless ``ug_target`` is given.  ``f`` (cost of ``lp``) has one entry per
     ``flexible_edges`` entry in the file's order, as ``[weights] f``; it is mapped to 𝒜's
     CSR edge order here (:func:`design_graph` takes CSR order).  Options left as None come

@@ -43,7 +43,7 @@ class WeightSpec:
     Parameters
     ----------
     objective : str
-        Name of a design objective (see :mod:`edopt.weights`), default ``"min-norm"``
+        Name of a design objective (see :mod:`edopt.design.weights`), default ``"min-norm"``
         (eq. (opti1)).
     lo, hi : float or None
         Per-edge bounds lo <= ω <= hi on the designed weights.
@@ -76,7 +76,7 @@ class Problem:
     """A cluster ED problem with its communication structure (validated on construction).
 
     Arrays are in file order: DGs grouped by subgrid, subgrids, UGs.  Construct through
-    :func:`edopt.load_problem`, :func:`edopt.synth.random_problem`, or the constructor
+    :func:`edopt.load_problem`, :func:`edopt.model.synth.random_problem`, or the constructor
     itself, which validates every field and raises one :class:`ProblemError` listing all.
     """
 

@@ -19,7 +19,7 @@ class DispatchResult:
     (``P_M``, ``gamma``, ``D``: (m,)) and per UG (``P_UG``: (μ,)), in file order.
 
     ``status`` is edopt's own, in cvxpy's words: ``optimal`` when edopt's residuals
-    (``kkt``) are within :data:`~edopt.kkt.KKT_RTOL` of the data's scale whatever the
+    (``kkt``) are within :data:`~edopt.optimum.kkt.KKT_RTOL` of the data's scale whatever the
     solver said, ``optimal_inaccurate`` when no route got there (``warnings`` says why),
     ``infeasible`` only with a reason edopt checked (``message``).  ``solver`` names what
     produced the accepted point (a cvxpy solver, ``analytic`` or ``active-set``),

@@ -248,13 +248,13 @@ def solve_centralized(problem: Problem, *, t: float = 0.0, solver: str = DEFAULT
     """The centralized optimum of the data in force at t, certified by edopt's residuals.
 
     Routes, in order, until one gives a point whose residuals are all within ``rtol`` of
-    the data's scale (:meth:`KKT.within <edopt.kkt.KKT.within>`):
+    the data's scale (:meth:`KKT.within <edopt.optimum.kkt.KKT.within>`):
 
     1. ``SOLVER+polish`` for the requested solver, then for each of
        :data:`FALLBACK_SOLVERS` not yet tried: cvxpy at :data:`ROUTE_OPTIONS`; the active
        set its point implies (the DGs' classification from its γ, the coupled limits from
        its multipliers and slacks); the KKT system solved exactly on that set, the set
-       updated until it is stable (:func:`edopt.kkt.polish`).
+       updated until it is stable (:func:`edopt.optimum.polish.polish`).
     2. The solver-free route: ``analytic`` (γ = Wρ, the closed form) without coupled
        limits; ``active-set`` (the polish from γ = Wρ with no limit binding) with them.
 

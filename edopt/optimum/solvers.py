@@ -18,7 +18,7 @@ __all__ = ["DEFAULT_SOLVER", "FALLBACK_SOLVERS", "ROUTE_OPTIONS", "SOLVER_OPTION
 DEFAULT_SOLVER = "CLARABEL"
 
 #: Tight tolerances per solver, used by the weight design's cvxpy route
-#: (:mod:`edopt.weights`).  The ground truth does not use them: at these settings Clarabel
+#: (:mod:`edopt.design.weights`).  The ground truth does not use them: at these settings Clarabel
 #: returns ``user_limit``, crashes, or calls feasible problems infeasible (issue 11).
 SOLVER_OPTIONS: dict[str, dict] = {
     "CLARABEL": {"tol_gap_abs": 1e-14, "tol_gap_rel": 1e-14, "tol_feas": 1e-13,

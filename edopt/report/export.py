@@ -162,7 +162,7 @@ def check_out_file(path) -> None:
 
 
 def write_file(path, data: str | bytes) -> None:
-    """:func:`edopt.io.write_atomic` with any OSError as OptionError ``cannot write``."""
+    """:func:`edopt.model.write.write_atomic` with any OSError as OptionError ``cannot write``."""
     try:
         write_atomic(path, data)
     except OSError as exc:
@@ -206,7 +206,7 @@ def write_dispatch_csv(result, path) -> None:
 def write_weights_csv(designs, path) -> None:
     """``edopt weights --csv``: one row per edge of 𝒜 (Ω) and of G (R), per design.
 
-    ``designs`` is a list of :class:`~edopt.weights.WeightDesign`.  Columns
+    ``designs`` is a list of :class:`~edopt.design.weights.WeightDesign`.  Columns
     (:data:`WEIGHTS_CSV_COLUMNS`): ``objective``; ``graph`` (``omega`` on 𝒜 between
     subgrids, ``R`` on G between utility grids); ``receiver`` and ``sender`` (names; an
     edge [receiver, sender] means the receiver hears the sender); ``weight`` (0 where

@@ -1,5 +1,5 @@
 """The report of a scenario sweep: ``report.md``, a self-contained ``report.html`` and
-PNG figures beside them (matplotlib, Agg).  It renders the rows :mod:`edopt.sweep`
+PNG figures beside them (matplotlib, Agg).  It renders the rows :mod:`edopt.studies.sweep`
 computed (results.csv's rows, the base problems' rows, the summary); it solves nothing.
 
 Figures: the verdict share per problem; for each axis, the MC error (VF01) and the UG
@@ -314,9 +314,9 @@ def write_sweep_report(out, spec, rows: list[dict], base: list[dict], summary: d
     Parameters
     ----------
     out : path
-    spec : edopt.sweep.SweepSpec
+    spec : edopt.studies.sweep.SweepSpec
     rows, base : list of dict
-        The scenarios' rows and the base problems' rows (as :func:`edopt.sweep.run_task`
+        The scenarios' rows and the base problems' rows (as :func:`edopt.studies.sweep.run_task`
         returns them).
     summary : dict
         As written to ``summary.json``.

@@ -2,12 +2,12 @@
 
 ``simulate_sampled(problem, plan, sample=h, delay=d, loss=p, seed=s)`` runs the plan's
 scheme as a network of sampled agents and returns the same :class:`Trajectory` layout as
-:func:`edopt.simulate.simulate` (a :class:`SampledTrajectory`, with
+:func:`edopt.run.continuous.simulate` (a :class:`SampledTrajectory`, with
 ``execution = {"model": "sampled", "sample": h, "delay": d, "loss": p, "seed": s}``).
 Its message structure, step coefficients and sample grid are :mod:`edopt.run.kernel`'s,
 shared with the mango agents (:mod:`edopt.run.agents`).
 
-Agents and what they own (state x = [λ, χ, P_M, P_UG] of :mod:`edopt.dynamics`):
+Agents and what they own (state x = [λ, χ, P_M, P_UG] of :mod:`edopt.run.loop`):
 
 - DG agent i owns λ_i and χ_i; the flexible agent of subgrid j also owns P_M,j;
 - UG agent k owns P_UG,k;
@@ -17,7 +17,7 @@ Agents and what they own (state x = [λ, χ, P_M, P_UG] of :mod:`edopt.dynamics`
 **Sampled agents.**  At every sample instant t_k = k h each agent takes one forward-Euler
 step of its own equation, using its own current state and the latest values it has
 *received*.  Without delay and loss this is exactly x[k+1] = (I + hM) x[k] + h g with the
-closed loop (M, g) of :func:`edopt.dynamics.closed_loop` (a test checks it to 1e-12).
+closed loop (M, g) of :func:`edopt.run.loop.closed_loop` (a test checks it to 1e-12).
 The estimator integrates the *actual* output change of its DG: per step
 ΔP_i = P_i[k+1] − P_i[k] of the clipped outputs P = clip((λ − β)/2α, p_min, p_max), so a
 saturated DG has ΔP_i = 0 exactly as Ṗ_i = 0 in the continuous loop, and the estimator's
@@ -43,7 +43,7 @@ used the received λ's: those λ's are the same received copies (one packet per 
 **Delay.**  A value sent at step k is used by its receivers from step k + d on (d >= 0
 whole steps, τ = d h); an agent's own state is always current.  Before t = 0 every agent's
 history is its initial state.  This is x[k+1] = x[k] + h(M_loc x[k] + M_nb x[k−d] + g), the
-iteration whose stability :mod:`edopt.margins` computes exactly.  With a delay the plain
+iteration whose stability :mod:`edopt.verify.margins` computes exactly.  With a delay the plain
 invariant is not conserved while messages are in flight; the conserved quantity adds the
 estimator mass in flight, h K2 Σ_{s=k−d}^{k−1} 𝒬ᵀ(o∘χ[s]) (o the intra-cluster out-degrees;
 minus its value for the initial history), and that is what ``invariant_drift`` measures
@@ -58,7 +58,7 @@ invariant drifts, and the subgrids' P_M can settle off the power deficit: verifi
 
 **Events** take effect at the first sample instant at or after the event time (the
 segment boundary of the plan); the weights of the new segment are the plan's, and load
-steps are injected locally as in :func:`edopt.simulate.simulate`.  A link taken down by an
+steps are injected locally as in :func:`edopt.run.continuous.simulate`.  A link taken down by an
 event (``link_down``) simply stops carrying messages from that instant (its channel's
 weight is 0 in the segment: :meth:`Problem.adjacency`), and a repaired one (``link_up``)
 carries them again; the weights of the other links are the plan's rule's (``fixed``,
@@ -137,7 +137,7 @@ def split_loop(problem: Problem, seg, omega, R):
     """The closed loop ẋ = Mx + g split into its local and message parts.
 
     Returns ``(M_loc, M_nb, g)`` (sparse CSR, dense) with M_loc + M_nb = M of
-    :func:`edopt.dynamics.closed_loop`: an entry is local when its row and column states
+    :func:`edopt.run.loop.closed_loop`: an entry is local when its row and column states
     belong to the same agent (:func:`owners`), a message otherwise (module docstring).
     The delayed iteration is x[k+1] = x[k] + h(M_loc x[k] + M_nb x[k−d] + g).
     """

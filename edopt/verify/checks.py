@@ -36,7 +36,7 @@ VF14    mc_containment         max_i distance of λ_i outside [min_k ρ_k, max_k
                                without coupled limits satisfies it
 VF15    divergence             growth modulus of the error per step when the run stopped
                                diverging at or before the segment's end (sampled runs,
-                               :mod:`edopt.sampled`); 0 when it did not; fails if it did
+                               :mod:`edopt.run.sampled`); 0 when it did not; fails if it did
 ======  =====================  ==========================================================
 
 A new check is one :func:`register` entry here plus its tests.

@@ -1,6 +1,6 @@
-"""Exact stability margins of the sampled, delayed scheme (:mod:`edopt.sampled`).
+"""Exact stability margins of the sampled, delayed scheme (:mod:`edopt.run.sampled`).
 
-For each segment the linear loop (no DG limits) split as in :func:`edopt.sampled.split_loop`
+For each segment the linear loop (no DG limits) split as in :func:`edopt.run.sampled.split_loop`
 is x[k+1] = x[k] + h(M_loc x[k] + M_nb x[k−d] + g).
 
 **Structure.**  In the state order [λ_F, λ of the followers, χ_f, χ of the followers, P_M,

@@ -1,6 +1,6 @@
 """Verification: a run of the scheme against the plan's ground truth, segment by segment.
 
-``verify(plan, trajectory)`` runs every check of :mod:`edopt.checks` on every segment:
+``verify(plan, trajectory)`` runs every check of :mod:`edopt.verify.checks` on every segment:
 the plan's centralized optimum of that segment's data against the run's state at the
 segment's end (just before the next event).  Every check has a stable code, a value, a
 tolerance and a verdict; a failed check is a finding, never an exception.

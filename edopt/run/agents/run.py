@@ -2,8 +2,8 @@
 
 Every agent holds only its own state and the last values it received from its
 in-neighbours, and updates by forward Euler of its own equation every sample h: the
-*sampled* execution model of :mod:`edopt.sampled` (issue 13) run round by round, with real
-messages.  :func:`edopt.sampled.simulate_sampled` is the specification: with the same
+*sampled* execution model of :mod:`edopt.run.sampled` (issue 13) run round by round, with real
+messages.  :func:`edopt.run.sampled.simulate_sampled` is the specification: with the same
 sample, delay, loss and seed, :func:`run_agents` computes the same numbers (the tests
 compare them to 1e-9; in practice they agree bit for bit, as every agent's coefficients
 are the sampled model's own, :class:`edopt.run.kernel.SegmentStep`, and it sums its
@@ -24,7 +24,7 @@ round r is used from round r + d on (delay d ≥ 0 whole samples); an agent's ow
 always current.  Before round 0 every agent sends its initial values once (``hello``), so
 a receiver's memory starts at x[0] (the sampled model's constant initial history).  The
 tariff W_jρ of a pinned flexible agent is *not* a message: it is local data, delivered
-with the events (as in :mod:`edopt.sampled`).  The VPP's event messages are control
+with the events (as in :mod:`edopt.run.sampled`).  The VPP's event messages are control
 messages (reliable, in force at their round).
 
 **Loss rule**: the sampled model's, bit for bit (:mod:`edopt.run.agents.spec`).
@@ -34,7 +34,7 @@ messages (reliable, in force at their round).
 
 **Events** take effect at the first sample at or after the event time, the run ends at
 the first sample at or after the horizon, and the output columns are those of
-:func:`edopt.sampled.simulate_sampled` (the same times, the same labels).
+:func:`edopt.run.sampled.simulate_sampled` (the same times, the same labels).
 
 Transports (:mod:`edopt.run.agents.transport`): ``sim`` runs every agent in one mango
 simulation world; ``tcp`` runs N OS processes with one mango TCP container each on
@@ -149,7 +149,7 @@ def assemble_trajectory(p: Problem, plan, sched: Schedule, histories: dict[str, 
         PUG[k] = series(ug_aid(p, k))[:, 0]
     time_ = np.array([t for _, t, _ in sched.columns])
     segcol = np.array([s for _, _, s in sched.columns])
-    # the invariant with the estimator mass in flight, as edopt.sampled counts it:
+    # the invariant with the estimator mass in flight, as edopt.run.sampled counts it:
     # h K2 Σ_{s=k−d}^{k−1} 𝒬ᵀ(o∘χ[s]) minus its value for the initial history
     o = Channels(p).out_deg
     d = sched.delay
