@@ -10,7 +10,7 @@ from .design import plan as planning  # the module: looked up at call time
 from .run.models import MODELS, run_plan
 from .verify.verification import verify
 
-__all__ = ["MODELS", "run", "run_plan", "verify_problem", "verify_run"]
+__all__ = ["MODELS", "run", "run_plan", "verify_plan", "verify_problem", "verify_run"]
 
 
 def run(problem, *, objective: str | None = None, solver: str | None = None,
@@ -29,6 +29,14 @@ def verify_run(plan, trajectory, *, tolerances: dict | None = None, ignore=()):
     without it (the same weights: the trajectory still matches the plan)."""
     pl = plan if plan.has_ground_truth else planning.with_ground_truth(plan)
     return verify(pl, trajectory, tolerances=tolerances, ignore=ignore)
+
+
+def verify_plan(plan, *, model: str = "continuous", options: dict | None = None,
+                tolerances: dict | None = None, ignore=()):
+    """run → verify of a plan that has its ground truth: the Verification of ``plan`` run
+    with ``model`` (``.trajectory`` is the run)."""
+    tr = run_plan(plan.problem, plan, model=model, options=options)
+    return verify(plan, tr, tolerances=tolerances, ignore=ignore)
 
 
 def verify_problem(problem, *, objective: str | None = None, solver: str | None = None,

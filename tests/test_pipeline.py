@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from edopt import OptionError, load_problem, plan, simulate
-from edopt.pipeline import MODELS, run, run_plan, verify_problem, verify_run
+from edopt.pipeline import MODELS, run, run_plan, verify_plan, verify_problem, verify_run
 from edopt.verify import verify
 
 CASE1 = Path(__file__).resolve().parents[1] / "problems" / "paper" / "case1.toml"
@@ -45,3 +45,11 @@ def test_run_without_ground_truth_then_verify_run_adds_it(p):
     assert not tr.plan.has_ground_truth and tr.execution["sample"] == 0.1
     v = verify_run(tr.plan, tr)
     assert v.plan.has_ground_truth and v.passed
+
+
+def test_verify_plan_runs_the_given_plan_with_the_model(p):
+    pl = plan(p)
+    v = verify_plan(pl, model="sampled", options={"sample": 0.1, "dt": 20.0})
+    assert v.plan is pl and v.trajectory.plan is pl and v.trajectory.execution["sample"] == 0.1
+    by_hand = verify(pl, run_plan(p, pl, model="sampled", options={"sample": 0.1, "dt": 20.0}))
+    assert [c.value for c in v.segments[0].checks] == [c.value for c in by_hand.segments[0].checks]

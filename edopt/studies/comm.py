@@ -13,8 +13,7 @@ import numpy as np
 
 from ..errors import OptionError
 from ..verify.margins import margins, stability_map
-from ..run.sampled import simulate_sampled
-from ..verify.verification import verify
+from ..pipeline import verify_plan
 
 __all__ = ["CommStudy", "comm_study", "link_study", "failing_link", "write_comm_report",
            "LINK_RULES"]
@@ -63,9 +62,9 @@ def comm_study(problem, plan, *, segment: int = 0, steps=MAP_STEPS, delays=MAP_D
                for h in steps]
     runs = []
     for p_loss in losses:
-        tr = simulate_sampled(problem, plan, sample=LOSS_SAMPLE, delay=LOSS_DELAY,
-                              loss=p_loss, seed=LOSS_SEED)
-        ver = verify(plan, tr)
+        ver = verify_plan(plan, model="sampled", options={
+            "sample": LOSS_SAMPLE, "delay": LOSS_DELAY, "loss": p_loss, "seed": LOSS_SEED})
+        tr = ver.trajectory
         cols = tr.segment_of_column() == segment
         g = sp_.optimum.gamma[problem.dg_subgrid]
         err = np.max(np.abs(tr.lam[:, cols] - g[:, None]), axis=0)
