@@ -252,17 +252,20 @@ def perron_ratio(R, G) -> np.ndarray:
 
 
 # -------------------------------------------------------------------- errata
-def errata(verifications: dict) -> list[tuple[str, str]]:
+def errata(verifications: dict, check_text=None) -> list[tuple[str, str]]:
     """The paper's typos and proof gaps, each with its evidence: ``[(title, text)]``.
 
     ``verifications`` maps problem names to the :class:`~edopt.verify.Verification` of
     the shipped problems in the index; the numbers come from them (an item whose evidence
     is not among them is given without its number).  Empty unless ``paper-case1`` is there
-    (the index of the paper's cases).
+    (the index of the paper's cases).  ``check_text(check)`` writes a check's value with
+    its unit (the report's precision rule; default: 2 significant digits and the unit).
     """
     if "paper-case1" not in verifications:
         return []
     v1 = verifications["paper-case1"]
+    vf11 = max((s.check("VF11") for s in v1.segments), key=lambda c: c.value)
+    drift = check_text(vf11) if check_text else f"{vf11.value:.1e} kW"
     s1 = v1.plan.segments[0]
     c1 = s1.cert_omega
     out = []
@@ -314,7 +317,7 @@ def errata(verifications: dict) -> list[tuple[str, str]]:
                 "𝒬ᵀ(χ − ΔP) + P_M drifts and P_M converges to a wrong value, so that subgrid does "
                 "not balance (edopt's `validate` reports it and `simulate` warns). The paper's "
                 "complete digraph on 4 agents is balanced, so its cases are unaffected: VF11 "
-                f"(the invariant's drift) is {max(s.check('VF11').value for s in v1.segments):.1e} kW "
+                f"(the invariant's drift) is {drift} "
                 "in Case 1."))
     out.append(("The Remark on when (sle) is determined",
                 "The Remark after Lemma 5 says (sle) is determined iff v₁′ has distinct entries. "

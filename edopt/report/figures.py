@@ -3,9 +3,13 @@
 (a) MCs with the targets W_jρ dashed and the price interval [min ρ, max ρ] dotted,
 (b) DG outputs with their limits, (c) χ, (d) P_M with the optimum and the P_M limits,
 (e) balance, (f) UG outputs with the optimum and the UG limits, (g) the relative error to
-the optimum (log scale) with VF08's 1 % band.  Legends sit outside the axes.  No dates or
-versions are written (``metadata``) and SVG ids are salted with a constant, so the same
-data give the same bytes.
+the optimum (log scale) with VF08's 1 % band.  Legends sit outside the axes.
+
+Each figure is drawn by its own renderer from the data of :func:`edopt.report.figdata.figure_data`
+alone (the same data are written beside it as ``fig_X.csv``; those, not the pixels, are
+what the freshness test compares).  No dates or versions are written (``metadata``; the
+PNG ``Software`` chunk is dropped) and SVG ids are salted with a constant, so the same
+data with the same matplotlib and FreeType give the same bytes.
 """
 from __future__ import annotations
 
@@ -13,9 +17,11 @@ import io
 
 import numpy as np
 
+from .figdata import ERROR_FLOOR, MAX_SUBGRIDS_PLOTTED, FigureData, figure_data
 from ..errors import OptionError
 
-__all__ = ["FIGURES", "FORMATS", "MAX_SUBGRIDS_PLOTTED", "ERROR_FLOOR", "figures", "figure_notes"]
+__all__ = ["FIGURES", "FORMATS", "MAX_SUBGRIDS_PLOTTED", "ERROR_FLOOR", "figures", "figure_notes",
+           "render", "RENDERERS"]
 
 #: file stem -> caption title
 FIGURES = {
@@ -30,13 +36,13 @@ FIGURES = {
 #: Figure formats of ``--format`` (PNG is the default and what HTML embeds, except SVG,
 #: which HTML inlines).
 FORMATS = ("png", "svg", "pdf")
-MAX_SUBGRIDS_PLOTTED = 12
-#: Floor of figure (g): relative errors below it are drawn at it.
-ERROR_FLOOR = 1e-10
 _STYLES = ["-", "--", ":", "-."]
 _SAVE_META = {"png": {"Software": None},
               "svg": {"Date": None, "Creator": None, "Format": None, "Type": None},
               "pdf": {"Creator": None, "Producer": None, "CreationDate": None}}
+_RC = {"svg.hashsalt": "edopt", "svg.fonttype": "path", "pdf.compression": 6, "path.simplify": True}
+_TARGET = (0, (5, 3))
+_LIMIT = (0, (9, 3))  # long dashes, so they differ from DG 2's dashed curves
 
 
 def _coincide(series: np.ndarray, names, scale: float) -> list[list[str]]:
@@ -115,149 +121,150 @@ def figure_notes(ver) -> dict[str, str]:
     return notes
 
 
-def figures(ver, fmt: str = "png") -> dict[str, bytes]:
-    """Render figures (a)–(g) as ``fmt`` bytes: {stem: bytes}."""
+def _palette(plt, n):
+    cmap = plt.get_cmap("tab20" if n > 10 else "tab10")
+    return [cmap(j % cmap.N) for j in range(max(n, 1))]
+
+
+def _finish(plt, fig, ax, d: FigureData, ylabel, fmt, handles=None, labels=None) -> bytes:
+    """Event lines, labels, title, the legend outside the axes; the figure's bytes."""
+    for te in d.events:
+        ax.axvline(te, color="0.4", lw=0.8, ls="-.")
+    ax.set_xlabel("time t [s]")
+    ax.set_ylabel(ylabel)
+    ax.set_xlim(d.time[0], d.time[-1])
+    ax.grid(alpha=0.3)
+    title = FIGURES[d.key]
+    if d.dropped:
+        title += f" — first {len(d.subgrids)} of {len(d.subgrids) + d.dropped} subgrids"
+    ax.set_title(title, fontsize=10)
+    args = (handles, labels) if handles is not None else ()
+    ax.legend(*args, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0),
+              borderaxespad=0.0, frameon=False)
+    buf = io.BytesIO()
+    fig.savefig(buf, format=fmt, dpi=110, bbox_inches="tight", metadata=_SAVE_META[fmt])
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _dg_axes(plt, d: FigureData, extra=()):
+    """A figure with every DG curve of ``d`` (colour: subgrid, style: place in it) and the
+    legend handles (subgrids, DG places, then ``extra`` (handle, label) pairs)."""
+    from matplotlib.lines import Line2D
+    colors = _palette(plt, len(d.subgrids))
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    curves = d.of("curve")
+    for c in curves:
+        ax.plot(d.time, c.values, color=colors[c.color], ls=_STYLES[c.style], lw=1.1)
+    h = [Line2D([], [], color=colors[j], lw=2) for j in range(len(d.subgrids))]
+    lab = list(d.subgrids)
+    kmax = min(max((c.style for c in curves), default=0) + 1, 4)
+    h += [Line2D([], [], color="k", ls=_STYLES[k]) for k in range(kmax)]
+    lab += [f"DG {k + 1} of a subgrid" + (" (flexible)" if k == 0 else "") for k in range(kmax)]
+    for hh, ll in extra:
+        h.append(hh)
+        lab.append(ll)
+    return fig, ax, colors, h, lab
+
+
+def _render_mc(plt, d: FigureData, fmt) -> bytes:
+    """(a) MCs, the targets W_jρ dashed, the containment interval dotted."""
+    from matplotlib.lines import Line2D
+    extra = [(Line2D([], [], color="k", ls=_TARGET, lw=1.4), "target W_jρ (dashed)"),
+             (Line2D([], [], color="0.3", ls=":", lw=1.2), "min ρ, max ρ (containment)")]
+    fig, ax, colors, h, lab = _dg_axes(plt, d, extra)
+    for s in d.of("target"):
+        ax.plot(d.time, s.values, color=colors[s.color], ls=_TARGET, lw=1.4)
+    for s in d.of("interval"):
+        ax.plot(d.time, s.values, color="0.3", ls=":", lw=1.2)
+    return _finish(plt, fig, ax, d, "λ [$/kWh]", fmt, h, lab)
+
+
+def _render_power(plt, d: FigureData, fmt) -> bytes:
+    """(b) DG outputs, their limits in long dashes."""
+    from matplotlib.lines import Line2D
+    lims = d.of("limit")
+    extra = [(Line2D([], [], color="0.35", ls=_LIMIT, lw=1.8), "DG limits p_min, p_max (long dashes)")]
+    fig, ax, _, h, lab = _dg_axes(plt, d, extra if lims else ())
+    for s in lims:
+        ax.axhline(float(s.values[0]), color="0.35", ls=_LIMIT, lw=1.8)
+    return _finish(plt, fig, ax, d, "P [kW]", fmt, h, lab)
+
+
+def _render_chi(plt, d: FigureData, fmt) -> bytes:
+    """(c) χ."""
+    fig, ax, _, h, lab = _dg_axes(plt, d)
+    return _finish(plt, fig, ax, d, "χ [kW]", fmt, h, lab)
+
+
+def _render_lines(plt, d: FigureData, fmt, colors, what) -> bytes:
+    """(d), (f): one curve per subgrid or UG, the optimum dotted, the limits dashed."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    lw = 1.4 if what == "UG" else 1.2
+    for s in d.of("curve"):
+        ax.plot(d.time, s.values, color=colors[s.color], lw=lw, label=s.name)
+    for s in d.of("optimum"):
+        ax.plot(d.time, s.values, color=colors[s.color], ls=":", lw=1.0)
+    for s in d.of("limit"):
+        ax.axhline(float(s.values[0]), color=colors[s.color], ls="--", lw=1.2)
+    sym = "P_UG" if what == "UG" else "P_M"
+    ax.plot([], [], color="k", ls=":", label=f"centralized optimum {sym}*")
+    if d.of("limit"):
+        ax.plot([], [], color="k", ls="--", label="limit on P_UG,k" if what == "UG" else "limit on P_M,j")
+    return _finish(plt, fig, ax, d, f"{sym} [kW]", fmt)
+
+
+def _render_pm(plt, d: FigureData, fmt) -> bytes:
+    """(d) P_M, the optimum dotted, the limits dashed."""
+    return _render_lines(plt, d, fmt, _palette(plt, len(d.subgrids)), "subgrid")
+
+
+def _render_ug(plt, d: FigureData, fmt) -> bytes:
+    """(f) UG outputs, the optimum dotted, the limits dashed."""
+    ucm = plt.get_cmap("Dark2")
+    n = len(d.of("curve"))
+    return _render_lines(plt, d, fmt, [ucm(k % 8) for k in range(max(n, 1))], "UG")
+
+
+def _render_balance(plt, d: FigureData, fmt) -> bytes:
+    """(e) balance."""
+    colors = _palette(plt, len(d.subgrids))
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    for s in d.of("curve"):
+        ax.plot(d.time, s.values, color=colors[s.color], lw=1.2, label=s.name)
+    return _finish(plt, fig, ax, d, "Σ P_i + P_M,j − D_j [kW]", fmt)
+
+
+def _render_error(plt, d: FigureData, fmt) -> bytes:
+    """(g) relative errors (VF08's scale, floored at ERROR_FLOOR), the 1 % band dashed."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    for s in d.of("curve"):
+        ax.semilogy(d.time, np.maximum(s.values, d.floor), lw=1.3, label=s.name, color=plt.get_cmap("Set1")(s.color))
+    for s in d.of("band"):
+        ax.axhline(float(s.values[0]), color="0.2", ls="--", lw=1.0, label=s.name)
+    ax.set_ylim(ERROR_FLOOR / 3, None)
+    return _finish(plt, fig, ax, d, f"error / optimum's scale (floored at {ERROR_FLOOR:.0e})", fmt)
+
+
+#: figure key -> renderer ``(pyplot, FigureData, fmt) -> bytes``
+RENDERERS = {"fig_a_mc": _render_mc, "fig_b_power": _render_power, "fig_c_chi": _render_chi,
+             "fig_d_pm": _render_pm, "fig_e_balance": _render_balance, "fig_f_ug": _render_ug,
+             "fig_g_error": _render_error}
+
+
+def render(data: dict, fmt: str = "png") -> dict[str, bytes]:
+    """Draw ``{key: FigureData}`` (:func:`~edopt.report.figdata.figure_data`) as ``fmt``
+    bytes: ``{key: bytes}``."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.lines import Line2D
 
     if fmt not in FORMATS:
         raise OptionError(f"figure format {fmt!r}: expected one of {', '.join(FORMATS)}")
-    p, tr = ver.problem, ver.trajectory
-    t = tr.time
-    m_plot = min(p.m, MAX_SUBGRIDS_PLOTTED)
-    cmap = plt.get_cmap("tab20" if m_plot > 10 else "tab10")
-    colors = [cmap(j % cmap.N) for j in range(m_plot)]
-    events = [e.time for e in p.events]
-    segs = ver.plan.segments
-    pos_in_sub = np.zeros(p.n, int)
-    for j in range(p.m):
-        idx = np.flatnonzero(p.dg_subgrid == j)
-        pos_in_sub[idx] = np.arange(len(idx))
-    out = {}
-    rc = {"svg.hashsalt": "edopt", "svg.fonttype": "path", "pdf.compression": 6,
-          "path.simplify": True}
+    with matplotlib.rc_context(_RC):
+        return {key: RENDERERS[key](plt, d, fmt) for key, d in data.items()}
 
-    def finish(fig, ax, ylabel, key, handles=None, labels=None):
-        for te in events:
-            ax.axvline(te, color="0.4", lw=0.8, ls="-.")
-        ax.set_xlabel("time t [s]")
-        ax.set_ylabel(ylabel)
-        ax.set_xlim(t[0], t[-1])
-        ax.grid(alpha=0.3)
-        title = FIGURES[key]
-        if p.m > m_plot and key not in ("fig_f_ug", "fig_g_error"):
-            title += f" — first {m_plot} of {p.m} subgrids"
-        ax.set_title(title, fontsize=10)
-        # legends outside the axes, so they never cover the data
-        if handles is not None:
-            ax.legend(handles, labels, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0),
-                      borderaxespad=0.0, frameon=False)
-        else:
-            ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0),
-                      borderaxespad=0.0, frameon=False)
-        buf = io.BytesIO()
-        fig.savefig(buf, format=fmt, dpi=110, bbox_inches="tight", metadata=_SAVE_META[fmt])
-        plt.close(fig)
-        out[key] = buf.getvalue()
 
-    def dg_legend(extra=()):
-        h = [Line2D([], [], color=colors[j], lw=2) for j in range(m_plot)]
-        lab = list(p.subgrid_names[:m_plot])
-        kmax = min(int(pos_in_sub.max()) + 1, 4)
-        h += [Line2D([], [], color="k", ls=_STYLES[k]) for k in range(kmax)]
-        lab += [f"DG {k + 1} of a subgrid" + (" (flexible)" if k == 0 else "") for k in range(kmax)]
-        for hh, ll in extra:
-            h.append(hh)
-            lab.append(ll)
-        return h, lab
-
-    def seg_lines(ax, values, color, ls, lw=1.0):
-        for s in segs:
-            ax.hlines(values(s), s.segment.t_start, s.segment.t_end, color=color, ls=ls, lw=lw)
-
-    with matplotlib.rc_context(rc):
-        P = tr.P
-        dg_rows = np.flatnonzero(p.dg_subgrid < m_plot)
-        # (a) MCs, the targets W_jρ dashed, the containment interval dotted
-        fig, ax = plt.subplots(figsize=(7.5, 4.2))
-        for i in dg_rows:
-            ax.plot(t, tr.lam[i], color=colors[p.dg_subgrid[i]], ls=_STYLES[min(pos_in_sub[i], 3)], lw=1.1)
-        for j in range(m_plot):
-            seg_lines(ax, lambda s, j=j: s.target_prices[j], colors[j], (0, (5, 3)), 1.4)
-        seg_lines(ax, lambda s: float(np.min(s.segment.prices)), "0.3", ":", 1.2)
-        seg_lines(ax, lambda s: float(np.max(s.segment.prices)), "0.3", ":", 1.2)
-        h, lab = dg_legend([(Line2D([], [], color="k", ls=(0, (5, 3)), lw=1.4), "target W_jρ (dashed)"),
-                            (Line2D([], [], color="0.3", ls=":", lw=1.2), "min ρ, max ρ (containment)")])
-        finish(fig, ax, "λ [$/kWh]", "fig_a_mc", h, lab)
-        # (b) DG outputs, their limits dashed
-        fig, ax = plt.subplots(figsize=(7.5, 4.2))
-        for i in dg_rows:
-            ax.plot(t, P[i], color=colors[p.dg_subgrid[i]], ls=_STYLES[min(pos_in_sub[i], 3)], lw=1.1)
-        extra = []
-        lims = sorted({float(x) for x in np.concatenate([p.p_min[dg_rows], p.p_max[dg_rows]])
-                       if np.isfinite(x)})
-        for x in lims:  # long dashes, so they differ from DG 2's dashed curves
-            ax.axhline(x, color="0.35", ls=(0, (9, 3)), lw=1.8)
-        if lims:
-            extra.append((Line2D([], [], color="0.35", ls=(0, (9, 3)), lw=1.8),
-                          "DG limits p_min, p_max (long dashes)"))
-        finish(fig, ax, "P [kW]", "fig_b_power", *dg_legend(extra))
-        # (c) χ
-        fig, ax = plt.subplots(figsize=(7.5, 4.2))
-        for i in dg_rows:
-            ax.plot(t, tr.chi[i], color=colors[p.dg_subgrid[i]], ls=_STYLES[min(pos_in_sub[i], 3)], lw=1.1)
-        finish(fig, ax, "χ [kW]", "fig_c_chi", *dg_legend())
-        # (d) P_M, the optimum dotted, the limits dashed
-        fig, ax = plt.subplots(figsize=(7.5, 4.2))
-        for j in range(m_plot):
-            ax.plot(t, tr.P_M[j], color=colors[j], lw=1.2, label=p.subgrid_names[j])
-            seg_lines(ax, lambda s, j=j: s.optimum.P_M[j], colors[j], ":", 1.0)
-            for lim in (p.pm_min[j], p.pm_max[j]):
-                if np.isfinite(lim):
-                    ax.axhline(lim, color=colors[j], ls="--", lw=1.2)
-        ax.plot([], [], color="k", ls=":", label="centralized optimum P_M*")
-        if np.any(np.isfinite(p.pm_min[:m_plot])) or np.any(np.isfinite(p.pm_max[:m_plot])):
-            ax.plot([], [], color="k", ls="--", label="limit on P_M,j")
-        finish(fig, ax, "P_M [kW]", "fig_d_pm")
-        # (e) balance
-        fig, ax = plt.subplots(figsize=(7.5, 4.2))
-        for j in range(m_plot):
-            ax.plot(t, tr.balance[j], color=colors[j], lw=1.2, label=p.subgrid_names[j])
-        finish(fig, ax, "Σ P_i + P_M,j − D_j [kW]", "fig_e_balance")
-        # (f) UG outputs, the optimum dotted, the limits dashed
-        fig, ax = plt.subplots(figsize=(7.5, 4.2))
-        ucm = plt.get_cmap("Dark2")
-        for k in range(p.mu):
-            ax.plot(t, tr.P_UG[k], color=ucm(k % 8), lw=1.4, label=p.ug_names[k])
-            seg_lines(ax, lambda s, k=k: s.optimum.P_UG[k], ucm(k % 8), ":", 1.0)
-            for lim in (p.ug_min[k], p.ug_max[k]):
-                if np.isfinite(lim):
-                    ax.axhline(lim, color=ucm(k % 8), ls="--", lw=1.2)
-        ax.plot([], [], color="k", ls=":", label="centralized optimum P_UG*")
-        if np.any(np.isfinite(p.ug_min)) or np.any(np.isfinite(p.ug_max)):
-            ax.plot([], [], color="k", ls="--", label="limit on P_UG,k")
-        finish(fig, ax, "P_UG [kW]", "fig_f_ug")
-        # (g) relative errors (VF08's scale), the 1 % settling band dashed
-        seg_of = tr.segment_of_column()
-        labels = ["MC max|λ − γ|", "P_M max|P_M − P_M*|", "P_UG max|P_UG − P_UG*|",
-                  "balance max|ΣP + P_M − D|"]
-        err = np.zeros((4, len(t)))
-        for s in ver.segments:
-            cols = np.flatnonzero(seg_of == s.index)
-            o = s.optimum
-            g = o.gamma[p.dg_subgrid]
-            sc = [max(float(np.max(np.abs(x))), 1e-12) for x in (g, o.P_M, o.P_UG)]
-            err[0, cols] = np.max(np.abs(tr.lam[:, cols] - g[:, None]), axis=0) / sc[0]
-            err[1, cols] = np.max(np.abs(tr.P_M[:, cols] - o.P_M[:, None]), axis=0) / sc[1]
-            err[2, cols] = np.max(np.abs(tr.P_UG[:, cols] - o.P_UG[:, None]), axis=0) / sc[2]
-            err[3, cols] = np.max(np.abs(tr.balance[:, cols]), axis=0) / sc[1]
-        fig, ax = plt.subplots(figsize=(7.5, 4.2))
-        for k in range(4):
-            ax.semilogy(t, np.maximum(err[k], ERROR_FLOOR), lw=1.3, label=labels[k],
-                        color=plt.get_cmap("Set1")(k))
-        ax.axhline(0.01, color="0.2", ls="--", lw=1.0, label="1 % band (VF08)")
-        ax.set_ylim(ERROR_FLOOR / 3, None)
-        finish(fig, ax, f"error / optimum's scale (floored at {ERROR_FLOOR:.0e})", "fig_g_error")
-    return out
+def figures(ver, fmt: str = "png") -> dict[str, bytes]:
+    """Render figures (a)–(g) of a Verification as ``fmt`` bytes: {stem: bytes}."""
+    return render(figure_data(ver), fmt)

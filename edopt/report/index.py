@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .blocks import Heading, Para, Table, to_html, to_markdown
-from .numbers import NOISE_FACTOR, fmt, value_text
+from .numbers import NOISE_FACTOR, check_text, fmt, value_text
 from .verification import html_style
 from ..model.io import write_atomic
 from ..paper import errata
@@ -29,7 +29,7 @@ def _worst_cell(ver: Verification) -> tuple[str, str]:
 
 def _errata_blocks(entries) -> list:
     """The section "Errata and gaps" (empty unless the paper's Case 1 is among ``entries``)."""
-    items = errata({v.problem.name: v for _, v, _ in entries})
+    items = errata({v.problem.name: v for _, v, _ in entries}, check_text)
     if not items:
         return []
     tail = [Heading("Errata and gaps", 2),

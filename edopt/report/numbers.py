@@ -1,19 +1,45 @@
-"""How the verification reports print numbers, so that they regenerate byte for byte:
-3 significant digits in the text, 6 in ``verification.json``, and a check value more than
-:data:`NOISE_FACTOR` below its tolerance written as that bound ("< x", ``"bound": true``)
-without its location (it is arithmetic noise).
+"""How edopt's artefacts write numbers: one rule, so that a report is a function of the
+inputs and the code, not of the machine's last bits (BLAS threads, solver versions).
+
+- **Text** (``report.md``, ``report.html``, ``index.md``): :data:`TEXT_DIGITS` = 3
+  significant digits (:func:`fmt`; exponent form outside [1e-3, 1e5)).
+- **Data** (``verification.json``, the figures' ``fig_*.csv``): :data:`SIGNIFICANT` = 6
+  significant digits (:func:`round_json`, :func:`data_text`).
+- **Floors**: a check's value whose magnitude is below its noise floor
+  :data:`~edopt.verify.checks.NOISE_FACTOR` × its tolerance — an exact 0 included — is
+  arithmetic noise: it is written as that floor, ``"< 1e-09"`` in the text and
+  ``{"value": 1e-09, "bound": true}`` in the JSON, without its location (``where``).
+  VF08 (a settling time) and VF15 (a growth modulus, 0 when the run did not diverge) are
+  not floored.  A figure's series use their figure's floor the same way
+  (:mod:`edopt.report.figdata`).  Other numbers with a natural floor (a certificate
+  residual against its 1e-9 tolerance) use :func:`value_text` with that tolerance.
+- **Locations**: the ``where`` of a check, the worst check and the segment with the
+  largest value are chosen by :func:`edopt.verify.checks.argmax_first`: a tolerance
+  (:data:`~edopt.verify.checks.TIE_RTOL` = 1e-6 relative, the noise floor absolute), then
+  file order.
+
+Why these are above the noise: the simulated states agree to ~1e-12 of their scale
+between BLAS thread counts and the ground truth is polished to a KKT residual ~1e-13, so
+a 6th significant digit (1e-6 relative) of any value above its floor is stable except on
+a rounding boundary, and the floors (1e-3 of each tolerance, e.g. 1e-9 $/kWh for VF01)
+are orders of magnitude above the ~1e-12 that noise reaches.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from ..verify.checks import CHECKS
+from ..verify.checks import CHECKS, NOISE_FACTOR, noise_floor
 
-__all__ = ["NOISE_FACTOR", "fmt", "noise_floor", "is_noise", "value_text", "check_text",
-           "is_noise_check", "where_text", "round_json"]
+__all__ = ["NOISE_FACTOR", "TEXT_DIGITS", "SIGNIFICANT", "UNFLOORED", "fmt", "noise_floor",
+           "is_noise", "floor_text", "value_text", "check_text", "is_noise_check", "where_text",
+           "round_json", "data_text"]
 
-#: A check value below NOISE_FACTOR × its tolerance is reported as that bound.
-NOISE_FACTOR = 1e-3
+#: Significant digits of the numbers in the text of a report.
+TEXT_DIGITS = 3
+#: Significant digits of the numbers in verification.json and the figures' CSV files.
+SIGNIFICANT = 6
+#: Checks whose values are never floored (a time; a modulus that is 0 by definition).
+UNFLOORED = frozenset({"VF08", "VF15"})
 
 
 def fmt(x) -> str:
@@ -31,34 +57,46 @@ def fmt(x) -> str:
     return f"{x:.3g}" if 1e-3 <= abs(x) < 1e5 else f"{x:.2e}"
 
 
-def noise_floor(tol) -> float | None:
-    """NOISE_FACTOR × ``tol`` (None without a finite positive tolerance)."""
-    return tol * NOISE_FACTOR if tol is not None and np.isfinite(tol) and tol > 0 else None
-
-
 def is_noise(value, tol) -> bool:
-    """True when ``value`` is arithmetic noise: finite, non-zero, below NOISE_FACTOR × tol."""
+    """True when ``value`` is arithmetic noise: finite and of magnitude below NOISE_FACTOR ×
+    tol (an exact 0 included)."""
     f = noise_floor(tol)
-    return f is not None and np.isfinite(value) and 0 < abs(value) < f
+    return f is not None and bool(np.isfinite(value)) and abs(value) < f
+
+
+def floor_text(floor: float) -> str:
+    """How a value below ``floor`` is written: ``"< 1e-09"``."""
+    return f"< {floor:.0e}"
 
 
 def value_text(value, tol, unit="") -> str:
-    """A check value as printed: its 3-digit rounding, or "< bound" at the noise level."""
+    """A value as printed: its 3-digit rounding, or "< floor" at the noise level of ``tol``.
+
+    Examples
+    --------
+    >>> value_text(3e-13, 1e-9)
+    '< 1e-12'
+    >>> value_text(0.0, 1e-9)
+    '< 1e-12'
+    """
     u = f" {unit}" if unit else ""
     if is_noise(value, tol):
-        return f"< {noise_floor(tol):.0e}{u}"
+        return floor_text(noise_floor(tol)) + u
     return fmt(value) + u
 
 
+def _floored(c) -> bool:
+    return c.code not in UNFLOORED and CHECKS[c.code].tolerance is not None
+
+
 def check_text(c) -> str:
-    """A Check's value as printed (VF08's time is never floored)."""
-    tol = c.tolerance if CHECKS[c.code].tolerance is not None else None
-    return value_text(c.value, tol, CHECKS[c.code].unit)
+    """A Check's value as printed (VF08 and VF15 are never floored)."""
+    return value_text(c.value, c.tolerance if _floored(c) else None, CHECKS[c.code].unit)
 
 
 def is_noise_check(c) -> bool:
-    """The Check's value is arithmetic noise (:func:`is_noise`; never for VF08)."""
-    return CHECKS[c.code].tolerance is not None and is_noise(c.value, c.tolerance)
+    """The Check's value is arithmetic noise (:func:`is_noise`; never for VF08, VF15)."""
+    return _floored(c) and is_noise(c.value, c.tolerance)
 
 
 def where_text(c) -> str:
@@ -66,12 +104,35 @@ def where_text(c) -> str:
     return "" if is_noise_check(c) else c.where
 
 
-def round_json(x, digits=6):
+def _sig(x: float, digits: int) -> float:
+    return float(f"{x:.{digits}g}")
+
+
+def round_json(x, digits=SIGNIFICANT):
     """Numbers rounded to ``digits`` significant digits, recursively (JSON output)."""
     if isinstance(x, dict):
         return {k: round_json(v, digits) for k, v in x.items()}
     if isinstance(x, list):
         return [round_json(v, digits) for v in x]
     if isinstance(x, float):
-        return float(f"{x:.{digits}g}")
+        return _sig(x, digits)
     return x
+
+
+def data_text(x, floor: float | None = None) -> str:
+    """A number of a data file (CSV): :data:`SIGNIFICANT` significant digits, or
+    :func:`floor_text` when its magnitude is below ``floor`` (an exact 0 included).
+
+    Examples
+    --------
+    >>> data_text(0.123456789)
+    '0.123457'
+    >>> data_text(-3e-13, 1e-12)
+    '< 1e-12'
+    """
+    x = float(x)
+    if floor is not None and np.isfinite(x) and abs(x) < floor:
+        return floor_text(floor)
+    if not np.isfinite(x):
+        return "inf" if x > 0 else ("-inf" if x < 0 else "nan")
+    return f"{x:.{SIGNIFICANT}g}"

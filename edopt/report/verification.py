@@ -8,12 +8,14 @@ outputs, (d) balance) for every case: (a) MC of every DG with the targets W_jρ 
 subgrid's supply–demand balance, (f) UG outputs, plus (g) the error to the centralized
 optimum over time on a log scale.  Limits are drawn dashed wherever they exist.
 
-The committed reports regenerate byte for byte: every printed number is rounded (3
-significant digits in the text, 6 in ``verification.json``); a check value more than
-:data:`NOISE_FACTOR` below its tolerance is arithmetic noise and is written as that bound
-(``"bound": true`` in the JSON, "< x" in the text) without a ``where``; the worst check
-breaks ties by the lowest code, then the earliest segment (:meth:`Verification.worst`);
-the figures carry no dates or versions (``metadata``) and a fixed ``svg.hashsalt``.
+The committed reports regenerate identically on any machine: every number is written at
+the precision of :mod:`edopt.report.numbers` (3 significant digits in the text, 6 in
+``verification.json`` and the figures' CSV data); a check value below :data:`NOISE_FACTOR`
+× its tolerance is arithmetic noise and is written as that floor (``"bound": true`` in the
+JSON, "< x" in the text) without a ``where``; locations and the worst check break ties by
+one rule (:func:`edopt.verify.checks.argmax_first`: a tolerance, then file order, code,
+segment); the figures carry no dates or versions (``metadata``) and a fixed
+``svg.hashsalt``, and are compared by their data (``fig_X.csv``), not their pixels.
 """
 from __future__ import annotations
 
@@ -23,14 +25,15 @@ from pathlib import Path
 import numpy as np
 
 from .blocks import Figure, Heading, HtmlStyle, Para, Quote, Table, Verdict, to_html, to_markdown
-from .figures import FIGURES, FORMATS, figure_notes, figures
-from .numbers import (NOISE_FACTOR, check_text, fmt, is_noise_check, noise_floor, round_json,
-                      value_text, where_text)
+from .figdata import figure_data
+from .figures import FIGURES, FORMATS, figure_notes, render
+from .numbers import (NOISE_FACTOR, UNFLOORED, check_text, fmt, is_noise_check, noise_floor,
+                      round_json, value_text, where_text)
 from .weights import weight_blocks
 from ..errors import OptionError
 from ..model.io import to_jsonable, write_atomic
 from ..paper import PAPER_FIGURE_PANELS, paper_case
-from ..verify.checks import CHECKS
+from ..verify.checks import CHECKS, argmax_first
 from ..verify.verification import Verification
 
 __all__ = ["write_report", "verdict_sentence", "report_blocks", "html_style", "FIGURES", "FORMATS",
@@ -53,9 +56,8 @@ def html_style(*, left: bool = False) -> HtmlStyle:
 def _largest(ver: Verification, code: str):
     """(segment, check) with the largest value of ``code`` (ties: the earliest segment)."""
     pairs = [(s, s.check(code)) for s in ver.segments]
-    top = max(c.value for _, c in pairs)
-    thr = top * (1 - 1e-6) if np.isfinite(top) and top > 0 else top
-    return next((s, c) for s, c in pairs if c.value >= thr)
+    floor = None if code in UNFLOORED else noise_floor(min(c.tolerance for _, c in pairs))
+    return pairs[argmax_first([c.value for _, c in pairs], atol=floor or 0.0)]
 
 
 def _seg(s) -> str:
@@ -388,7 +390,8 @@ def _report_dict(ver: Verification) -> dict:
 
 
 def write_report(ver: Verification, out, *, fmt: str = "png") -> Path:
-    """Write verification.json, report.md, report.html and the figures into ``out``.
+    """Write verification.json, report.md, report.html, the figures and their data
+    (``fig_X.csv``, :mod:`edopt.report.figdata`) into ``out``.
 
     Parameters
     ----------
@@ -404,13 +407,15 @@ def write_report(ver: Verification, out, *, fmt: str = "png") -> Path:
         raise OptionError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    images = figures(ver, fmt)
+    data = figure_data(ver)
+    images = render(data, fmt)
     html_images, html_fmt = images, fmt
     if fmt == "pdf":
-        html_images, html_fmt = figures(ver, "png"), "png"
+        html_images, html_fmt = render(data, "png"), "png"
     blocks = report_blocks(ver, fmt)
-    for key, data in images.items():
-        write_atomic(out / f"{key}.{fmt}", data)
+    for key, img in images.items():
+        write_atomic(out / f"{key}.{fmt}", img)
+        write_atomic(out / f"{key}.csv", data[key].csv_text())
     write_atomic(out / "verification.json", json.dumps(_report_dict(ver), indent=1) + "\n")
     write_atomic(out / "report.md", to_markdown(blocks))
     write_atomic(out / "report.html", to_html(blocks, f"edopt verification: {ver.problem.name}",

@@ -51,7 +51,8 @@ import numpy as np
 from ..errors import OptionError
 
 __all__ = ["CheckSpec", "CHECKS", "DEFAULT_TOLERANCES", "SETTLING_BAND", "SegmentContext",
-           "register", "check_code", "parse_tolerances", "PHYSICAL"]
+           "register", "check_code", "parse_tolerances", "PHYSICAL", "TIE_RTOL", "NOISE_FACTOR",
+           "noise_floor", "argmax_first"]
 
 #: Settling band of VF08: 1 % of the optimum's scale.
 SETTLING_BAND = 0.01
@@ -115,26 +116,50 @@ class SegmentContext:
         return lam, x[n:2 * n], x[2 * n:2 * n + m], x[2 * n + m:], p.output(lam)
 
 
-#: Values within this relative distance of the largest are a tie, broken by file order, so
-#: that ``where`` does not flip on arithmetic noise (e.g. the four DGs of one subgrid share
-#: one MC at steady state).
-TIE_RTOL = 1e-9
+#: The one tie rule of every ``where`` (and of the worst check, :meth:`Verification.worst`,
+#: and the report's largest value): values within TIE_RTOL of the largest, relatively, or
+#: within an absolute ``atol`` (a check's noise floor, :data:`NOISE_FACTOR` × tolerance) are
+#: a tie, broken by file order (then code, then segment).  1e-6 is the precision the JSON
+#: and CSV files are written at (6 significant digits), far above the integrator's noise:
+#: the four DGs of one subgrid share one MC at steady state only to ~5e-9 of the error
+#: (case1-printed: VF01 4.2168953e-05 at DG3, DG2, DG4, DG1 in that order), so a 1e-9 rule
+#: picked SG4.DG3 on one machine and SG4.DG2 on another.
+TIE_RTOL = 1e-6
+#: A check value below NOISE_FACTOR × its tolerance is arithmetic noise: it is written as
+#: that floor ("< floor"), and differences below the floor do not decide a ``where``.
+NOISE_FACTOR = 1e-3
 
 
-def _argmax_first(values: np.ndarray) -> int:
-    """Index of the largest of ``values`` (>= 0), the first in file order among near-ties
-    (within TIE_RTOL of the largest); NaN never wins."""
+def noise_floor(tol) -> float | None:
+    """NOISE_FACTOR × ``tol`` (None without a finite positive tolerance)."""
+    return tol * NOISE_FACTOR if tol is not None and np.isfinite(tol) and tol > 0 else None
+
+
+def argmax_first(values, *, rtol: float = TIE_RTOL, atol: float = 0.0) -> int:
+    """Index of the largest of ``values``, the first in file order among near-ties: every
+    value >= top − max(rtol·|top|, atol) ties with the largest ``top``; NaN never wins (0
+    for an empty or all-NaN input).
+
+    Examples
+    --------
+    >>> argmax_first([1.0, 3.0, 3.0 * (1 + 1e-8), 2.0])
+    1
+    """
+    values = np.asarray(values, float)
     if values.size == 0 or np.all(np.isnan(values)):
         return 0
     top = float(np.nanmax(values))
-    return int(np.argmax(values >= (top * (1.0 - TIE_RTOL) if np.isfinite(top) else top)))
+    thr = top - max(rtol * abs(top), atol) if np.isfinite(top) else top
+    return int(np.argmax(values >= thr))
 
 
-def _worst(values, names) -> tuple[float, str]:
+def _worst(values, names, tol: float | None = None) -> tuple[float, str]:
+    """The largest |value| and its name (:func:`argmax_first`; differences below the noise
+    floor of ``tol`` are ties)."""
     values = np.abs(np.asarray(values, float))
     if values.size == 0:
         return 0.0, ""
-    k = _argmax_first(values)
+    k = argmax_first(values, atol=noise_floor(tol) or 0.0)
     return float(values[k]), str(names[k])
 
 
@@ -143,30 +168,31 @@ def _le(value: float, tol: float) -> bool:
 
 
 def _error_check(code, name, unit, message, tolerance, compute):
-    """A check whose value is the largest |error| over agents, passed when <= tol."""
+    """A check whose value is the largest |error| over agents, passed when <= tol;
+    ``compute(ctx)`` gives the errors and the agents' names (:func:`_worst` picks)."""
     @register(code, name, unit, message, tolerance=tolerance)
     def fn(ctx, tol):
-        value, where = compute(ctx)
+        value, where = _worst(*compute(ctx), tol)
         return value, _le(value, tol), where
     return fn
 
 
 _p = lambda c: c.problem  # noqa: E731
 _error_check("VF01", "mc_consensus", "$/kWh", "MC multi-consensus error max|λ_i − γ_j|", 1e-6,
-             lambda c: _worst(c.state()[0] - c.optimum.gamma[_p(c).dg_subgrid], _p(c).dg_names))
+             lambda c: (c.state()[0] - c.optimum.gamma[_p(c).dg_subgrid], _p(c).dg_names))
 _error_check("VF02", "dg_output", "kW", "DG output error max|P_i − P_i*|", 1e-4,
-             lambda c: _worst(c.state()[4] - c.optimum.P, _p(c).dg_names))
+             lambda c: (c.state()[4] - c.optimum.P, _p(c).dg_names))
 _error_check("VF03", "exchange_power", "kW", "exchange power error max|P_M,j − P_M,j*|", 1e-4,
-             lambda c: _worst(c.state()[2] - c.optimum.P_M, _p(c).subgrid_names))
+             lambda c: (c.state()[2] - c.optimum.P_M, _p(c).subgrid_names))
 _error_check("VF04", "balance", "kW", "subgrid supply–demand imbalance max|ΣP_i + P_M,j − D_j|",
-             1e-4, lambda c: _worst(_p(c).subgrid_sum(c.state()[4]) + c.state()[2]
+             1e-4, lambda c: (_p(c).subgrid_sum(c.state()[4]) + c.state()[2]
                                     - _p(c).subgrid_sum(c.segment.loads), _p(c).subgrid_names))
 _error_check("VF05", "ug_allocation", "kW", "UG allocation error max|P_UG,k − Σ_j w_jk P_M,j|",
-             1e-4, lambda c: _worst(c.state()[3] - c.segment.W.T @ c.state()[2], _p(c).ug_names))
+             1e-4, lambda c: (c.state()[3] - c.segment.W.T @ c.state()[2], _p(c).ug_names))
 _error_check("VF06", "ug_optimum", "kW", "UG output error to the optimum max|P_UG,k − P_UG,k*|",
-             1e-4, lambda c: _worst(c.state()[3] - c.optimum.P_UG, _p(c).ug_names))
+             1e-4, lambda c: (c.state()[3] - c.optimum.P_UG, _p(c).ug_names))
 _error_check("VF07", "estimator", "kW", "estimated mismatch max|χ_i| (should → 0)", 1e-4,
-             lambda c: _worst(c.state()[1], _p(c).dg_names))
+             lambda c: (c.state()[1], _p(c).dg_names))
 
 
 @register("VF08", "settling", "s", "settling time into a 1 % band (tolerance: the segment's length)",
@@ -252,7 +278,7 @@ def _coupled(ctx, tol):
     v, where = _worst(np.concatenate([
         np.maximum(p.pm_min - PM, 0) + np.maximum(PM - p.pm_max, 0),
         np.maximum(p.ug_min - PUG, 0) + np.maximum(PUG - p.ug_max, 0)]),
-        list(p.subgrid_names) + list(p.ug_names))
+        list(p.subgrid_names) + list(p.ug_names), tol)
     return v, _le(v, tol), where
 
 
@@ -268,7 +294,7 @@ def _containment(ctx, tol):
     exc = np.maximum(np.maximum(above, below), 0.0)
     if exc.size == 0 or not np.any(exc > 0):
         return 0.0, True, ""
-    i = _argmax_first(exc)
+    i = argmax_first(exc, atol=noise_floor(tol) or 0.0)
     side = f"above max ρ = {hi:g}" if above[i] > 0 else f"below min ρ = {lo:g}"
     value = float(exc[i])
     return value, _le(value, tol), f"{p.subgrid_names[p.dg_subgrid[i]]} ({side} $/kWh)"

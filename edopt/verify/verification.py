@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .checks import (CHECKS, DEFAULT_TOLERANCES, PHYSICAL, SETTLING_BAND, SegmentContext,
-                     check_code, parse_tolerances)
+                     argmax_first, check_code, parse_tolerances)
 from .rounding import printed_rounding
 from ..errors import OptionError
 from ..model.problem import Problem
@@ -92,9 +92,10 @@ class Verification:
         tolerance), preferring the physical errors (VF01–VF07, VF11–VF14) to settling and
         certificates; when all pass, the physical check closest to its tolerance.
 
-        Ties (ratios within 1e-6 of the largest, e.g. VF05 and VF06 when the UG outputs
-        miss both references by the same amount) go to the lowest code, then the earliest
-        segment, so the choice does not flip on arithmetic noise."""
+        Ties (ratios within :data:`~edopt.verify.checks.TIE_RTOL` of the largest, e.g. VF05
+        and VF06 when the UG outputs miss both references by the same amount) go to the
+        lowest code, then the earliest segment (:func:`~edopt.verify.checks.argmax_first`
+        over the pool in that order), so the choice does not flip on arithmetic noise."""
         def ratio(c: Check) -> float:
             if not np.isfinite(c.value):
                 return np.inf
@@ -104,9 +105,8 @@ class Verification:
                      [sc for sc in pairs if not sc[1].passed],
                      [sc for sc in pairs if sc[1].code in PHYSICAL], pairs):
             if pool:
-                top = max(ratio(c) for _, c in pool)
-                near = [sc for sc in pool if ratio(sc[1]) >= (top * (1 - 1e-6) if np.isfinite(top) else top)]
-                return min(near, key=lambda sc: (sc[1].code, sc[0].index))
+                pool = sorted(pool, key=lambda sc: (sc[1].code, sc[0].index))
+                return pool[argmax_first([ratio(c) for _, c in pool])]
         return self.segments[0], self.segments[0].checks[0]
 
     @property
