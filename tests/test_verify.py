@@ -1,4 +1,5 @@
 """Verification verdicts, codes, the report files, the committed reports, the CLI."""
+import csv
 import json
 import re
 
@@ -7,6 +8,7 @@ import pytest
 
 from edopt import load_problem
 from edopt.cli import main
+from edopt.report.numbers import SIGNIFICANT
 from edopt.report.verification import FIGURES, write_report
 from edopt.verify.verification import CHECKS
 from edopt.pipeline import verify_problem
@@ -147,11 +149,85 @@ LIMITS_EXPECTED = {"case1-pmax60": True, "case1-pmin30": True, "case1-coupled": 
                    "case4-limited": True}
 
 
+_IMAGE = re.compile(r"data:image/[a-z+]+;base64,[A-Za-z0-9+/=]+")
+
+
+def _same_number(a: float, b: float, digits: int = SIGNIFICANT) -> bool:
+    """Equal at ``digits`` significant digits, allowing one unit in the last digit (a value
+    on a rounding boundary)."""
+    if a == b or not (np.isfinite(a) and np.isfinite(b)):
+        return a == b or (np.isnan(a) and np.isnan(b))
+    unit = 10.0 ** (np.floor(np.log10(max(abs(a), abs(b)))) - (digits - 1))
+    return abs(a - b) <= unit * (1 + 1e-9)
+
+
+def _cell(x: str):
+    try:
+        return float(x)
+    except ValueError:
+        return x
+
+
+def _same_data(a, b) -> bool:
+    """JSON values (or CSV cells) equal as data: strings and structure exactly, numbers at
+    the written precision (:func:`_same_number`)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same_data(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same_data(x, y) for x, y in zip(a, b))
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+        return _same_number(float(a), float(b))
+    return a == b
+
+
+def _valid_image(path) -> bool:
+    from PIL import Image
+    with Image.open(path) as im:
+        im.verify()
+    return True
+
+
+def assert_same_artefact(new, old, rel):
+    """The freshness rule: .md as text; .json and .csv as data at the written precision;
+    .html as text with its embedded images masked; .png/.svg/.pdf exist and are valid
+    images (their pixels depend on matplotlib and FreeType, not compared)."""
+    ext = rel.suffix
+    if ext in (".png", ".svg", ".pdf"):
+        assert new.stat().st_size > 0 and old.stat().st_size > 0, rel
+        if ext == ".png":
+            assert _valid_image(new), rel
+        elif ext == ".svg":
+            assert new.read_text().lstrip().startswith(("<?xml", "<svg")), rel
+    elif ext == ".html":
+        assert _IMAGE.sub("data:image", new.read_text()) == _IMAGE.sub("data:image", old.read_text()), rel
+    elif ext == ".json":
+        assert _same_data(json.loads(new.read_text()), json.loads(old.read_text())), rel
+    elif ext == ".csv":
+        rows = [list(csv.reader(f.read_text().splitlines())) for f in (new, old)]
+        assert rows[0][:1] == rows[1][:1], rel  # the header: names and units
+        assert _same_data([[_cell(x) for x in r] for r in rows[0]],
+                          [[_cell(x) for x in r] for r in rows[1]]), rel
+    else:
+        assert new.read_text() == old.read_text(), rel
+
+
+def test_freshness_rule_known_answers(tmp_path):
+    assert _same_number(0.123457, 0.123458) and not _same_number(0.123457, 0.123459)
+    assert _same_number(1.0e-10, 1.0e-10) and not _same_number(1.0, 1.1)
+    assert _same_data({"a": [1.23457e-05, "< 1e-09"]}, {"a": [1.23458e-05, "< 1e-09"]})
+    assert not _same_data({"a": ["< 1e-09"]}, {"a": [1e-09]})
+    a, b = tmp_path / "a.html", tmp_path / "b.html"
+    a.write_text("<img src='data:image/png;base64,iVBORw=='> 1.23")
+    b.write_text("<img src='data:image/png;base64,AAAA+/=='> 1.23")
+    assert_same_artefact(a, b, a.relative_to(tmp_path))
+
+
 @pytest.mark.parametrize("folder, expected", [("paper", EXPECTED), ("limits", LIMITS_EXPECTED)])
-def test_committed_reports_regenerate_byte_for_byte(tmp_path, monkeypatch, folder, expected):
-    """reports/X is exactly what `edopt report problems/X --out reports/X` writes: every
-    .md, .json, .html and .png file, byte for byte (run from the repository root, as the
-    README says, since the index names the files by the paths given)."""
+def test_committed_reports_regenerate(tmp_path, monkeypatch, folder, expected):
+    """reports/X is what `edopt report problems/X --out reports/X` writes (run from the
+    repository root, as the README says, since the index names the files by the paths
+    given): the same files, compared by :func:`assert_same_artefact` — text and data at
+    the precision they are written at, images only for being valid."""
     monkeypatch.chdir(ROOT)
     assert main(["report", f"problems/{folder}", "--out", str(tmp_path)]) == 1
     committed = ROOT / "reports" / folder
@@ -159,9 +235,11 @@ def test_committed_reports_regenerate_byte_for_byte(tmp_path, monkeypatch, folde
     old = sorted(f.relative_to(committed) for f in committed.rglob("*") if f.is_file())
     assert new == old
     for rel in new:
-        assert (tmp_path / rel).read_bytes() == (committed / rel).read_bytes(), rel
+        assert_same_artefact(tmp_path / rel, committed / rel, rel)
     for case, ok in expected.items():
         assert json.loads((committed / case / "verification.json").read_text())["passed"] is ok
+        for key in FIGURES:
+            assert (committed / case / f"{key}.csv").exists()
     index = (tmp_path / "index.html").read_text()
     assert index.count("report.html'") == len(expected)
 
@@ -189,3 +267,25 @@ def test_report_keeps_same_stem_problems_apart(tmp_path, capsys):
     assert (tmp_path / "out" / "b-case1" / "verification.json").exists()
     index = (tmp_path / "out" / "index.md").read_text()
     assert "(a-case1/report.md)" in index and "(b-case1/report.md)" in index
+
+
+def test_precision_rule_known_answers():
+    from edopt.report.numbers import data_text, round_json, value_text
+    assert data_text(0.123456789) == "0.123457"
+    assert data_text(3e-13, 1e-12) == "< 1e-12" and data_text(0.0, 1e-12) == "< 1e-12"
+    assert data_text(-2e-12, 1e-7) == "< 1e-07" and data_text(2e-7, 1e-7) == "2e-07"
+    assert value_text(3e-13, 1e-9) == "< 1e-12" and value_text(0.0, 1e-9) == "< 1e-12"
+    assert value_text(4.2168953e-05, 1e-6, "$/kWh") == "4.22e-05 $/kWh"
+    assert round_json({"v": [0.123456789, 1], "s": "x"}) == {"v": [0.123457, 1], "s": "x"}
+
+
+def test_tie_rule_known_answers():
+    from edopt.verify.checks import TIE_RTOL, argmax_first
+    # case1-printed at t = 1200 s: SG4's four DGs share one MC error to ~5e-9 of it
+    e = np.array([4.2168953258925335e-05, 4.216895335407145e-05, 4.2168953448440405e-05,
+                  4.216895330699799e-05, 2.9e-05])
+    assert argmax_first(e) == 0
+    assert argmax_first([1.0, 1.0 + 10 * TIE_RTOL]) == 1  # beyond the tolerance: the largest
+    assert argmax_first([2e-7, 2e-7 + 5e-11], atol=1e-10) == 0  # within the noise floor
+    assert argmax_first([np.nan, 1.0]) == 1 and argmax_first([]) == 0
+    assert argmax_first([np.inf, 1.0, np.inf]) == 0
