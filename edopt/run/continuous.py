@@ -33,7 +33,12 @@ from .loop import closed_loop, invariant, power_coordinates, split_state
 from .propagate import propagate, resolve_method
 from .trajectory import LIMIT_TOL, SegmentRun, Trajectory
 
-__all__ = ["simulate", "run_inputs"]
+__all__ = ["simulate", "run_inputs", "MAX_OUTPUT_BYTES", "output_bytes"]
+
+#: The largest output an execution model may build [bytes] (4 GiB): states × output
+#: columns × 8 bytes, estimated by :func:`output_bytes` before any work; a run above it is
+#: refused with an OptionError naming the estimate and the step that would fit (``--dt``).
+MAX_OUTPUT_BYTES = 4 * 2**30
 
 
 def _grid(t0: float, t1: float, dt: float, extra) -> np.ndarray:
@@ -43,15 +48,50 @@ def _grid(t0: float, t1: float, dt: float, extra) -> np.ndarray:
     return np.unique(np.concatenate([base, ex]))
 
 
-def run_inputs(problem: Problem, plan, *, times, dt):
+def output_bytes(problem: Problem, times, dt: float) -> tuple[int, int]:
+    """The output's estimated size: (output columns, bytes = states × columns × 8).
+
+    The columns are each segment's grid of step ``dt`` (both ends), plus the requested
+    ``times`` and, for the sampled model, each event instant once more; an upper bound of
+    every model's columns for that step.
+    """
+    p = problem
+    N = 2 * p.n + p.m + p.mu
+    cols = len(times) + 2 * len(p.segments)
+    for seg in p.segments:
+        cols += math.ceil(max(seg.t_end - seg.t_start, 0.0) / dt)
+    return cols, N * cols * 8
+
+
+def _check_output(problem: Problem, times, dt: float) -> None:
+    """OptionError when :func:`output_bytes` exceeds :data:`MAX_OUTPUT_BYTES`."""
+    p = problem
+    cols, nbytes = output_bytes(p, times, dt)
+    if nbytes <= MAX_OUTPUT_BYTES:
+        return
+    N = 2 * p.n + p.m + p.mu
+    fit = MAX_OUTPUT_BYTES // (8 * N) - len(times) - 2 * len(p.segments)
+    hint = (f"use a larger output step (--dt, at least {p.horizon / fit:.3g} s)" if fit > 0
+            else "request fewer output times (--at)")
+    raise OptionError(f"output too large: {N} states × {cols:,} output columns × 8 bytes = "
+                      f"{nbytes / 2**30:.3g} GiB, over the limit of "
+                      f"{MAX_OUTPUT_BYTES / 2**30:g} GiB (edopt.run.continuous.MAX_OUTPUT_BYTES); "
+                      + hint)
+
+
+def run_inputs(problem: Problem, plan, *, times, dt, step: float = 0.0):
     """The checked inputs every execution model starts from: the plan, the sorted output
     times and the output step [s].
 
     An execution model never builds the plan it runs (``edopt.plan(problem)`` does, or
     :func:`edopt.pipeline.run` for the whole chain).
 
+    ``step`` is the model's own period [s] (the sampled model's h): its output columns are
+    at least that far apart.
+
     Raises OptionError for a plan that is not a :class:`~edopt.design.plan.Plan`, a plan of
-    another problem, a time outside [0, horizon] or a step that is not a finite number > 0.
+    another problem, a time outside [0, horizon], a step that is not a finite number > 0, or
+    an output over :data:`MAX_OUTPUT_BYTES` (estimated before any work).
     """
     from ..design.plan import Plan
 
@@ -70,6 +110,7 @@ def run_inputs(problem: Problem, plan, *, times, dt):
     dt = (p.horizon / (2400 if N <= 100_000 else 240)) if dt is None else float(dt)
     if not (math.isfinite(dt) and dt > 0):
         raise OptionError(f"dt must be a finite number > 0, found {dt!r}")
+    _check_output(p, times, max(dt, step))
     return plan, times, dt
 
 

@@ -189,7 +189,7 @@ def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
     h = check_options(sample, delay, loss, seed)
     d = int(delay)
     loss = float(loss)
-    plan, times, dt = run_inputs(p, plan, times=times, dt=dt)
+    plan, times, dt = run_inputs(p, plan, times=times, dt=dt, step=h)
     stride = max(int(round(dt / h)), 1)
     ss = np.random.SeedSequence(seed)
     rng = np.random.Generator(np.random.PCG64(ss))

@@ -40,6 +40,7 @@ _API = {
     'SweepSpec': 'spec',
     'AXES': 'spec',
     'RESERVED_AXES': 'spec',
+    'MAX_SCENARIOS': 'spec',
     'load_spec': 'spec',
     'parse_spec': 'spec',
     'is_sweep_spec': 'spec',

@@ -19,12 +19,14 @@ from .task import SIGNIFICANT, format_csv, key_id, result_columns, verdict
 __all__ = ["run_sweep"]
 
 
-def _out_folder(out: Path) -> Path:
-    """``out`` created (with its parents) and proved writable, before any work; an
+def _out_folder(out: Path) -> tuple[Path, list[Path]]:
+    """``out`` created (with its parents) and proved writable, before any work, and the
+    folders this call created (removed again by :func:`_remove_created` on a refusal); an
     OptionError naming the folder and the reason otherwise (a file in the way, a parent
-    that is a file, no permission)."""
+    that is a file, no permission), leaving no folder behind."""
     import tempfile
 
+    created = [q for q in (out, *out.parents) if not q.exists()]
     try:
         if out.exists() and not out.is_dir():
             raise FileExistsError(0, "exists and is not a directory", str(out))
@@ -32,10 +34,25 @@ def _out_folder(out: Path) -> Path:
         with tempfile.NamedTemporaryFile(dir=out, prefix=".edopt-probe-"):
             pass
     except OSError as exc:
+        _remove_created(created)
         why = exc.strerror or type(exc).__name__
         raise OptionError(f"--out: cannot write {out}: {why}"
                           + (f" ({exc.filename})" if exc.filename and str(exc.filename) != str(out) else "")) from None
-    return out
+    return out, created
+
+
+def _remove_created(created: list[Path], journal: Path | None = None) -> None:
+    """Undo :func:`_out_folder` after a refusal: the fresh journal (header only) and the
+    folders it created, deepest first, each only if empty."""
+    if journal is not None and created and journal.exists():
+        with open(journal, encoding="utf-8") as fh:
+            if len(fh.read().splitlines()) <= 1:
+                journal.unlink()
+    for q in created:
+        try:
+            q.rmdir()
+        except OSError:
+            break  # not empty (or gone): keep it and its parents
 
 
 def run_sweep(spec: SweepSpec, out, *, executor: str = DEFAULT_EXECUTOR,
@@ -79,8 +96,18 @@ def run_sweep(spec: SweepSpec, out, *, executor: str = DEFAULT_EXECUTOR,
     check_executor(executor, workers, scheduler)
     if limit is not None and limit < 0:
         raise OptionError(f"--limit: must be >= 0, found {limit}")
-    out = _out_folder(Path(out))
+    out, created = _out_folder(Path(out))
     jpath = out / "journal.jsonl"
+    try:
+        return _run(spec, out, jpath, executor, workers, scheduler, limit, resume, quiet,
+                    report)
+    except OptionError:  # a refusal before any row: no empty --out left behind
+        _remove_created(created, jpath)
+        raise
+
+
+def _run(spec, out, jpath, executor, workers, scheduler, limit, resume, quiet, report):
+    """:func:`run_sweep` once ``out`` is writable."""
     done = _open_journal(jpath, spec, resume)
     N = len(spec)
     n_run = N if limit is None else min(limit, N)

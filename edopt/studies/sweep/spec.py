@@ -15,7 +15,12 @@ from pathlib import Path
 from ...errors import OptionError, ProblemError
 
 __all__ = ["SweepSpec", "AXES", "RESERVED_AXES", "INITIAL_STATES", "WEIGHT_OVERRIDES",
-           "DISTRIBUTIONS", "load_spec", "parse_spec", "is_sweep_spec"]
+           "DISTRIBUTIONS", "MAX_SCENARIOS", "load_spec", "parse_spec", "is_sweep_spec"]
+
+#: The most scenarios a spec may hold (problems × grid points × samples): a sweep keeps
+#: every row in memory to write results.csv, so a larger spec is refused when it is read,
+#: before any folder is created or scenario runs; split it into several specs (or --limit).
+MAX_SCENARIOS = 1_000_000
 
 #: The axes a spec may vary, in canonical order (the order of results.csv's columns and of
 #: the per-axis random streams).
@@ -157,6 +162,13 @@ def parse_spec(raw: dict, *, base=".", source: str = "") -> SweepSpec:
         issues.append(f"sweep.samples: an integer >= 1 (required with random axes), found "
                       f"{samples!r}")
         samples = 1
+    total = len(problems) * math.prod(len(v) for _, v in grid) * samples
+    if total > MAX_SCENARIOS:
+        issues.append(f"sweep.samples: {len(problems)} problem(s) × "
+                      f"{math.prod(len(v) for _, v in grid)} grid point(s) × {samples} "
+                      f"sample(s) = {total:,} scenarios, over the maximum of {MAX_SCENARIOS:,} "
+                      "(edopt.studies.sweep.MAX_SCENARIOS: every row is kept in memory); "
+                      "split the sweep into several specs")
     if issues:
         raise ProblemError(issues, source or None)
     return SweepSpec(name=name, seed=int(seed), samples=int(samples), problems=problems,
