@@ -82,3 +82,101 @@ def test_a_sweep_refused_after_its_folder_was_made_removes_it(tmp_path, capsys, 
 def _spec():
     from edopt.studies.sweep import load_spec
     return load_spec(TINY)
+
+
+# ------------------------------------------------------------------ item 9: outputs, progress
+def test_the_journal_is_strict_json_and_resume_reads_the_markers_back(tmp_path, monkeypatch):
+    import json
+
+    import edopt.studies.sweep.run as runmod
+    from edopt.studies.sweep import load_spec, run_sweep
+    from edopt.studies.sweep.executors import Executor
+    from edopt.studies.sweep.task import lost_row
+
+    def diverged(spec, keys, on_row, workers, scheduler):  # rows whose checks overflowed
+        for key in keys:
+            row = lost_row(spec, key, RuntimeError("x"))
+            row.update(error="", passed=False, worst_code="VF01", worst_value=float("-inf"),
+                       VF01=float("inf"), VF02=float("nan"))
+            on_row(key, row)
+        return "fake"
+    monkeypatch.setitem(runmod.EXECUTORS, "serial", Executor("serial", diverged, "test", parallel=False))
+    spec, out = load_spec(TINY), tmp_path / "out"
+    run_sweep(spec, out, executor="serial", limit=2, report=False)
+    csv1 = (out / "results.csv").read_text()
+    lines = (out / "journal.jsonl").read_text().splitlines()
+
+    def strict(name):
+        raise ValueError(f"not JSON: {name}")
+    rows = [json.loads(ln, parse_constant=strict) for ln in lines[1:]]
+    assert len(rows) == 3 and all(r["row"]["VF01"] == {"nonfinite": "inf"} for r in rows)
+    assert all(r["row"]["VF02"] == {"nonfinite": "nan"} for r in rows)
+    assert all(r["row"]["worst_value"] == {"nonfinite": "-inf"} for r in rows)
+    monkeypatch.setitem(runmod.EXECUTORS, "serial", Executor(
+        "serial", lambda *a: pytest.fail("resume re-ran a row"), "test", parallel=False))
+    s = run_sweep(spec, out, executor="serial", limit=2, resume=True, report=False)
+    assert s["timing"]["tasks_from_journal"] == len(lines) - 1
+    assert (out / "results.csv").read_text() == csv1 and ",-inf," in csv1 and ",inf,nan," in csv1
+
+
+def test_a_stage_that_began_within_the_delay_is_shown_when_it_lasts(monkeypatch, capsys):
+    import io
+
+    from edopt.util.progress import Progress
+    buf = io.StringIO()
+    pr = Progress(buf, delay=0.1, hold=True)
+    pr(0, 0, "planning")
+    time.sleep(0.4)
+    assert buf.getvalue() == "edopt: planning (0 s)\n"
+    quick = io.StringIO()
+    pr = Progress(quick, delay=0.2, hold=True)
+    pr(0, 0, "planning")
+    pr.close()  # ended within the delay: nothing, and no late line
+    time.sleep(0.4)
+    assert quick.getvalue() == ""
+    # the command: off a terminal (capsys), one newline-terminated line per stage shown
+    import edopt.cli.common as common
+    real = common.verification
+
+    def slow(p, args, prog):
+        prog(0, 0, "planning (weights, optimum per segment)")
+        time.sleep(0.5)
+        return real(p, args, None)
+    monkeypatch.setattr(Progress, "DELAY", 0.2)
+    monkeypatch.setattr(common, "verification", slow)
+    assert main(["verify", str(CASE1)]) == 0
+    err = capsys.readouterr().err
+    assert err == f"edopt: {CASE1}: planning (weights, optimum per segment) (0 s)\n"
+
+
+def test_sweep_progress_off_a_terminal_is_prefixed_lines(tmp_path, capsys, monkeypatch):
+    import io
+
+    from edopt.util.progress import Progress
+    buf = io.StringIO()
+    now = [0.0]
+    pr = Progress(buf, delay=0, interval=0.5, clock=lambda: now[0], rewrite=True,
+                  line=lambda d, t, w, e: f"sweep: {d}/{t} tasks, {w}")
+    for k in range(1, 5):
+        now[0] = 0.3 * k
+        pr(k, 4, "0 error(s)")
+    pr.close()
+    assert buf.getvalue() == ("edopt: sweep: 1/4 tasks, 0 error(s)\n"
+                              "edopt: sweep: 3/4 tasks, 0 error(s)\n"
+                              "edopt: sweep: 4/4 tasks, 0 error(s)\n")
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+    t = Tty()
+    pr = Progress(t, delay=0, interval=0.5, clock=lambda: 1.0, rewrite=True,
+                  line=lambda d, tot, w, e: f"sweep: {d}/{tot}")
+    pr(1, 2, "")
+    pr(2, 2, "")
+    pr.close()
+    assert t.getvalue() == "\rsweep: 1/2\rsweep: 2/2\n"  # the terminal's line, unchanged
+    assert main(["sweep", str(TINY), "--out", str(tmp_path / "o"), "--executor", "serial",
+                 "--limit", "2"]) in (0, 1)
+    err = capsys.readouterr().err
+    assert "\r" not in err and err.endswith("\n")
+    assert all(ln.startswith("edopt: sweep: ") for ln in err.splitlines())

@@ -59,7 +59,7 @@ def test_spec_errors_name_the_field():
     assert "axes.K1[1]: expected a finite number, found 'x'" in msg
     assert "axes.alpha_noise[0]: noise amplitude a must lie in [0, 1)" in msg
     assert "axes.objective[0]: must be one of file, min-norm" in msg
-    assert "axes.delay: not yet available" in msg
+    assert "axes.delay: not an axis of sweeps" in msg
     assert "axes.pinned.distribution: must be one of uniform, loguniform, choice" in msg
     assert "axes.K2: needs numbers low <= high" in msg
     assert "sweep.samples: an integer >= 1 (required with random axes)" not in msg  # no random
@@ -289,15 +289,15 @@ def test_resume_after_interruption(serial_run, tmp_path, monkeypatch):
 
 
 def test_progress_line_on_stderr(tmp_path, monkeypatch, capsys):
-    # one line rewritten with "\r" on any stream (here not a terminal), ended by a newline
+    # off a terminal (here): newline-terminated "edopt:" lines, throttled (issue 25, item 9)
     import re
 
     import edopt.studies.sweep.executors as ex
     monkeypatch.setattr(ex, "_env_is_single_threaded", lambda: True)
     run_sweep(load_spec(TINY), tmp_path, executor="serial", limit=1, report=False, quiet=False)
     err = capsys.readouterr().err
-    assert re.fullmatch(r"(\rsweep: [12]/2 tasks, 0 error\(s\), \d+\.\d s \(\d+\.\d\d/s\))+\n", err)
-    assert err.count("\rsweep: 2/2 tasks") == 1  # the last task is always shown
+    assert re.fullmatch(r"(edopt: sweep: [12]/2 tasks, 0 error\(s\), \d+\.\d s \(\d+\.\d\d/s\)\n)+", err)
+    assert err.count("edopt: sweep: 2/2 tasks") == 1  # the last task is always shown
     run_sweep(load_spec(TINY), tmp_path, executor="serial", limit=1, report=False, resume=True,
               quiet=False)
     assert capsys.readouterr().err == ""  # nothing to run: no line
@@ -308,7 +308,7 @@ def test_cli_exit_status_and_bad_spec(tmp_path, capsys):
     bad.write_text('[sweep]\nseed = 1\nproblems = ["x.toml"]\n[axes]\nloss = [0.1]\n')
     assert main(["sweep", str(bad), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
-    assert "axes.loss: not yet available" in err and "x.toml" in err
+    assert "axes.loss: not an axis of sweeps" in err and "x.toml" in err
     assert main(["sweep", str(TINY), "--out", str(tmp_path / "o"), "--executor", "serial",
                  "--scheduler", "tcp://127.0.0.1:1"]) == 2
     assert "--scheduler needs --executor dask" in capsys.readouterr().err

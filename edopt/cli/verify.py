@@ -53,13 +53,16 @@ def run_verify(args) -> int:
     _check_options(args)
     p = load_problem(args.file)
     prog = progress(args, f"{args.file}: ")
-    with out_dir(args.out) as tmp:
-        with solver_output_off():
-            ver = common.verification(p, args, prog)
-            if tmp is not None:
-                prog(0, 0, "writing the report")
-                write_report(ver, tmp, fmt=args.fig_format)
-    prog.close()
+    prog.hold = True  # each stage reports once, when it starts: show a long one (Progress)
+    try:
+        with out_dir(args.out) as tmp:
+            with solver_output_off():
+                ver = common.verification(p, args, prog)
+                if tmp is not None:
+                    prog(0, 0, "writing the report")
+                    write_report(ver, tmp, fmt=args.fig_format)
+    finally:
+        prog.close()
     if args.json:
         out = ver.to_dict()
         out.setdefault("execution", dict(ver.trajectory.execution))
@@ -123,6 +126,7 @@ def run_report(args) -> int:
     entries, unverified = [], list(missing)  # unverified: (file, message) for the index
     summary = [{"file": src, "verdict": "INVALID", "report": None, "error": msg} for src, msg in missing]
     prog = progress(args)
+    prog.hold = True  # as verify: a long stage that began early is still shown
 
     def line(text):
         prog.close()

@@ -9,8 +9,10 @@ stage, e.g. ``"simulate: segments"``).  A stage calls it once with ``done = 0`` 
 starts and after each unit; ``None`` (the default everywhere) means no reporting.
 :class:`Progress` is the command line's reporter: it stays silent for runs shorter than
 ``delay`` seconds, rewrites one line on a terminal and writes at most one line per
-``interval`` seconds elsewhere (a log file); ``line`` and ``rewrite`` give a study (the
-sweep) its own line, rewritten in place on any stream.
+``interval`` seconds elsewhere (a log file, each line ending in a newline and starting with
+``edopt:``); ``line`` and ``rewrite`` give a study (the sweep) its own line, rewritten in
+place on a terminal; ``hold`` writes a stage line that began during the delay once the
+delay is over, so a stage that starts early and lasts long is still shown.
 
 Inside one unit, a long computation may report its fraction done, ``fn(fraction)`` with
 0 <= fraction <= 1; :class:`Fraction` throttles such a callable to one call per percent.
@@ -18,6 +20,7 @@ Inside one unit, a long computation may report its fraction done, ``fn(fraction)
 from __future__ import annotations
 
 import sys
+import threading
 import time
 from typing import Callable, Protocol, TextIO
 
@@ -70,9 +73,16 @@ class Progress:
         ``line(done, total, what, elapsed) -> str``, the text of a line (``elapsed`` [s]
         since creation); default ``"edopt: {prefix}{what} {done}/{total} ({elapsed} s)"``.
     rewrite : bool, optional
-        True: every line rewrites the last one with ``"\r"`` on any stream, at most one per
-        ``interval``, and :meth:`close` ends it with a newline (it stays on the screen).
-        None (default): rewrite on a terminal only, and clear the line on :meth:`close`.
+        True: on a terminal every line rewrites the last one with ``"\r"``, at most one per
+        ``interval``, and :meth:`close` ends it with a newline (it stays on the screen); off
+        a terminal one line per ``interval``, each ending in a newline and starting with
+        ``edopt:`` (added to a ``line`` that lacks it).  None (default): rewrite on a
+        terminal only, and clear the line on :meth:`close`.
+    hold : bool
+        True: the last line held back by ``delay`` is written when the delay ends (from a
+        daemon timer, cancelled by :meth:`close`), on any stream: the command line's
+        ``verify``, whose stages (planning, the run, verifying) each report once when they
+        start.  False (default): a line within the delay is dropped.
     """
 
     #: Defaults of ``delay`` and ``interval`` [s].
@@ -83,7 +93,7 @@ class Progress:
                  delay: float | None = None, interval: float | None = None,
                  clock: Callable[[], float] = time.monotonic,
                  line: Callable[[int, int, str, float], str] | None = None,
-                 rewrite: bool | None = None):
+                 rewrite: bool | None = None, hold: bool = False):
         self._stream = stream
         self.enabled = enabled
         self.delay = self.DELAY if delay is None else delay
@@ -95,6 +105,10 @@ class Progress:
         self.prefix = ""  # e.g. the file being processed: "case2.toml: "
         self._line = line
         self.rewrite = rewrite
+        self.hold = hold
+        self._held = None  # (done, total, what) held back by the delay
+        self._timer = None
+        self._lock = threading.Lock()
 
     @property
     def stream(self) -> TextIO:
@@ -109,9 +123,30 @@ class Progress:
     def __call__(self, done: int, total: int, what: str) -> None:
         if not self.enabled:
             return
-        now = self._clock()
-        if now - self._t0 < self.delay:
-            return
+        with self._lock:
+            now = self._clock()
+            if now - self._t0 < self.delay:
+                if self.hold:
+                    self._held = (done, total, what)
+                    self._arm(self.delay - (now - self._t0))
+                return
+            self._held = None
+            self._write(done, total, what, now)
+
+    def _arm(self, wait: float) -> None:
+        """Start the timer that writes the held line when the delay ends (once)."""
+        if self._timer is None:
+            self._timer = threading.Timer(max(wait, 0.0), self._release)
+            self._timer.daemon = True
+            self._timer.start()
+
+    def _release(self) -> None:
+        with self._lock:
+            held, self._held = self._held, None
+            if held is not None and self.enabled:
+                self._write(*held, self._clock())
+
+    def _write(self, done: int, total: int, what: str, now: float) -> None:
         tty = self._tty()
         final = total > 0 and done >= total
         throttled = self.rewrite or not tty
@@ -119,13 +154,14 @@ class Progress:
             return
         line = self._text(done, total, what, now - self._t0)
         try:
-            if self.rewrite:
+            if self.rewrite and tty:
                 self.stream.write("\r" + line)
             elif tty:
                 self.stream.write("\r" + line.ljust(self._width))
                 self._width = len(line)
             else:
-                self.stream.write(line + "\n")
+                self.stream.write(line if line.startswith("edopt:") else "edopt: " + line)
+                self.stream.write("\n")
             self.stream.flush()
         except (OSError, ValueError):  # a closed stderr must not stop the run
             self.enabled = False
@@ -139,9 +175,15 @@ class Progress:
 
     def close(self) -> None:
         """Clear the terminal line (the results print on a clean screen); with ``rewrite``,
-        end the line with a newline instead."""
+        end the line with a newline instead (a terminal's; elsewhere every line has one).
+        A held line not yet written is dropped (the run ended within the delay)."""
+        with self._lock:
+            self._held = None
+            if self._timer is not None:
+                self._timer.cancel()
+                self._timer = None
         if self.rewrite:
-            if self.enabled and self._last is not None:
+            if self.enabled and self._last is not None and self._tty():
                 try:
                     self.stream.write("\n")
                     self.stream.flush()

@@ -1,11 +1,14 @@
 """Running a sweep: :func:`run_sweep` (the driver), the journal ``DIR/journal.jsonl`` (one
 JSON line per finished row, flushed and synced; read back, torn tail dropped, on resume), the
-summary and the progress line.  The final files are written under temporary names and
+summary and the progress line.  The journal is strict JSON: a non-finite number (a check
+value of a diverged run) is written as the marker ``{"nonfinite": "inf"}`` (``"-inf"``,
+``"nan"``) and read back as the float (:data:`NONFINITE`).  The final files are written under temporary names and
 renamed.
 """
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -16,7 +19,32 @@ from .executors import DEFAULT_EXECUTOR, EXECUTORS, check_executor, worker_count
 from .spec import SweepSpec
 from .task import SIGNIFICANT, format_csv, key_id, result_columns, verdict
 
-__all__ = ["run_sweep"]
+__all__ = ["run_sweep", "NONFINITE"]
+
+#: The journal's key of a non-finite number's marker, ``{"nonfinite": "inf"}``.
+NONFINITE = "nonfinite"
+
+
+def _json_safe(x):
+    """``x`` with every non-finite float replaced by its marker (strict JSON)."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return {NONFINITE: "nan" if x != x else ("inf" if x > 0 else "-inf")}
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    return x
+
+
+def _from_json(x):
+    """The inverse of :func:`_json_safe` on parsed JSON."""
+    if isinstance(x, dict):
+        if len(x) == 1 and NONFINITE in x:
+            return float(x[NONFINITE])
+        return {k: _from_json(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_from_json(v) for v in x]
+    return x
 
 
 def _out_folder(out: Path) -> tuple[Path, list[Path]]:
@@ -121,8 +149,8 @@ def _run(spec, out, jpath, executor, workers, scheduler, limit, resume, quiet, r
     with open(jpath, "a", encoding="utf-8") as journal:
         def on_row(key, row):
             nonlocal ran, errors
-            line = json.dumps({"key": key_id(key), "row": row})
-            done[key_id(key)] = json.loads(line)["row"]  # as a resumed run reads it
+            line = json.dumps({"key": key_id(key), "row": _json_safe(row)}, allow_nan=False)
+            done[key_id(key)] = _from_json(json.loads(line)["row"])  # as a resumed run reads it
             journal.write(line + "\n")
             journal.flush()
             os.fsync(journal.fileno())
@@ -192,7 +220,7 @@ def _read_journal(path: Path, fingerprint: str) -> dict:
                                   f"(fingerprint {rec.get('spec')!r}, this spec "
                                   f"{fingerprint!r}); use another --out or run without --resume")
             continue
-        done[rec["key"]] = rec["row"]
+        done[rec["key"]] = _from_json(rec["row"])
     return done
 
 

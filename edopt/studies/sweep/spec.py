@@ -26,9 +26,9 @@ MAX_SCENARIOS = 1_000_000
 #: the per-axis random streams).
 AXES = ("ug_pinned", "pinned", "K1", "K2", "alpha_noise", "beta_noise", "load_scale",
         "load_step", "initial", "weights", "objective")
-#: Axes reserved for the execution models of the communication issue (sampled agents,
-#: delays, message loss): named here so a spec that uses them fails with a clear message
-#: until those models exist; they will pass their values to the execution model.
+#: Axes reserved for the sampled execution model (sampled agents, delays, message loss):
+#: the model exists (``edopt verify --sample``) but sweeps run the continuous model only,
+#: so a spec that uses them fails with a message saying so.
 RESERVED_AXES = ("sample", "delay", "loss")
 #: Values of ``initial``.
 INITIAL_STATES = ("default", "optimum", "random")
@@ -225,9 +225,10 @@ def _spec_axes(ax: dict, issues) -> tuple[list, list]:
     grid, rnd = [], []
     for a in RESERVED_AXES:
         if a in ax:
-            issues.append(f"axes.{a}: not yet available: the sampled, delayed and lossy "
-                          "execution models (the communication issue) are being built; this "
-                          "axis is reserved and will pass its values to them")
+            issues.append(f"axes.{a}: not an axis of sweeps: a sweep runs the continuous "
+                          "model only; run the sampled, delayed, lossy model on one problem "
+                          "with `edopt verify FILE --sample H --delay D --loss P` "
+                          "(edopt.pipeline.verify_problem(model='sampled'))")
     for a in AXES:
         if a not in ax:
             continue
