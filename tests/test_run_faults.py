@@ -180,3 +180,37 @@ def test_sweep_progress_off_a_terminal_is_prefixed_lines(tmp_path, capsys, monke
     err = capsys.readouterr().err
     assert "\r" not in err and err.endswith("\n")
     assert all(ln.startswith("edopt: sweep: ") for ln in err.splitlines())
+
+
+# ------------------------------------------------------------------ item 6: divergence
+@pytest.mark.parametrize("h", [10.0, 100.0])
+def test_a_run_diverging_before_its_second_check_reports_a_finite_growth(case1, h):
+    import math
+
+    from edopt.design.plan import with_ground_truth
+    from edopt.verify import verify
+    p, pl = case1
+    pl = with_ground_truth(pl)
+    tr = simulate_sampled(p, pl, sample=h)
+    assert tr.diverged_at is not None and math.isfinite(tr.growth) and 1 < tr.growth < 1e6
+    assert tr.to_dict()["divergence"]["growth_is_lower_bound"] is False
+    text = tr.warnings[-1]
+    assert "inf" not in text and "1.79769e+308" not in text and f"×{tr.growth:.6g} per step" in text
+    vf15 = [c for s in verify(pl, tr).segments for c in s.checks if c.code == "VF15" and not c.passed]
+    assert vf15 and all(c.value == tr.growth for c in vf15)
+
+
+def test_growth_estimates_never_overflow():
+    import math
+
+    from edopt.run.sampled import GROWTH_MAX, _growth
+    # two finite increments: their ratio per step
+    assert _growth([(8, 1.0), (16, 256.0)], 16, (16, 1e9), 1.0) == (2.0, False)
+    # one finite check (blew up before the second): max|x| per step since t = 0
+    g, lower = _growth([(8, 1e10)], 8, (8, 1e16), 1.0)
+    assert not lower and g == pytest.approx(100.0)
+    # overflowed to inf: a finite lower bound
+    g, lower = _growth([(8, math.inf), (16, math.nan)], 16, (15, math.inf), 10.0)
+    assert lower and math.isfinite(g) and g == pytest.approx((1.7976931348623157e308 / 10) ** (1 / 16))
+    g, lower = _growth([(1, math.inf)], 1, (0, math.inf), 1.0)
+    assert lower and g == pytest.approx(GROWTH_MAX) and math.isfinite(g)

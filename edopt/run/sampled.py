@@ -70,11 +70,13 @@ piecewise constant between samples).
 
 **Divergence.**  When a state exceeds :data:`DIVERGENCE_FACTOR` times the problem's scale
 (or is not finite) the run stops; the trajectory records ``diverged_at`` [s] and the
-growth modulus per step estimated from the last steps' increments (for the linear loop
-they obey the same iteration as the state, without g; a defective dominant eigenvalue, as
-with K1 = K2 where λ drives χ at the same rate, adds a polynomial factor that fades only
-slowly), and verification reports VF15
-with finite numbers instead of overflowing.
+growth modulus per step estimated from the last steps' finite increments (for the linear
+loop they obey the same iteration as the state, without g; a defective dominant eigenvalue,
+as with K1 = K2 where λ drives χ at the same rate, adds a polynomial factor that fades only
+slowly), and verification reports VF15 with finite numbers instead of overflowing.  When
+fewer than two checks saw a finite increment (the run blew up before its second check), the
+growth is that of max|x| per step since t = 0, and if the state overflowed to inf it is the
+lower bound (float max / scale)^(1/k) (``growth_lower``: "at least"); never inf.
 """
 from __future__ import annotations
 
@@ -108,20 +110,22 @@ class SampledTrajectory(Trajectory):
 
     ``diverged_at`` is the time [s] at which the run stopped (None: it ran to the end),
     ``growth`` the growth modulus of the error per step estimated from the last steps, and
-    ``bound`` the value max|x| had to exceed.
+    ``bound`` the value max|x| had to exceed; ``growth_lower`` True when ``growth`` is only
+    a lower bound (the state overflowed before two checks: module docstring).
     """
 
     diverged_at: float | None = None
     growth: float | None = None
     bound: float = math.inf
     steps: int = 0
+    growth_lower: bool = False
 
     def to_dict(self, times=()) -> dict:
         d = super().to_dict(() if self.diverged_at is not None else times)
         d["execution"] = dict(self.execution)
         d["divergence"] = None if self.diverged_at is None else {
             "diverged_at": self.diverged_at, "growth_per_step": self.growth,
-            "bound": self.bound}
+            "growth_is_lower_bound": self.growth_lower, "bound": self.bound}
         d["steps"] = self.steps
         return d
 
@@ -244,7 +248,7 @@ class _SampledRun:
         self.hist0 = d * p.subgrid_sum(ch.out_deg * chi)
         self.runs, self.sat_any = [], np.zeros(n, bool)
         self.incs: deque = deque(maxlen=6)
-        self.diverged_at, self.growth = None, None
+        self.diverged_at, self.growth, self.growth_lower = None, None, False
         self.P_new = np.empty(n)
 
     def inflight(self, k):
@@ -324,8 +328,10 @@ class _SampledRun:
         if math.isfinite(big) and big <= self.bound:
             return False
         self.diverged_at = k * self.h
-        self.growth = _growth(self.incs)
         state = new if math.isfinite(big) else now
+        last = (k, big) if math.isfinite(big) else (
+            k - 1, max(float(np.max(np.abs(v), initial=0.0)) for v in now))
+        self.growth, self.growth_lower = _growth(self.incs, k, last, self.bound / DIVERGENCE_FACTOR)
         col = self.col
         self.cols = self.cols[:col] + [(k, k * self.h, s_idx)]
         for nm, v in zip(("lam", "chi", "pm", "ug"), state):
@@ -414,21 +420,37 @@ class _SampledRun:
                                     else self.out[nm] for nm in ("lam", "chi", "pm", "ug"))
         warnings = tuple(plan.warnings)
         if self.diverged_at is not None:
+            least = "at least " if self.growth_lower else ""
             warnings += (f"sampled run diverged: stopped at t = {self.diverged_at:g} s (max|x| > "
-                         f"{self.bound:.3g}), error growing ×{self.growth:.6g} per step",)
+                         f"{self.bound:.3g}), error growing {least}×{self.growth:.6g} per step",)
         return SampledTrajectory(self.p, self.out_t.copy(), lam_o, chi_o, pm_o, ug_o,
                                  tuple(self.runs), warnings, "sampled",
                                  time.perf_counter() - t_wall, int(self.sat_any.sum()), 0,
                                  plan, execution, self.diverged_at, self.growth, self.bound,
-                                 self.k)
+                                 self.k, self.growth_lower)
 
 
-def _growth(incs) -> float:
-    """Growth modulus per step of the increments x[k+1] − x[k] over the last checks."""
-    (k0, a), (k1, b) = incs[0], incs[-1]
-    if k1 <= k0 or not (a > 0) or not math.isfinite(b):
-        return math.inf
-    return float((b / a) ** (1.0 / (k1 - k0)))
+#: The largest growth per step reported (a lower bound capped here stays a lower bound).
+GROWTH_MAX = 1e300
+
+
+def _growth(incs, k: int, last: tuple, scale: float) -> tuple[float, bool]:
+    """(growth modulus per step, True if only a lower bound), always finite: from the first
+    and last finite increments x[k+1] − x[k] over the last checks; else from max|x| at
+    ``last = (step, value)`` against the problem's ``scale`` at t = 0; else (the state
+    overflowed) the lower bound (float max / scale)^(1/k)."""
+    fin = [(kk, v) for kk, v in incs if math.isfinite(v) and v > 0]
+    if len(fin) >= 2 and fin[-1][0] > fin[0][0]:
+        (k0, a), (k1, b) = fin[0], fin[-1]
+        g = (b / a) ** (1.0 / (k1 - k0))
+        if math.isfinite(g) and g <= GROWTH_MAX:
+            return float(g), False
+        log_g, lower = (math.log(b) - math.log(a)) / (k1 - k0), False
+    elif math.isfinite(last[1]) and last[1] > 0 and last[0] > 0:
+        log_g, lower = (math.log(last[1]) - math.log(scale)) / last[0], False
+    else:
+        log_g, lower = (math.log(np.finfo(float).max) - math.log(scale)) / max(k, 1), True
+    return float(math.exp(min(log_g, math.log(GROWTH_MAX)))), lower
 
 
 def full_state(tr: Trajectory) -> np.ndarray:
