@@ -214,3 +214,59 @@ def test_growth_estimates_never_overflow():
     assert lower and math.isfinite(g) and g == pytest.approx((1.7976931348623157e308 / 10) ** (1 / 16))
     g, lower = _growth([(1, math.inf)], 1, (0, math.inf), 1.0)
     assert lower and g == pytest.approx(GROWTH_MAX) and math.isfinite(g)
+
+
+# ------------------------------------------------------------------ item 5: Ctrl-C
+def test_ctrl_c_on_report_claims_no_file_and_leaves_nothing(tmp_path, capsys, monkeypatch):
+    import edopt.cli.verify as cv
+    real, calls = cv._report_one, []
+
+    def interrupted(args, f, name, tmp, prog):
+        calls.append(f)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(args, f, name, tmp, prog)
+    monkeypatch.setattr(cv, "_report_one", interrupted)
+    out = tmp_path / "r"
+    assert main(["report", str(CASE1), str(CASE1.with_name("case2.toml")), "--out", str(out)]) == 130
+    got = capsys.readouterr()
+    assert len(calls) == 2 and "PASSED" not in got.out and "->" not in got.out
+    assert got.err.endswith("edopt: interrupted\n") and "Traceback" not in got.err
+    assert list(tmp_path.iterdir()) == []  # no report, no temporary folder
+
+
+def test_ctrl_c_on_sweep_exits_at_once_and_keeps_the_journal(tmp_path):
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    spec = tmp_path / "many.toml"
+    spec.write_text(TINY.read_text().replace("samples = 2", "samples = 100").replace("dt = 20.0", "dt = 0.5")
+                    .replace("../paper/case1.toml", str(CASE1)))
+    out = tmp_path / "out"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, "-m", "edopt", "sweep", str(spec), "--out", str(out),
+                             "--executor", "process", "--workers", "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        journal, t_end = out / "journal.jsonl", time.monotonic() + 120
+        while time.monotonic() < t_end and proc.poll() is None:  # the first rows are in
+            if journal.exists() and len(journal.read_text().splitlines()) >= 3:
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, "the sweep ended before it could be interrupted"
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        out_text, err = proc.communicate(timeout=60)
+        waited = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130 and waited < 5, (proc.returncode, waited, err[-500:])
+    assert "edopt: interrupted" in err and "Traceback" not in err
+    assert not (out / "results.csv").exists() and not (out / "summary.json").exists()
+    lines = journal.read_text().splitlines()
+    assert len(lines) >= 3 and all(json.loads(ln) for ln in lines)  # rows kept for --resume

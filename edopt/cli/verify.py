@@ -134,23 +134,28 @@ def run_report(args) -> int:
 
     for src, msg in missing:
         line(f"{src}: INVALID: {msg}")
-    with out_dir(args.out) as tmp:  # checked before any work; complete or not at all
-        for i, f in enumerate(files):
-            prog.prefix = f"[{i + 1}/{len(files)}] {f}: "
-            # one folder per problem: its stem, or parent-stem where two files share a stem
-            name = f.stem if stems.count(f.stem) == 1 else f"{f.parent.name}-{f.stem}"
-            verdict, ver, err = _report_one(args, f, name, tmp, prog)
-            if ver is not None:
-                entries.append((str(f), ver, name))
-                summary.append({"file": str(f), "verdict": verdict, "report": f"{name}/report.html",
-                                "error": None})
-                line(f"{f}: {verdict} -> {args.out}/{name}/report.html")
-                continue
-            unverified.append((str(f), err))
-            summary.append({"file": str(f), "verdict": verdict, "report": None, "error": err})
-            line(f"{f}: {verdict}: {err}")
-        write_index(entries, tmp, invalid=unverified)
-    prog.close()
+    written = []  # each file's line, printed once the folder is written (not on Ctrl-C)
+    try:
+        with out_dir(args.out) as tmp:  # checked before any work; complete or not at all
+            for i, f in enumerate(files):
+                prog.prefix = f"[{i + 1}/{len(files)}] {f}: "
+                # one folder per problem: its stem, or parent-stem where two files share a stem
+                name = f.stem if stems.count(f.stem) == 1 else f"{f.parent.name}-{f.stem}"
+                verdict, ver, err = _report_one(args, f, name, tmp, prog)
+                if ver is not None:
+                    entries.append((str(f), ver, name))
+                    summary.append({"file": str(f), "verdict": verdict, "report": f"{name}/report.html",
+                                    "error": None})
+                    written.append(f"{f}: {verdict} -> {args.out}/{name}/report.html")
+                    continue
+                unverified.append((str(f), err))
+                summary.append({"file": str(f), "verdict": verdict, "report": None, "error": err})
+                written.append(f"{f}: {verdict}: {err}")
+            write_index(entries, tmp, invalid=unverified)
+    finally:
+        prog.close()
+    for text in written:
+        line(text)
     count = {k: sum(e["verdict"] == k for e in summary) for k in ("PASSED", "FAILED", "INVALID", "ERROR")}
     status = 2 if count["INVALID"] else 1 if (count["FAILED"] or count["ERROR"]) else 0
     if args.json:

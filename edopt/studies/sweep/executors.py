@@ -76,9 +76,11 @@ def _run_process(spec, keys, on_row, workers, scheduler, info=None):
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with _thread_env(), ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                            initializer=_worker_init) as ex:
-        futs = {ex.submit(run_task, spec, key): key for key in keys}
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                             initializer=_worker_init)
+    try:
+        with _thread_env():  # the workers start at submit and inherit it
+            futs = {ex.submit(run_task, spec, key): key for key in keys}
         for f in as_completed(futs):
             key = futs[f]
             try:
@@ -86,7 +88,24 @@ def _run_process(spec, keys, on_row, workers, scheduler, info=None):
             except Exception as exc:  # the worker died (BrokenProcessPool)
                 row = lost_row(spec, key, exc)
             on_row(key, row)
+    except BaseException:  # Ctrl-C (or a failing on_row): stop now, not after every task
+        _stop_pool(ex)
+        raise
+    ex.shutdown(wait=True)
     return info or f"process ({workers} workers)"
+
+
+def _stop_pool(ex) -> None:
+    """Shut a process pool down without waiting: pending tasks cancelled, the workers'
+    running tasks ended (their rows are not journalled; ``--resume`` runs them again)."""
+    terminate = getattr(ex, "terminate_workers", None)  # Python >= 3.14
+    if terminate is not None:  # it shuts the pool down itself
+        terminate()
+        return
+    procs = list((getattr(ex, "_processes", None) or {}).values())  # shutdown drops the map
+    ex.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        proc.terminate()
 
 
 def _run_dask(spec, keys, on_row, workers, scheduler):
@@ -124,13 +143,17 @@ def _run_dask(spec, keys, on_row, workers, scheduler):
         for key in keys:
             futs[client.submit(run_task, sp, key, key=f"edopt-sweep-{token}-{key_id(key)}",
                                pure=False)] = key
-        for f in as_completed(list(futs)):
-            key = futs[f]
-            try:
-                row = f.result()
-            except Exception as exc:  # a worker lost, a scheduler gone
-                row = lost_row(spec, key, exc)
-            on_row(key, row)
+        try:
+            for f in as_completed(list(futs)):
+                key = futs[f]
+                try:
+                    row = f.result()
+                except Exception as exc:  # a worker lost, a scheduler gone
+                    row = lost_row(spec, key, exc)
+                on_row(key, row)
+        except BaseException:  # Ctrl-C: cancel what is left before the cluster closes
+            client.cancel(list(futs), force=True)
+            raise
         return where
 
 

@@ -7,6 +7,7 @@ renamed.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -129,8 +130,8 @@ def run_sweep(spec: SweepSpec, out, *, executor: str = DEFAULT_EXECUTOR,
     try:
         return _run(spec, out, jpath, executor, workers, scheduler, limit, resume, quiet,
                     report)
-    except OptionError:  # a refusal before any row: no empty --out left behind
-        _remove_created(created, jpath)
+    except (OptionError, KeyboardInterrupt):  # a refusal or Ctrl-C before any row: no
+        _remove_created(created, jpath)          # empty --out left behind (rows stay)
         raise
 
 
@@ -146,7 +147,7 @@ def _run(spec, out, jpath, executor, workers, scheduler, limit, resume, quiet, r
     prog = Progress(enabled=not quiet, delay=0.0, interval=0.5, clock=time.perf_counter,
                     line=_progress_line, rewrite=True)
     ran = errors = 0
-    with open(jpath, "a", encoding="utf-8") as journal:
+    with open(jpath, "a", encoding="utf-8") as journal, _closing(prog):
         def on_row(key, row):
             nonlocal ran, errors
             line = json.dumps({"key": key_id(key), "row": _json_safe(row)}, allow_nan=False)
@@ -159,7 +160,6 @@ def _run(spec, out, jpath, executor, workers, scheduler, limit, resume, quiet, r
             prog(ran, len(todo), f"{errors} error(s)")
         where = EXECUTORS[executor].run(spec, todo, on_row, workers, scheduler) if todo else \
             f"{executor} (nothing to run)"
-    prog.close()
     wall = time.perf_counter() - t0
     rows = [done[str(i)] for i in range(N) if str(i) in done]
     base = [done[f"b{k}"] for k in range(len(spec.problems)) if f"b{k}" in done]
@@ -167,6 +167,15 @@ def _run(spec, out, jpath, executor, workers, scheduler, limit, resume, quiet, r
                        ran=len(todo), resumed=len(keys) - len(todo))
     _write_files(out, spec, rows, base, summary, report=report)
     return summary
+
+
+@contextlib.contextmanager
+def _closing(prog):
+    """``prog`` closed however the block ends (the terminal's line ended on Ctrl-C too)."""
+    try:
+        yield prog
+    finally:
+        prog.close()
 
 
 def _write_files(out: Path, spec: SweepSpec, rows, base, summary, *, report: bool) -> None:
