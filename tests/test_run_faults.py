@@ -270,3 +270,29 @@ def test_ctrl_c_on_sweep_exits_at_once_and_keeps_the_journal(tmp_path):
     assert not (out / "results.csv").exists() and not (out / "summary.json").exists()
     lines = journal.read_text().splitlines()
     assert len(lines) >= 3 and all(json.loads(ln) for ln in lines)  # rows kept for --resume
+
+
+# ------------------------------------------------------------------ item 8: conditioning
+@pytest.mark.parametrize("old,new,kt", [("K1 = 1.0", "K1 = 1e9", "1.2e+12"),
+                                        ("horizon = 1200.0", "horizon = 1e12", "1e+12")])
+def test_a_stiff_loop_warns_that_vf11_may_fail_from_rounding(tmp_path, capsys, old, new, kt):
+    from edopt.design.plan import conditioning_warning
+    text = CASE1.read_text()
+    assert old in text
+    f = tmp_path / "stiff.toml"
+    f.write_text(text.replace(old, new, 1))
+    p = load_problem(f)
+    w = conditioning_warning(p)
+    assert w is not None and "conditioning: max(K1, K2)·T = " in w and f"= {kt} in the segment" in w
+    assert "against VF11's default tolerance 1e-06 kW" in w and "lower K1/K2" in w
+    assert w in plan(p, ground_truth=False).warnings
+    assert main(["verify", str(f), "--quiet"]) in (0, 1)  # the verdict is unchanged
+    main(["verify", str(f)])
+    assert f"  warning: {w}" in capsys.readouterr().out
+
+
+def test_no_committed_problem_is_ill_conditioned():
+    from edopt.design.plan import conditioning_warning
+    files = [f for f in (ROOT / "problems").rglob("*.toml") if f.parent.name != "sweeps"]
+    assert len(files) > 20
+    assert [f.name for f in files if conditioning_warning(load_problem(f))] == []

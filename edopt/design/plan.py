@@ -33,7 +33,8 @@ from .certificate import Certificate, certify
 from .events import Decision, RuleContext, remember, rule_for
 from .weights import GraphDesign
 
-__all__ = ["Plan", "SegmentPlan", "Decision", "plan", "with_ground_truth", "EIG_CHECK_MAX_PLAN", "DEFAULT_SOLVER"]
+__all__ = ["Plan", "SegmentPlan", "Decision", "plan", "with_ground_truth", "conditioning_warning",
+           "EIG_CHECK_MAX_PLAN", "DEFAULT_SOLVER"]
 
 #: Largest m for which the plan's certificates run the dense eigen checks (spectral
 #: abscissa, Perron vector); above it the certificate relies on irreducibility and
@@ -167,6 +168,41 @@ def _unbalanced_warning(p: Problem) -> str | None:
             "power mismatch and the subgrid need not balance")
 
 
+#: The invariant drift's default tolerance as VF11 sets it (:mod:`edopt.verify.checks`):
+#: max(DRIFT_FLOOR kW, DRIFT_REL · max_j |D_j|); the plan cannot import verification (a
+#: later stage), so the conditioning warning restates it here.
+DRIFT_FLOOR, DRIFT_REL = 1e-6, 1e-10
+#: Warn when the rounding drift predicted by :func:`conditioning_warning` exceeds this
+#: fraction of that tolerance (the measured drift is 1–7 times the prediction).
+DRIFT_WARN_FRACTION = 0.1
+
+
+def conditioning_warning(p: Problem) -> str | None:
+    """A warning when double precision alone may fail VF11 (issue 25, item 8): the loop's
+    rates scale with K = max(K1, K2), so rounding drifts the estimator invariant by about
+    ε·K·T·max_j |D_j| over a segment of T seconds (measured within ×7 of that on paper
+    Case 1 with K1 = 1e6, 1e9 and a horizon of 1e12 s; the committed problems stay more
+    than 200 times below the threshold).  The worst segment is named; None when it is
+    more than :data:`DRIFT_WARN_FRACTION` below the tolerance."""
+    K = max(p.K1, p.K2)
+    worst = None
+    for seg in p.segments:
+        D = float(np.max(np.abs(p.subgrid_sum(seg.loads)), initial=0.0))
+        T = seg.t_end - seg.t_start
+        est = float(np.finfo(float).eps) * K * T * D
+        tol = max(DRIFT_FLOOR, DRIFT_REL * D)
+        if est > DRIFT_WARN_FRACTION * tol and (worst is None or est / tol > worst[0]):
+            worst = (est / tol, seg, T, est, tol)
+    if worst is None:
+        return None
+    _, seg, T, est, tol = worst
+    return (f"conditioning: max(K1, K2)·T = {K:g} × {T:g} s = {K * T:.3g} in the segment from "
+            f"t = {seg.t_start:g} s, so double-precision rounding alone may drift the "
+            f"estimator invariant by about ε·K·T·max|D| = {est:.2g} kW, against VF11's default "
+            f"tolerance {tol:.2g} kW: a VF11 FAIL there may be conditioning, not the scheme; "
+            "lower K1/K2 or the horizon (rescale the time unit)")
+
+
 def plan(problem: Problem, *, objective: str | None = None, solver: str | None = None,
          ground_truth: bool = True) -> Plan:
     """Design the scheme for every segment of ``problem`` (see the module docstring).
@@ -205,9 +241,9 @@ def plan(problem: Problem, *, objective: str | None = None, solver: str | None =
     objective = objective or p.weights.objective
     eig = p.m <= EIG_CHECK_MAX_PLAN
     warnings: list[str] = []
-    w = _unbalanced_warning(p)
-    if w:
-        warnings.append(w)
+    for w in (_unbalanced_warning(p), conditioning_warning(p)):
+        if w:
+            warnings.append(w)
     segs: list[SegmentPlan] = []
     om = R = None
     A_prev, G_prev = p.A, p.G
