@@ -1,11 +1,15 @@
 """Running a sweep: :func:`run_sweep` (the driver), the journal ``DIR/journal.jsonl`` (one
 JSON line per finished row, flushed and synced; read back, torn tail dropped, on resume), the
-summary and the progress line.  The final files are written under temporary names and
+summary and the progress line.  The journal is strict JSON: a non-finite number (a check
+value of a diverged run) is written as the marker ``{"nonfinite": "inf"}`` (``"-inf"``,
+``"nan"``) and read back as the float (:data:`NONFINITE`).  The final files are written under temporary names and
 renamed.
 """
 from __future__ import annotations
 
+import contextlib
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -16,15 +20,42 @@ from .executors import DEFAULT_EXECUTOR, EXECUTORS, check_executor, worker_count
 from .spec import SweepSpec
 from .task import SIGNIFICANT, format_csv, key_id, result_columns, verdict
 
-__all__ = ["run_sweep"]
+__all__ = ["run_sweep", "NONFINITE"]
+
+#: The journal's key of a non-finite number's marker, ``{"nonfinite": "inf"}``.
+NONFINITE = "nonfinite"
 
 
-def _out_folder(out: Path) -> Path:
-    """``out`` created (with its parents) and proved writable, before any work; an
+def _json_safe(x):
+    """``x`` with every non-finite float replaced by its marker (strict JSON)."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return {NONFINITE: "nan" if x != x else ("inf" if x > 0 else "-inf")}
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    return x
+
+
+def _from_json(x):
+    """The inverse of :func:`_json_safe` on parsed JSON."""
+    if isinstance(x, dict):
+        if len(x) == 1 and NONFINITE in x:
+            return float(x[NONFINITE])
+        return {k: _from_json(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_from_json(v) for v in x]
+    return x
+
+
+def _out_folder(out: Path) -> tuple[Path, list[Path]]:
+    """``out`` created (with its parents) and proved writable, before any work, and the
+    folders this call created (removed again by :func:`_remove_created` on a refusal); an
     OptionError naming the folder and the reason otherwise (a file in the way, a parent
-    that is a file, no permission)."""
+    that is a file, no permission), leaving no folder behind."""
     import tempfile
 
+    created = [q for q in (out, *out.parents) if not q.exists()]
     try:
         if out.exists() and not out.is_dir():
             raise FileExistsError(0, "exists and is not a directory", str(out))
@@ -32,10 +63,25 @@ def _out_folder(out: Path) -> Path:
         with tempfile.NamedTemporaryFile(dir=out, prefix=".edopt-probe-"):
             pass
     except OSError as exc:
+        _remove_created(created)
         why = exc.strerror or type(exc).__name__
         raise OptionError(f"--out: cannot write {out}: {why}"
                           + (f" ({exc.filename})" if exc.filename and str(exc.filename) != str(out) else "")) from None
-    return out
+    return out, created
+
+
+def _remove_created(created: list[Path], journal: Path | None = None) -> None:
+    """Undo :func:`_out_folder` after a refusal: the fresh journal (header only) and the
+    folders it created, deepest first, each only if empty."""
+    if journal is not None and created and journal.exists():
+        with open(journal, encoding="utf-8") as fh:
+            if len(fh.read().splitlines()) <= 1:
+                journal.unlink()
+    for q in created:
+        try:
+            q.rmdir()
+        except OSError:
+            break  # not empty (or gone): keep it and its parents
 
 
 def run_sweep(spec: SweepSpec, out, *, executor: str = DEFAULT_EXECUTOR,
@@ -79,8 +125,18 @@ def run_sweep(spec: SweepSpec, out, *, executor: str = DEFAULT_EXECUTOR,
     check_executor(executor, workers, scheduler)
     if limit is not None and limit < 0:
         raise OptionError(f"--limit: must be >= 0, found {limit}")
-    out = _out_folder(Path(out))
+    out, created = _out_folder(Path(out))
     jpath = out / "journal.jsonl"
+    try:
+        return _run(spec, out, jpath, executor, workers, scheduler, limit, resume, quiet,
+                    report)
+    except (OptionError, KeyboardInterrupt):  # a refusal or Ctrl-C before any row: no
+        _remove_created(created, jpath)          # empty --out left behind (rows stay)
+        raise
+
+
+def _run(spec, out, jpath, executor, workers, scheduler, limit, resume, quiet, report):
+    """:func:`run_sweep` once ``out`` is writable."""
     done = _open_journal(jpath, spec, resume)
     N = len(spec)
     n_run = N if limit is None else min(limit, N)
@@ -91,11 +147,11 @@ def run_sweep(spec: SweepSpec, out, *, executor: str = DEFAULT_EXECUTOR,
     prog = Progress(enabled=not quiet, delay=0.0, interval=0.5, clock=time.perf_counter,
                     line=_progress_line, rewrite=True)
     ran = errors = 0
-    with open(jpath, "a", encoding="utf-8") as journal:
+    with open(jpath, "a", encoding="utf-8") as journal, _closing(prog):
         def on_row(key, row):
             nonlocal ran, errors
-            line = json.dumps({"key": key_id(key), "row": row})
-            done[key_id(key)] = json.loads(line)["row"]  # as a resumed run reads it
+            line = json.dumps({"key": key_id(key), "row": _json_safe(row)}, allow_nan=False)
+            done[key_id(key)] = _from_json(json.loads(line)["row"])  # as a resumed run reads it
             journal.write(line + "\n")
             journal.flush()
             os.fsync(journal.fileno())
@@ -104,7 +160,6 @@ def run_sweep(spec: SweepSpec, out, *, executor: str = DEFAULT_EXECUTOR,
             prog(ran, len(todo), f"{errors} error(s)")
         where = EXECUTORS[executor].run(spec, todo, on_row, workers, scheduler) if todo else \
             f"{executor} (nothing to run)"
-    prog.close()
     wall = time.perf_counter() - t0
     rows = [done[str(i)] for i in range(N) if str(i) in done]
     base = [done[f"b{k}"] for k in range(len(spec.problems)) if f"b{k}" in done]
@@ -112,6 +167,15 @@ def run_sweep(spec: SweepSpec, out, *, executor: str = DEFAULT_EXECUTOR,
                        ran=len(todo), resumed=len(keys) - len(todo))
     _write_files(out, spec, rows, base, summary, report=report)
     return summary
+
+
+@contextlib.contextmanager
+def _closing(prog):
+    """``prog`` closed however the block ends (the terminal's line ended on Ctrl-C too)."""
+    try:
+        yield prog
+    finally:
+        prog.close()
 
 
 def _write_files(out: Path, spec: SweepSpec, rows, base, summary, *, report: bool) -> None:
@@ -165,7 +229,7 @@ def _read_journal(path: Path, fingerprint: str) -> dict:
                                   f"(fingerprint {rec.get('spec')!r}, this spec "
                                   f"{fingerprint!r}); use another --out or run without --resume")
             continue
-        done[rec["key"]] = rec["row"]
+        done[rec["key"]] = _from_json(rec["row"])
     return done
 
 

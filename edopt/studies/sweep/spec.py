@@ -15,15 +15,20 @@ from pathlib import Path
 from ...errors import OptionError, ProblemError
 
 __all__ = ["SweepSpec", "AXES", "RESERVED_AXES", "INITIAL_STATES", "WEIGHT_OVERRIDES",
-           "DISTRIBUTIONS", "load_spec", "parse_spec", "is_sweep_spec"]
+           "DISTRIBUTIONS", "MAX_SCENARIOS", "load_spec", "parse_spec", "is_sweep_spec"]
+
+#: The most scenarios a spec may hold (problems × grid points × samples): a sweep keeps
+#: every row in memory to write results.csv, so a larger spec is refused when it is read,
+#: before any folder is created or scenario runs; split it into several specs (or --limit).
+MAX_SCENARIOS = 1_000_000
 
 #: The axes a spec may vary, in canonical order (the order of results.csv's columns and of
 #: the per-axis random streams).
 AXES = ("ug_pinned", "pinned", "K1", "K2", "alpha_noise", "beta_noise", "load_scale",
         "load_step", "initial", "weights", "objective")
-#: Axes reserved for the execution models of the communication issue (sampled agents,
-#: delays, message loss): named here so a spec that uses them fails with a clear message
-#: until those models exist; they will pass their values to the execution model.
+#: Axes reserved for the sampled execution model (sampled agents, delays, message loss):
+#: the model exists (``edopt verify --sample``) but sweeps run the continuous model only,
+#: so a spec that uses them fails with a message saying so.
 RESERVED_AXES = ("sample", "delay", "loss")
 #: Values of ``initial``.
 INITIAL_STATES = ("default", "optimum", "random")
@@ -157,6 +162,13 @@ def parse_spec(raw: dict, *, base=".", source: str = "") -> SweepSpec:
         issues.append(f"sweep.samples: an integer >= 1 (required with random axes), found "
                       f"{samples!r}")
         samples = 1
+    total = len(problems) * math.prod(len(v) for _, v in grid) * samples
+    if total > MAX_SCENARIOS:
+        issues.append(f"sweep.samples: {len(problems)} problem(s) × "
+                      f"{math.prod(len(v) for _, v in grid)} grid point(s) × {samples} "
+                      f"sample(s) = {total:,} scenarios, over the maximum of {MAX_SCENARIOS:,} "
+                      "(edopt.studies.sweep.MAX_SCENARIOS: every row is kept in memory); "
+                      "split the sweep into several specs")
     if issues:
         raise ProblemError(issues, source or None)
     return SweepSpec(name=name, seed=int(seed), samples=int(samples), problems=problems,
@@ -213,9 +225,10 @@ def _spec_axes(ax: dict, issues) -> tuple[list, list]:
     grid, rnd = [], []
     for a in RESERVED_AXES:
         if a in ax:
-            issues.append(f"axes.{a}: not yet available: the sampled, delayed and lossy "
-                          "execution models (the communication issue) are being built; this "
-                          "axis is reserved and will pass its values to them")
+            issues.append(f"axes.{a}: not an axis of sweeps: a sweep runs the continuous "
+                          "model only; run the sampled, delayed, lossy model on one problem "
+                          "with `edopt verify FILE --sample H --delay D --loss P` "
+                          "(edopt.pipeline.verify_problem(model='sampled'))")
     for a in AXES:
         if a not in ax:
             continue
