@@ -220,7 +220,8 @@ def run_agents(problem: Problem, plan, *, sample: float, delay: int = 0, loss: f
     p = problem
     from ..continuous import run_inputs
 
-    run_inputs(p, plan, times=times, dt=dt)  # the same checks as the other models
+    h = float(sample) if isinstance(sample, (int, float)) and sample > 0 else 0.0  # checked below
+    run_inputs(p, plan, times=times, dt=dt, step=h)  # the same checks as the sampled model
     if transport not in ("sim", "tcp"):
         raise OptionError(f"transport: choose sim or tcp, found {transport!r}")
     if isinstance(processes, bool) or int(processes) != processes or processes < 1:
