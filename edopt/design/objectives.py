@@ -60,8 +60,9 @@ class Objective:
     ``certificate_fields()`` (``fastest``).  ``cvxpy_form(w, rp)`` returns (cvxpy
     objective, extra constraints) for the variable w of per-edge weights, posed with (sle)
     and the bounds; None when the objective is not a convex program.  ``needs_f``: the
-    ``lp`` cost vector is required; ``needs_lo``: lo > 0 is required (defaulted when not
-    given, and the design states it).
+    ``lp`` cost vector is required (and only such an objective reads f: every other one,
+    ``min-total`` included, which is f = 1, ignores a file's ``[weights] f``);
+    ``needs_lo``: lo > 0 is required (defaulted when not given, and the design states it).
     """
 
     name: str
@@ -97,6 +98,11 @@ def _cf_lp(rp):
     return knapsack(rp.rows, rp.m, f, rp.v_cols, rp.c, rp.lo, rp.hi)
 
 
+def _cf_min_total(rp):
+    # eq. (opti) with f = 1 (README): never the file's [weights] f, which is lp's alone
+    return knapsack(rp.rows, rp.m, np.ones(len(rp.rows)), rp.v_cols, rp.c, rp.lo, rp.hi)
+
+
 def _cf_fastest(rp):
     from .fastest import fastest
     return fastest(rp)
@@ -117,6 +123,11 @@ def _cp_lp(w, rp):
     return cp.Minimize((np.ones(len(rp.rows)) if rp.f is None else rp.f) @ w), []
 
 
+def _cp_min_total(w, rp):
+    import cvxpy as cp
+    return cp.Minimize(cp.sum(w)), []  # f = 1, whatever the file's f
+
+
 def _cp_min_max(w, rp):
     import cvxpy as cp
     t = cp.Variable()
@@ -135,7 +146,8 @@ REGISTRY: dict[str, Objective] = {o.name: o for o in (
     Objective("min-norm", "QP", "least squares ‖ω‖² (eq. (opti1)); = M̂⁺ρv (eq. (Wm))",
               _cf_min_norm, _cp_min_norm),
     Objective("lp", "LP", "min fᵀω, f from the file (eq. (opti))", _cf_lp, _cp_lp, needs_f=True),
-    Objective("min-total", "LP", "min Σω (eq. (opti) with f = 1)", _cf_lp, _cp_lp),
+    Objective("min-total", "LP", "min Σω (eq. (opti) with f = 1)", _cf_min_total,
+              _cp_min_total),
     Objective("min-max", "LP", "min max ω (the uniform row attains it)", _cf_uniform,
               _cp_min_max),
     Objective("prior", "QP", "least change from ω⁰ (default all ones: the unweighted graph)",

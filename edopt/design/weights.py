@@ -244,13 +244,19 @@ def _bounds(entry: Objective, objective: str, lo, hi_: float, graph: tuple, what
 
 
 def _costs(entry: Objective, objective: str, f, prior, rows, cols):
-    """The objective's per-edge data in CSR order: the cost f (``lp``) and the prior ω⁰."""
+    """The objective's per-edge data in CSR order: the cost f (``lp``) and the prior ω⁰.
+
+    f is checked when given and kept only for an objective that needs it (``lp``): any
+    other objective gets f = None (``min-total`` is eq. (opti) with f = 1).
+    """
     if f is not None:
         f = np.asarray(f, float)
         if f.shape != (len(rows),):
             raise OptionError(f"f: expected one cost per edge ({len(rows)}), found shape {f.shape}")
     elif entry.needs_f:
         raise OptionError(f"objective {objective!r} needs a cost vector f (one entry per edge)")
+    if not entry.needs_f:
+        f = None  # only lp reads f; min-total is f = 1 (README), never the file's f
     w0 = None
     if objective == "prior":
         if prior is None:
