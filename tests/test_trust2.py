@@ -8,6 +8,7 @@ The independent answers are computed here (scipy's linprog, dense eigenvalues, e
 fractions), not by edopt's own routes.
 """
 import json
+from fractions import Fraction
 
 import numpy as np
 import pytest
@@ -85,3 +86,123 @@ def test_min_total_is_the_f_equal_one_lp_with_or_without_f(seed):
             d = design_graph(A, v, objective="min-total", lo=lo, f=ff, method=method)
             assert d.certificate.total_weight == pytest.approx(want, rel=1e-6, abs=1e-9), \
                 (method, ff is None)
+
+
+# ------------------------------------------------------- item 3: a tiny joint infeasibility
+def _one_subgrid(u0_min, u1_max, W=(0.5, 0.5), load=100.0, p_lim=(-np.inf, np.inf),
+                 pm=(-np.inf, np.inf)):
+    """One subgrid (one DG) feeding two UGs by W: P_UG,0 = W_0·P_M and P_UG,1 = W_1·P_M."""
+    from edopt.model.problem import Problem
+    return Problem(name="gap", dg_names=("A",), dg_subgrid=[0], alpha=[0.01], beta=[0.1],
+                   p_min=[p_lim[0]], p_max=[p_lim[1]], load=[load], subgrid_names=("S",),
+                   flexible=[0], intra_edges=np.zeros((0, 2)), ug_names=("U0", "U1"),
+                   prices=[0.3, 0.3], W=[list(W)], flex_edges=np.zeros((0, 2)), pinned=[True],
+                   ug_edges=[(0, 1), (1, 0)], ug_pinned=[True, False],
+                   pm_min=np.array([pm[0]]), pm_max=np.array([pm[1]]),
+                   ug_min=np.array([u0_min, -np.inf]), ug_max=np.array([np.inf, u1_max]))
+
+
+def _exactly_infeasible(p) -> bool:
+    """The independent answer: the intersection of P_M's intervals, in fractions."""
+    lo, hi = Fraction(-10**30), Fraction(10**30)
+    W = p.segment_at(0.0).W[0]
+    D = Fraction(float(p.load[0]))
+    for a, z in ((p.pm_min[0], p.pm_max[0]),
+                 (D - Fraction(p.p_max[0]) if np.isfinite(p.p_max[0]) else -np.inf,
+                  D - Fraction(p.p_min[0]) if np.isfinite(p.p_min[0]) else np.inf)):
+        lo = max(lo, Fraction(a)) if np.isfinite(float(a)) else lo
+        hi = min(hi, Fraction(z)) if np.isfinite(float(z)) else hi
+    lo = max(lo, Fraction(float(p.ug_min[0])) / Fraction(float(W[0])))
+    hi = min(hi, Fraction(float(p.ug_max[1])) / Fraction(float(W[1])))
+    return lo > hi
+
+
+def test_the_issues_tiny_joint_infeasibility_is_infeasible(tmp_path, capsys):
+    """Issue 26 item 3: infeasible by 9e-8 kW; was `optimal_inaccurate` with exit 0."""
+    from edopt.model.write import write_problem
+    from edopt.optimum.solve import solve_centralized
+    p = _one_subgrid(900.000000045, 899.999999955)
+    r = solve_centralized(p)
+    assert r.status == "infeasible" and r.route == "infeasibility certificate"
+    assert "'U0'" in r.message and "'U1'" in r.message and "cannot be met together" in r.message
+    assert "900.000000045" in r.message and "899.999999955" in r.message
+    assert "infeasible by 9e-08 kW" in r.message
+    path = tmp_path / "gap.toml"
+    write_problem(p, path)
+    for solver in ("CLARABEL", "OSQP", "HIGHS", "analytic"):
+        rc = main(["solve", str(path), "--json", "--solver", solver])
+        out, err = capsys.readouterr()
+        if solver == "analytic":  # no closed form with coupled limits: a clear error
+            assert rc in (1, 2) and "Traceback" not in err
+            continue
+        assert rc == 1 and json.loads(out)["status"] == "infeasible", solver
+
+
+@pytest.mark.parametrize("rel", [1e-12, 1e-11, 1e-10, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3])
+@pytest.mark.parametrize("side", [+1, -1])
+def test_joint_ug_gaps_across_scales(rel, side):
+    """Property family: gaps from 1e-12 to 1e-3 of the scale, both sides, random W and
+    scale; infeasible exactly when the interval intersection (in fractions) is empty."""
+    from edopt.optimum.solve import solve_centralized
+    rng = np.random.default_rng(int(rel ** -0.5) + (side > 0))
+    w0 = float(rng.uniform(0.1, 0.9))
+    scale = float(10 ** rng.uniform(0, 4))
+    x = scale / w0  # P_M at which U0 = scale
+    gap = side * rel * scale  # > 0: infeasible by gap kW in U0's terms
+    u0_min = scale + gap / 2
+    u1_max = (1 - w0) * (x - gap / 2 / w0)
+    p = _one_subgrid(u0_min, u1_max, W=(w0, 1 - w0), load=float(rng.uniform(0, 2 * x)))
+    want = _exactly_infeasible(p)
+    assert want == (side > 0)  # the data's floats keep the sign of the gap
+    r = solve_centralized(p)
+    if want:
+        assert r.status == "infeasible" and "cannot be met together" in r.message
+    else:
+        assert r.status == "optimal", (r.status, r.message)
+        Pug = p.segment_at(0.0).W.T @ r.P_M
+        assert Pug[0] >= u0_min - 1e-9 * scale and Pug[1] <= u1_max + 1e-9 * scale
+
+
+def test_solve_exits_1_for_optimal_inaccurate(monkeypatch, capsys):
+    """`solve --help` promises exit 1 for any status other than optimal."""
+    from dataclasses import replace
+    import edopt.optimum.solve as S
+    real = S.solve_centralized
+    monkeypatch.setattr(S, "solve_centralized", lambda *a, **k: replace(
+        real(*a, **k), status="optimal_inaccurate", message="no route met the tolerance"))
+    case = str(PAPER / "case1.toml")
+    assert main(["solve", case, "--json", "--solver", "CLARABEL"]) == 1
+    assert json.loads(capsys.readouterr().out)["status"] == "optimal_inaccurate"
+    assert main(["solve", case, "--solver", "CLARABEL"]) == 1
+    assert "no route met the tolerance" in capsys.readouterr().out
+    monkeypatch.undo()
+    assert main(["solve", case, "--json", "--solver", "CLARABEL"]) == 0
+
+
+@pytest.mark.parametrize("seed", range(24))
+def test_joint_gaps_with_two_subgrids_and_dg_limits(seed):
+    """Property family: two subgrids sharing two UGs (one component, W rows random), DG
+    limits bounding P_M, and U0 >= a, U1 <= b a relative gap 1e-12 … 1e-3 apart, on
+    either side; U0 = U1 always, so the exact answer is a <= b (in fractions)."""
+    from edopt.model.problem import Problem
+    from edopt.optimum.solve import solve_centralized
+    rng = np.random.default_rng(7100 + seed)
+    rel = 10.0 ** -float(rng.integers(3, 13))
+    side = 1 if seed % 2 else -1
+    W = np.array([[0.5, 0.5], [0.5, 0.5]])  # U0 = U1 = (P_M,A + P_M,B)/2
+    cap = float(10 ** rng.uniform(1, 3))
+    # P_M,j = 100 − P_j in [100 − cap, 100 + cap]: U ranges over [100 − cap, 100 + cap]
+    u = float(rng.uniform(100 - cap, 100 + cap))
+    gap = side * rel * max(abs(u), 1.0)
+    p = Problem(name="gap2", dg_names=("A", "B"), dg_subgrid=[0, 1], alpha=[0.01, 0.01],
+                beta=[0.1, 0.1], p_min=[-cap] * 2, p_max=[cap] * 2, load=[100.0, 100.0],
+                subgrid_names=("SA", "SB"), flexible=[0, 1], intra_edges=np.zeros((0, 2)),
+                ug_names=("U0", "U1"), prices=[0.3, 0.3], W=W.tolist(),
+                flex_edges=[(0, 1), (1, 0)], pinned=[True, False], ug_edges=[(0, 1), (1, 0)],
+                ug_pinned=[True, False], ug_min=np.array([u + gap / 2, -np.inf]),
+                ug_max=np.array([np.inf, u - gap / 2]))
+    # exact answer: U0 = U1 = U, so feasible iff ug_min0 <= ug_max1 (both inside the range)
+    want = Fraction(float(p.ug_min[0])) > Fraction(float(p.ug_max[1]))
+    assert want == (side > 0)
+    r = solve_centralized(p)
+    assert r.status == ("infeasible" if want else "optimal"), (rel, side, r.message)

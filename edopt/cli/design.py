@@ -20,8 +20,8 @@ SOLVE = dict(help="solve the centralized cluster ED problem (ground truth)",
              description="Solve the centralized cluster economic dispatch problem (a QP) for the "
              "data in force at a time, and print edopt's own KKT residuals beside the solver's "
              "status.",
-             epilog=EXIT.format(ok="solved", fail="not solved (infeasible, solver status other "
-                                "than optimal)"))
+             epilog=EXIT.format(ok="solved (status optimal)", fail="not solved (infeasible, "
+                                "optimal_inaccurate or any status other than optimal)"))
 WEIGHTS = dict(help="design the communication weights Ω and R",
                description="Design the communication weights Ω (between subgrids) and R (between "
                "utility grids) so that the consensus reaches the optimum, and certify them.",
@@ -148,17 +148,21 @@ def run_solve(args) -> int:
             solve_centralized(p, t=args.at, solver=solver)
     if args.csv and r.ok:
         write_dispatch_csv(r, args.csv)
+    # exit 0 only for `optimal` (the help's promise); an `optimal_inaccurate` point is
+    # still printed (and written with --csv), with why, and exits 1
     if args.json:
         print(dumps(r.to_dict()))
-        return 0 if r.ok else 1
+        return 0 if r.solved else 1
     say(args, f"{p.name}: status {r.status} ({r.solver}), data at t = {args.at:g} s")
     if not r.ok:
         say(args, *([f"  {r.message}"] if r.message else []))
         return 1
+    if not r.solved:
+        say(args, *([f"  {r.message}"] if r.message else []), *(f"  {w}" for w in r.warnings))
     say(args, *_solve_lines(args, p, r))
     if args.csv:
         say(args, f"\nwrote {args.csv}")
-    return 0
+    return 0 if r.solved else 1
 
 
 # ----------------------------------------------------------------------------- weights

@@ -74,7 +74,16 @@ class DispatchResult:
 
     @property
     def ok(self) -> bool:
+        """A point is there to use: ``optimal`` or ``optimal_inaccurate`` (the best point
+        any route gave, with ``warnings``); the stages that read the ground truth (plan,
+        verify) take both, and say which it was."""
         return self.status in ("optimal", "optimal_inaccurate")
+
+    @property
+    def solved(self) -> bool:
+        """Status ``optimal`` exactly: edopt's residuals are within tolerance.  What
+        ``edopt solve``'s exit 0 means (``optimal_inaccurate`` exits 1, as its help says)."""
+        return self.status == "optimal"
 
     def to_dict(self) -> dict:
         p = self.problem
