@@ -206,3 +206,100 @@ def test_joint_gaps_with_two_subgrids_and_dg_limits(seed):
     assert want == (side > 0)
     r = solve_centralized(p)
     assert r.status == ("infeasible" if want else "optimal"), (rel, side, r.message)
+
+
+# ------------------------------------------- item 5: an explicit Ω while a link is down
+EDGES = [("SG1", "SG3"), ("SG2", "SG1"), ("SG2", "SG4"), ("SG3", "SG4"), ("SG3", "SG7"),
+         ("SG4", "SG8"), ("SG5", "SG1"), ("SG6", "SG2"), ("SG6", "SG5"), ("SG7", "SG5"),
+         ("SG7", "SG8"), ("SG8", "SG6")]  # case1's flexible_edges, [receiver, sender]
+
+
+def _matrix(Om) -> str:
+    return "[" + ", ".join("[" + ", ".join(repr(float(x)) for x in r) + "]" for r in Om) + "]"
+
+
+def _explicit_while_down(case1_text, down, Om, *, drop_edge=False):
+    """case1; at 300 s link ``down`` fails (rule fixed); at 600 s an explicit Ω.
+
+    ``drop_edge``: the reference, whose graph has no such edge at all (the event at 300 s
+    changes nothing), and whose explicit Ω has 0 there."""
+    text = case1_text
+    event = f'link_down = [["{down[0]}", "{down[1]}"]]\n'
+    if drop_edge:
+        old = f'["{down[0]}", "{down[1]}"]'
+        text = text.replace(old + ", ", "", 1) if old + ", " in text else text.replace(", " + old, "", 1)
+        event = "load_scale = 1.0\n"
+    return text + f"""
+[[event]]
+time = 300.0
+{event}weights = "fixed"
+
+[[event]]
+time = 600.0
+weights = "explicit"
+omega = {_matrix(Om)}
+"""
+
+
+def _segment2(write, text, name, h=0.25):
+    """The problem, its plan's segment at 700 s, and its margins there (free and at h)."""
+    from edopt.design.plan import plan
+    from edopt.verify.margins import margins
+    p = load_problem(write(text, name))
+    pl = plan(p, ground_truth=False)
+    return (p, pl.segments[2], margins(p, pl, at=700.0).segments[0],
+            margins(p, pl, sample=h, at=700.0).segments[0])
+
+
+def _check_down_link(write, case1_text, down, Om):
+    names = load_problem(PAPER / "case1.toml").subgrid_names
+    i, j = names.index(down[0]), names.index(down[1])
+    p, seg, free, mg = _segment2(write, _explicit_while_down(case1_text, down, Om), "down.toml")
+    W = seg.omega.weights.toarray()
+    assert W[i, j] == 0.0  # no weight on the down link, in the plan every consumer reads
+    keep = Om.copy()
+    keep[i, j] = 0.0
+    A_in_force = p.adjacency(p.segment_at(700.0))[0].toarray()
+    np.testing.assert_array_equal(W, A_in_force * keep)
+    from scipy.sparse.csgraph import connected_components
+    if connected_components(A_in_force, connection="strong")[0] > 1:
+        return seg  # no file can have that graph (the Lemma needs it strongly connected)
+    # the reference: the same explicit Ω on a graph that never had the link
+    _, ref_seg, ref_free, ref = _segment2(
+        write, _explicit_while_down(case1_text, down, keep, drop_edge=True), "ref.toml")
+    np.testing.assert_array_equal(ref_seg.omega.weights.toarray(), W)
+    assert seg.omega.rho == ref_seg.omega.rho  # ρ of the graph in force
+    assert free.max_step == pytest.approx(ref_free.max_step, rel=1e-12, abs=1e-15)
+    assert mg.rate == pytest.approx(ref.rate, rel=1e-12, abs=1e-15)
+    for key in ("residual", "irreducible", "edges_used", "ok"):
+        assert getattr(seg.omega.certificate, key) == pytest.approx(
+            getattr(ref_seg.omega.certificate, key), abs=1e-12), key
+    return seg
+
+
+def test_explicit_omega_while_a_link_is_down_has_no_weight_on_it(write, case1_text, capsys):
+    """Issue 26 item 5: the down link's weight was kept (report, margins); now it is 0 and
+    margins' rate is the one on the graph in force."""
+    from edopt.design.plan import plan
+    p0 = load_problem(PAPER / "case1.toml")
+    Om = plan(p0, ground_truth=False).segments[0].omega.weights.toarray()
+    Om = Om * np.linspace(0.6, 1.4, Om.size).reshape(Om.shape)  # not the design: ρ matters
+    seg = _check_down_link(write, case1_text, ("SG3", "SG4"), Om)
+    (d,) = [d for d in seg.decisions if d.graph == "omega"]
+    assert d.action == "given" and "'SG3'←'SG4'" in d.reason and "not in force" in d.reason
+    path = write(_explicit_while_down(case1_text, ("SG3", "SG4"), Om), "cli.toml")
+    assert main(["margins", str(path), "--at", "700", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["segments"][0]["index"] == 2
+
+
+@pytest.mark.parametrize("k", range(2 * len(EDGES)))
+def test_explicit_omega_on_every_down_link(write, case1_text, k):
+    """Property family: each of case1's 12 links down in turn, two random explicit Ω each;
+    where the graph in force is strongly connected, margins equal those of a file whose
+    graph never had the link."""
+    from edopt.design.plan import plan
+    rng = np.random.default_rng(5500 + k)
+    p0 = load_problem(PAPER / "case1.toml")
+    Om = plan(p0, ground_truth=False).segments[0].omega.weights.toarray()
+    Om = Om * rng.uniform(0.3, 3.0, Om.shape)
+    _check_down_link(write, case1_text, EDGES[k % len(EDGES)], Om)

@@ -355,30 +355,66 @@ def _redesign_on(ctx: RuleContext) -> RuleResult:
 
 
 # ------------------------------------------------------------------ explicit
+def _in_force(given, adj, names) -> tuple[sp.csr_array, str]:
+    """The given matrix on the graph in force (entries elsewhere set to 0), and the
+    dropped nonzero entries in words ("'SG3'←'SG4' (0.5814)", ...; '' when none)."""
+    W = sp.csr_array(np.asarray(given.toarray() if sp.issparse(given) else given, float))
+    kept = sp.csr_array(sp.csr_array(adj, dtype=float).astype(bool).multiply(W), dtype=float)
+    off = sp.csr_array(W - kept)
+    off.eliminate_zeros()
+    r, c = off.nonzero()
+    vals = np.asarray(off[r, c]).ravel() if len(r) else np.zeros(0)
+    listed = ", ".join(f"{names[i]!r}←{names[j]!r} ({x:.6g})"
+                       for i, j, x in list(zip(r, c, vals))[:10]) + (" ..." if len(r) > 10 else "")
+    return kept, listed
+
+
 def explicit(ctx: RuleContext) -> RuleResult:
-    """``explicit``: the event's matrices, certified not designed (a missing one is kept)."""
+    """``explicit``: the event's matrices, certified not designed (a missing one is kept).
+
+    The matrices hold the weights *on the graphs in force* in the segment
+    (:meth:`Problem.adjacency`): a weight the event gives on a link that is down (at this
+    event or since an earlier one) is set to 0 before the matrix is normalised and
+    certified, and the decision's reason names each such weight.  So the plan's Ω and R,
+    the certificate, the report, ``edopt margins`` and the sampled model all see the one
+    matrix the dynamics use; the event is not refused (a down link simply carries
+    nothing).  A kept matrix is restricted to the graph in force too, and re-certified
+    there when a link changed at this event.
+    """
     p, seg = ctx.problem, ctx.segment
     om, R = ctx.omega, ctx.R
     decs = []
     # explicit matrices are normalised by ρ of the graph in force (eq. (MC)), as at
     # t = 0; only the `local` rule keeps the design's constant on purpose
-    if seg.omega is not None:
-        om = given_design(ctx.A, seg.omega, seg.target_prices, spectral_radius(ctx.A)[0],
-                          p.pinned, K=p.K1, eig_check=ctx.eig_check)
-        decs.append(Decision("omega", "given", "event rule `explicit`"))
-    else:
-        decs.append(Decision("omega", "kept", "event rule `explicit` without omega"))
-    if seg.R is not None:
-        R = given_design(ctx.G, seg.R, ctx.ug_target, spectral_radius(ctx.G)[0], p.ug_pinned,
-                         K=p.K2, eig_check=True)
-        decs.append(Decision("R", "given", "event rule `explicit`"))
-    else:
-        decs.append(Decision("R", "kept", "event rule `explicit` without R"))
+    for graph, given in (("omega", seg.omega), ("R", seg.R)):
+        if given is None:
+            decs.append(Decision(graph, "kept", f"event rule `explicit` without {graph}"))
+            continue
+        adj, names = (ctx.A, p.subgrid_names) if graph == "omega" else (ctx.G, p.ug_names)
+        W, dropped = _in_force(given, adj, names)
+        why = "event rule `explicit`" + (
+            f"; the given weight(s) on link(s) not in force set to 0: {dropped}" if dropped else "")
+        if graph == "omega":
+            om = given_design(ctx.A, W.toarray(), seg.target_prices, spectral_radius(ctx.A)[0],
+                              p.pinned, K=p.K1, eig_check=ctx.eig_check)
+        else:
+            R = given_design(ctx.G, W.toarray(), ctx.ug_target, spectral_radius(ctx.G)[0], p.ug_pinned,
+                             K=p.K2, eig_check=True)
+        decs.append(Decision(graph, "given", why))
     if seg.links_changed:
-        # explicit matrices given on the full graph: only the edges in force count
-        om = replace(om, weights=sp.csr_array(ctx.A.multiply(om.weights)))
-        R = replace(R, weights=sp.csr_array(ctx.G.multiply(R.weights)))
+        # a kept matrix: only the edges in force count, certified on the graph in force
+        if seg.omega is None:
+            om = _kept_in_force(om, ctx.A, p.pinned, p.K1, ctx.eig_check)
+        if seg.R is None:
+            R = _kept_in_force(R, ctx.G, p.ug_pinned, p.K2, True)
     return RuleResult(om, R, tuple(decs))
+
+
+def _kept_in_force(gd: GraphDesign, adj, pinned, K, eig_check) -> GraphDesign:
+    """A kept design restricted to the graph in force, with its certificate there."""
+    Wm = sp.csr_array(sp.csr_array(adj, dtype=float).astype(bool).multiply(gd.weights), dtype=float)
+    return replace(gd, weights=Wm, certificate=certify(adj, Wm, gd.v, gd.rho, pinned, K=K,
+                                                       eig_check=eig_check))
 
 
 #: Every event weight rule, name -> function(RuleContext) -> RuleResult.  A new rule is
