@@ -9,13 +9,20 @@ report code tests names.
 """
 from __future__ import annotations
 
+import math
+import re
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 __all__ = ["WT1", "WT2", "WT3", "R_WT1", "PaperCase", "ClaimPart",
            "paper_case", "printed_omega", "printed_R", "perron_ratio", "errata",
-           "PRINTED_DECIMALS", "PAPER_FIGURE_PANELS"]
+           "PRINTED_DECIMALS", "PAPER_FIGURE_PANELS", "BENCHMARKS", "benchmark_row",
+           "complexity_numbers"]
+
+#: The committed full benchmark run the complexity erratum quotes (``edopt bench --out``).
+BENCHMARKS = Path(__file__).resolve().parents[1] / "reports" / "benchmarks.md"
 
 #: The paper prints its matrices to 4 decimals: a deviation up to half a unit of the last
 #: place (5e-5) is rounding.
@@ -252,7 +259,7 @@ def perron_ratio(R, G) -> np.ndarray:
 
 
 # -------------------------------------------------------------------- errata
-def errata(verifications: dict, check_text=None) -> list[tuple[str, str]]:
+def errata(verifications: dict, check_text=None, benchmarks=None) -> list[tuple[str, str]]:
     """The paper's typos and proof gaps, each with its evidence: ``[(title, text)]``.
 
     ``verifications`` maps problem names to the :class:`~edopt.verify.Verification` of
@@ -260,6 +267,8 @@ def errata(verifications: dict, check_text=None) -> list[tuple[str, str]]:
     is not among them is given without its number).  Empty unless ``paper-case1`` is there
     (the index of the paper's cases).  ``check_text(check)`` writes a check's value with
     its unit (the report's precision rule; default: 2 significant digits and the unit).
+    The measured times of the complexity item are read from ``benchmarks`` (default
+    :data:`BENCHMARKS`, the committed run; see :func:`complexity_numbers`).
     """
     if "paper-case1" not in verifications:
         return []
@@ -348,17 +357,85 @@ def errata(verifications: dict, check_text=None) -> list[tuple[str, str]]:
                     "Perron vector is this segment's Wρ. In Case 2 as the paper states it "
                     f"(weights kept) VF14 = {c.value:.3g} $/kWh ({c.where}): an MC outside "
                     "every convex combination of the prices."))
-    out.append(("The complexity claim of the Kronecker route",
-                "Section IV puts building (sle) at O(n_m²) and solving it by eq. (Wm) at O(m³). "
-                "M̂ = (vᵀ⊗I)'s dense form is m × m² (8m³ bytes), and its pseudo-inverse is "
-                "measured (reports/benchmarks.md, committed full run) at 0.49 s and 960 MiB for "
-                "m = 500 and 5.0 s and 7.6 GiB for m = 1000 (×10.3 for ×2: exponent 3.4). (sle) "
-                "separates by rows, so the same minimum-norm Ω is a closed form in O(|E|): "
-                "0.27 ms at m = 500, 0.31 ms at m = 1000, 2.0 s with its certificate at m = 10⁶ "
-                "(3·10⁶ edges). The dynamics are not O(n_m³) per step either: a step of the linear "
-                "loop costs O(nnz); edopt propagates 90 003 states over 1200 s in 0.91 s."))
+    out.append(("Section IV's complexity bounds hold, far from tight",
+                _complexity_text(benchmarks, (c1.equations, c1.unknowns))))
     out.append(("Smaller slips",
                 "Problem 2 mixes its indices (w_ik P_M,j and Σ_i w_ik P_M,j for w_jk P_M,j and "
                 "Σ_j w_jk P_M,j); Theorem 2's proof concludes “(𝒜 − B) is Hurwitz” for (A − B) "
                 "and calls F “positive” for “a nonsingular M-matrix”."))
     return out
+
+
+# ------------------------------------------------------- committed benchmarks
+def benchmark_row(text: str, group: str, size: int, method: str) -> tuple[float, str]:
+    """``(time [s], notes)`` of one row of a ``edopt bench`` Markdown table.
+
+    Raises
+    ------
+    KeyError
+        No row has this group, size and method (the message names all three).
+    """
+    for line in text.splitlines():
+        cells = line.strip().strip("|").split("|")
+        if len(cells) < 7:
+            continue
+        g, n, m, t = (c.strip() for c in cells[:4])
+        if (g, n, m) == (group, str(size), method):
+            return float(t), "|".join(cells[6:]).strip()
+    raise KeyError(f"benchmarks: no row ({group!r}, size {size}, {method!r})")
+
+
+def complexity_numbers(path=None) -> dict[str, float]:
+    """The numbers the complexity erratum quotes, read from a benchmark report.
+
+    ``path``: an ``edopt bench --out`` Markdown file (default :data:`BENCHMARKS`).  Keys:
+    ``pinv_500``, ``pinv_1000`` [s], ``peak_500``, ``peak_1000`` [MiB] (the paper's
+    route, eq. (Wm)), ``exponent`` (log₂ of their time ratio), ``closed_500``,
+    ``closed_1000`` [s] (the row closed form), ``cert_1e6`` [s] and ``edges_1e6`` (the
+    design with its certificate at m = 10⁶), ``krylov_90003`` [s] (exact propagation of
+    90 003 states over the horizon).  Raises :class:`FileNotFoundError` without the file
+    and :class:`KeyError` naming a missing row.
+    """
+    text = Path(path or BENCHMARKS).read_text()
+    w = "weights: min-norm Ω"
+    row = lambda g, n, m: benchmark_row(text, g, n, m)  # noqa: E731
+    out = {}
+    for n in (500, 1000):
+        out[f"pinv_{n}"], notes = row(w, n, "paper pinv (eq. Wm, dense)")
+        out[f"peak_{n}"] = float(re.search(r"peak ([0-9.]+) MiB", notes).group(1))
+        out[f"closed_{n}"] = row(w, n, "edopt closed form (sparse)")[0]
+    out["exponent"] = math.log2(out["pinv_1000"] / out["pinv_500"])
+    out["cert_1e6"] = row("weights: min-norm design + certificate", 1000000, "edopt")[0]
+    notes = row("weights: ρ(𝒜) (power iteration, CW bracket)", 1000000, "edopt")[1]
+    out["edges_1e6"] = int(re.search(r"\|E\| = ([0-9]+)", notes).group(1))
+    out["krylov_90003"] = row("simulation over the horizon", 90003,
+                              "edopt exact propagation (krylov)")[0]
+    return out
+
+
+def _complexity_text(path, shape) -> str:
+    """Erratum: Section IV's O(n_m²), O(m³) and O(n_m³) are upper bounds; measured.
+
+    ``shape``: M̂'s (rows, columns) = (m, |E|) for the paper's 𝒜 (from its certificate).
+    """
+    head = ("Section IV puts building (sle) at O(n_m²), solving it by eq. (Wm) at O(m³) and the "
+            "dynamics at O(n_m³). These are upper bounds, and nothing measured contradicts them; "
+            "they are far from tight. M̂ (M = v₁′ᵀ ⊗ I_m with the columns of the non-edges "
+            "deleted) is m × |E|, {} × {} for the paper's 𝒜.".format(*shape))
+    try:
+        b = complexity_numbers(path)
+    except FileNotFoundError:
+        return head + " (The measured times are in reports/benchmarks.md, not found here.)"
+    m = 1000
+    return head + (
+        f" Built literally (edopt.design.lemma), the route first forms the dense Kronecker M, "
+        f"m × m² (8m³ bytes: {8 * m ** 3 / 2 ** 20:.0f} MiB at m = {m}), then deletes columns; "
+        f"with the pseudo-inverse of M̂ it is measured (reports/benchmarks.md, committed full run) "
+        f"at {b['pinv_500']:.3g} s and {b['peak_500']:.0f} MiB peak for m = 500, {b['pinv_1000']:.3g} s "
+        f"and {b['peak_1000']:.0f} MiB for m = 1000 (×{b['pinv_1000'] / b['pinv_500']:.3g} for ×2: "
+        f"a growth exponent of {b['exponent']:.2g}, consistent with the paper's O(m³) at these "
+        "sizes). (sle) separates by rows, so the same minimum-norm Ω is a closed form in "
+        f"O(|E|): {b['closed_500'] * 1e3:.3g} ms at m = 500, {b['closed_1000'] * 1e3:.3g} ms at "
+        f"m = 1000, {b['cert_1e6']:.3g} s with its certificate at m = 10⁶ ({b['edges_1e6']} "
+        "edges). A step of the linear loop costs O(nnz), within the O(n_m³) bound: edopt's exact "
+        f"(Krylov) propagation takes 90 003 states over 1200 s in {b['krylov_90003']:.3g} s.")
