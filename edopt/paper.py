@@ -186,9 +186,11 @@ _CASES = {
             "comparison, not as a target. " + R_EDOPT),
     "paper-case2": PaperCase(
         (WT1, WT1, WT1), claim=_CLAIM2, figures=_FIG[2], refuted_note=_FIXED2,
-        ran="Case 2 as the paper states it: the tiered prices at 400 s and 800 s with Case 1's "
-            "weights kept (event rule `fixed`; Ω of eq. (Wt1), R edopt's for Case 1's targets). "
-            "The `case2-redesign` variant redesigns both at each price change."),
+        ran="Case 2: the tiered prices at 400 s and 800 s with Case 1's weights kept (event rule "
+            "`fixed`; Ω of eq. (Wt1), R edopt's for Case 1's targets). The paper states that the "
+            "weights between clusters (Ω) are those of Case 1 and says nothing of R: keeping R "
+            "as well is edopt's reading. The `case2-redesign` variant redesigns both at each "
+            "price change."),
     "paper-case2-redesign": PaperCase(
         (WT1, None, None), claim=_CLAIM2, figures=_FIG[2],
         ran="Not the paper's setting: Case 2's prices with Ω and R redesigned by the Lemma at "
@@ -197,7 +199,10 @@ _CASES = {
         (WT1, WT1, WT1), claim=_CLAIM3, figures=_FIG[3], refuted_note=_FIXED3,
         ran="Case 3 'based on Case 1': every bus load ×1.2 at 400 s and ×0.9 of the original "
             "from 800 s (the paper gives no sizes: edopt's choice), Case 1's Ω and R kept "
-            "(rule `fixed`). A load step reaches the estimator by edopt's local injection."),
+            "(rule `fixed`). The paper says only “based on Case 1”: keeping Ω and R is edopt's "
+            "reading. The failure below is on the UG allocation only, which R decides: with Case "
+            "1's Ω the MCs and P_M are right (`case3-redesign` redesigns both and passes). A load "
+            "step reaches the estimator by edopt's local injection."),
     "paper-case3-redesign": PaperCase(
         (WT1, None, None), claim=_CLAIM3, figures=_FIG[3],
         ran="Not the paper's setting: Case 3's load steps with Ω and R redesigned at each step "

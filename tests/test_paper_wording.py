@@ -147,3 +147,10 @@ def test_toml_headers_claim_only_the_times_the_paper_gives(path):
         assert "horizon 1200 s is\n# edopt's choice" in header
     if n in (2, 4):
         assert "Times from the paper" in header
+
+
+@pytest.mark.parametrize("case", ["case2", "case3"])
+def test_kept_R_is_worded_as_edopts_reading(case):
+    rep = (ROOT / "reports" / "paper" / case / "report.md").read_text()
+    assert "what the paper states" not in rep and "as the paper states it" not in rep
+    assert "is edopt's reading" in rep
