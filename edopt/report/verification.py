@@ -235,8 +235,7 @@ def _choices(p, case) -> list[str]:
         choices.append("DG outputs are clipped to [p_min, p_max] and a saturated DG reports Ṗ_i = 0 "
                        "to the estimator (the paper's model has no limits)")
     if any(e.weights == "fixed" for e in p.events):
-        choices.append("weights marked `fixed` keep the previous segment's Ω and R (for the paper's "
-                       "Cases 2 and 3 this is what the paper states)")
+        choices.append("weights marked `fixed` keep the previous segment's Ω and R")
     return choices
 
 
