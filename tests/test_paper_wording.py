@@ -142,7 +142,7 @@ def test_toml_headers_claim_only_the_times_the_paper_gives(path):
     header = "".join(ln for ln in path.read_text().splitlines(True) if ln.startswith("#"))
     n = int(path.stem[4])
     if n == 1:
-        assert "gives none for Case 1" in header and "400" not in header.split("NOT in")[0]
+        assert "Case 1 has no events and gives no horizon" in header and "400" not in header.split("NOT in")[0]
     if n == 3:
         assert "horizon 1200 s is\n# edopt's choice" in header
     if n in (2, 4):

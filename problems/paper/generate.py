@@ -49,7 +49,8 @@ HEADER = """\
 """
 #: What the paper gives of each case's times (the key is the case number).
 TIMING = {
-    1: "Times: the paper gives none for Case 1 (no events); the horizon 1200 s is edopt's choice.",
+    1: "Times: the paper's Case 1 has no events and gives no horizon; the horizon 1200 s is\n"
+       "# edopt's choice.",
     2: "Times from the paper: price periods 0-400, 400-800, 800-1200 s (Case 2): events at\n"
        "# 400 s and 800 s, horizon 1200 s.",
     3: "Times: load steps at 400 s and 800 s from the paper (Case 3); the horizon 1200 s is\n"
