@@ -59,10 +59,7 @@ def write_index(entries: list[tuple[str, Verification, str]], out, *,
     bad = [["-", src, "**INVALID**", " ".join(err.split()), "", "", ""] for src, err in invalid]
     extra = f" {len(bad)} file(s) could not be verified (INVALID rows)." if bad else ""
     blocks = [Heading("edopt verification index"),
-              Para(f"{npass} of {len(entries)} problem(s) pass every check.{extra} Regenerate the "
-                   "committed reports with `edopt report problems/paper --out reports/paper` and "
-                   "`edopt report problems/limits --out reports/limits` (they regenerate byte "
-                   "for byte; a test checks it).")]
+              Para(f"{npass} of {len(entries)} problem(s) pass every check.{extra}")]
     tail = _errata_blocks(entries)
 
     def table(ext):
