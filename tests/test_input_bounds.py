@@ -89,3 +89,15 @@ def test_a_single_input_error_is_one_line_and_several_one_line_each(tmp_path, ca
     lines = capsys.readouterr().err.splitlines()
     assert len(lines) == 2 and all(ln.startswith("edopt: error: ") for ln in lines)
     assert "K1: must be a finite number > 0, found -1.0" in lines[0]
+
+
+def test_report_keeps_the_other_files_when_one_has_a_duplicate_ug_name(tmp_path, capsys):
+    text = CASE1.read_text()
+    i = text.index('name = "UG2"')
+    bad = _write(tmp_path, text[:i] + 'name = "UG1"' + text[i + len('name = "UG2"'):], "dup.toml")
+    out = tmp_path / "r"
+    assert main(["report", str(CASE1), str(bad), "--out", str(out), "-q"]) == 2
+    assert "Traceback" not in capsys.readouterr().err
+    assert (out / "case1" / "report.md").read_text().splitlines()[2].startswith("**PASSED")
+    index = (out / "index.md").read_text()
+    assert "**INVALID**" in index and "utility_grid name 'UG1': duplicate name" in index
