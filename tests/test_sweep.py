@@ -144,8 +144,18 @@ def test_row_equals_a_direct_verification():
                 ug_pinned=np.array([False, False, True]), initial=None)
     pl = plan(p)
     v = verify(pl, simulate(p, pl, dt=20.0))
+    from edopt.report.numbers import is_noise_check, noise_floor
+    floored = 0
     for code in CHECKS:
-        assert row[code] == max(seg.check(code).value for seg in v.segments)
+        cs = [seg.check(code) for seg in v.segments]
+        vals = [(noise_floor(c.tolerance), True) if is_noise_check(c) else (c.value, False) for c in cs]
+        top, is_floor = max(vals, key=lambda t: (t[0], not t[1]))
+        if is_floor:  # below the noise floor: written as the floor, marked (the reports' rule)
+            floored += 1
+            assert row[code] == f"<{top:.6g}"
+        else:
+            assert row[code] == top
+    assert floored >= 3  # case1 at steady state: VF12-VF14 are exact zeros, i.e. noise
     assert row["passed"] is v.passed and row["worst_code"] == v.worst()[1].code
 
 
@@ -327,3 +337,11 @@ def test_format_csv_rounding():
     assert text.splitlines()[1] == "0.333333,inf,UG1+UG2,1;0.5,true,"
     assert set(AXES) >= {"ug_pinned", "pinned", "K1", "K2", "alpha_noise", "beta_noise",
                          "load_scale", "load_step", "initial", "weights", "objective"}
+
+
+def test_floored_cells_keep_their_mark_in_the_sweep_report():
+    from edopt.report.sweep import _g, _num, _stats
+    assert _num("<1e-09") == 1e-09 and _g("<1e-09") == "< 1e-09" and _g(0.000123456) == "0.000123"
+    # min, lower median and max are actual cells: a floored one keeps "< floor"
+    assert _stats(["<1e-09", 3e-08, "<1e-09", 2e-07]) == ["< 1e-09", "< 1e-09", "2e-07"]
+    assert _stats([5.0, 1.0, 3.0]) == ["1", "3", "5"] and _stats([]) == ["–"] * 3

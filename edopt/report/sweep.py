@@ -34,6 +34,10 @@ def _verdict(r) -> str:
 
 
 def _num(x):
+    """A cell as a number: ``"<1e-09"`` (a value below its noise floor, written as the
+    floor) is the floor; what is not a number is NaN."""
+    if isinstance(x, str) and x.startswith("<"):
+        x = x[1:]
     try:
         return float(x)
     except (TypeError, ValueError):
@@ -41,12 +45,23 @@ def _num(x):
 
 
 def _g(x, d=3) -> str:
+    if isinstance(x, str) and x.startswith("<"):
+        return "< " + _g(x[1:], d)
     x = _num(x)
     if not np.isfinite(x):
         return "–" if np.isnan(x) else ("∞" if x > 0 else "−∞")
     if x == 0:
         return "0"
     return f"{x:.{d}g}"
+
+
+def _stats(cells) -> list[str]:
+    """The smallest, the (lower) median and the largest of ``cells``, each an actual cell
+    (so a floored one keeps its "< floor")."""
+    if not cells:
+        return ["–"] * 3
+    order = sorted(cells, key=lambda c: (_num(c), not str(c).startswith("<")))
+    return [_g(order[0]), _g(order[(len(order) - 1) // 2]), _g(order[-1])]
 
 
 def _label(v) -> str:
@@ -218,16 +233,16 @@ def _range_blocks(problems, rows, base_v) -> list:
     """The smallest, median and largest value of each error per problem."""
     b = [Heading("How far the errors move", 2),
          Para("Over every scenario of each problem (error rows left out): the smallest, "
-              "the median and the largest value of each error, beside the base problem's.")]
+              "the (lower) median and the largest value of each error, beside the base problem's; "
+              "\"< x\" is a value below its noise floor x (1e-3 × the check's tolerance), "
+              "as in the verification reports.")]
     head = ["problem", "error", "base", "min", "median", "max"]
     tab = []
     for p in problems:
         rs = [r for r in rows if r["problem"] == p and not r.get("error")]
         for code, (label, unit) in ERROR_CODES.items():
-            v = np.array([_num(r.get(code)) for r in rs])
             tab.append([p, f"{code} [{unit}]", _g(base_v.get(p, {}).get(code)),
-                        *([_g(np.min(v)), _g(np.median(v)), _g(np.max(v))] if len(v)
-                          else ["–"] * 3)])
+                        *_stats([r.get(code) for r in rs])])
     return b + [Table(head, tab)]
 
 
@@ -254,12 +269,12 @@ def _axis_blocks(spec, rows, problems, axis, captions) -> list:
         for code in ("VF01", "VF06"):
             cells = []
             for lab in labels:
-                v = [_num(r.get(code)) for r in rows if r["problem"] == p
+                v = [r.get(code) for r in rows if r["problem"] == p
                      and not r.get("error") and key(r) == lab]
                 ok = sum(_verdict(r) == "passed" for r in rows if r["problem"] == p
                          and key(r) == lab)
                 tot = sum(key(r) == lab for r in rows if r["problem"] == p)
-                cells.append(f"{_g(np.median(v))} ({ok}/{tot} pass)" if v else "–")
+                cells.append(f"{_stats(v)[1]} ({ok}/{tot} pass)" if v else "–")
             tab.append([p, f"{code} median", *cells])
     b += [Para("Median error per value, and how many scenarios pass." if cat else
                "Median error per third of the values drawn (equal counts; per-subgrid "

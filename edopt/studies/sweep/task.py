@@ -38,11 +38,22 @@ def _verify_row(spec: SweepSpec, p, objective) -> dict:
     ver = verify_problem(p, objective=objective, options={"dt": spec.dt},
                          tolerances=dict(spec.tolerances), ignore=spec.ignore)
     _, worst = ver.worst()
-    row = {"passed": bool(ver.passed), "worst_code": worst.code,
-           "worst_value": float(worst.value)}
+    row = {"passed": bool(ver.passed), "worst_code": worst.code, "worst_value": _cell_value([worst])}
     for code in check_codes():
-        row[code] = max(float(s.check(code).value) for s in ver.segments)
+        row[code] = _cell_value([s.check(code) for s in ver.segments])
     return row
+
+
+def _cell_value(checks):
+    """The largest value of ``checks`` (one check over the segments), at the precision rule
+    of the reports (:mod:`edopt.report.numbers`): a value below its noise floor (1e-3 × the
+    tolerance in force, 0 included; never VF08, VF15) is that floor, written ``"<floor"``,
+    so results.csv holds no arithmetic noise and regenerates cell for cell elsewhere."""
+    from ...report.numbers import is_noise_check, noise_floor
+
+    best = max(((float(noise_floor(c.tolerance)), True) if is_noise_check(c) else
+                (float(c.value), False) for c in checks), key=lambda vf: (vf[0], not vf[1]))
+    return f"<{best[0]:.{SIGNIFICANT}g}" if best[1] else best[0]
 
 
 def run_task(spec: SweepSpec, key) -> dict:
