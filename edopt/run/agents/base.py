@@ -269,8 +269,8 @@ class SchemeRole:
             await self.after_state(k)
             await self.send_data(k)
         self.k = k + 1
-        if self.k > self.K and not self.done.done():
-            self.done.set_result(True)
+        if self.k > self.K:
+            self.settle(True)
 
     async def _drive_tcp(self):
         try:
@@ -297,17 +297,20 @@ class SchemeRole:
                 self.step()
             self.k = self.K + 1
             await self.finish_tcp()
-            if not self.done.done():
-                self.done.set_result(True)
+            self.settle(True)
         except AgentFault as exc:
             self.fault = exc
-            if not self.done.done():
-                self.done.set_result(False)
+            self.settle(False)
         except Exception as exc:  # never leave the run hanging
             logger.exception("%s failed", self.aid)
             self.fault = AgentFault(self.aid, self.k, [], f"its own update ({exc})")
-            if not self.done.done():
-                self.done.set_result(False)
+            self.settle(False)
+
+    def settle(self, ok: bool) -> None:
+        """Resolve the run's ``done`` future once: True when the agent finished its rounds,
+        False on a fault (a later call is a no-op)."""
+        if not self.done.done():
+            self.done.set_result(ok)
 
     async def finish_tcp(self):
         await self._send({"type": "report", "k": self.K, "rows": self.history,

@@ -231,8 +231,8 @@ class VPPRole(SchemeRole):
             k = self.vround
             self.vround += 1
             await self.vpp_round(k)
-        if self.vround >= self.K and not self.done.done():
-            self.done.set_result(True)
+        if self.vround >= self.K:
+            self.settle(True)
 
     async def tick(self):
         return  # the VPP acts on the meter readings, not on the clock
@@ -253,12 +253,10 @@ class VPPRole(SchemeRole):
                                 "the final report", self.K, self.timeout)
             for a in self.others:
                 await self._send({"type": "finish", "k": self.K}, a, count=False)
-            if not self.done.done():
-                self.done.set_result(True)
+            self.settle(True)
         except AgentFault as exc:
             self.fault = exc
-            if not self.done.done():
-                self.done.set_result(False)
+            self.settle(False)
 
 
 #: Spec role → its role class.
