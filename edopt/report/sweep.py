@@ -17,7 +17,7 @@ from .blocks import Figure, Heading, HtmlStyle, Para, Table, to_html, to_markdow
 from ..model.io import write_atomic
 from ..verify.checks import DEFAULT_TOLERANCES
 
-__all__ = ["write_sweep_report", "ERROR_CODES", "FLOOR"]
+__all__ = ["write_sweep_report", "verdict", "ERROR_CODES", "FLOOR"]
 
 #: The errors plotted and tabulated per axis: code -> (label, unit).
 ERROR_CODES = {"VF01": ("MC error max|λ_i − γ_j|", "$/kWh"),
@@ -27,7 +27,9 @@ ERROR_CODES = {"VF01": ("MC error max|λ_i − γ_j|", "$/kWh"),
 FLOOR = 1e-16
 
 
-def _verdict(r) -> str:
+def verdict(r) -> str:
+    """``passed``, ``failed`` or ``error`` for a sweep row (the one definition: results.csv
+    and the summary count with it too)."""
     if r.get("error"):
         return "error"
     return "passed" if r.get("passed") else "failed"
@@ -151,14 +153,14 @@ def _figures(spec, rows, base, summary) -> dict[str, tuple[bytes, str]]:
 
     problems = [p[0] for p in spec.problems]
     colors = {p: plt.get_cmap("tab10")(k % 10) for k, p in enumerate(problems)}
-    base_v = {r["problem"]: _verdict(r) for r in base}
+    base_v = {r["problem"]: verdict(r) for r in base}
     out = {}
 
     # verdict share per problem
     fig, ax = plt.subplots(figsize=(7, 0.45 * len(problems) + 1.2))
     left = np.zeros(len(problems))
     for v, col in (("passed", "tab:green"), ("failed", "tab:red"), ("error", "0.6")):
-        share = np.array([sum(_verdict(r) == v for r in rows if r["problem"] == p)
+        share = np.array([sum(verdict(r) == v for r in rows if r["problem"] == p)
                           / max(1, sum(r["problem"] == p for r in rows)) for p in problems])
         ax.barh(problems, share, left=left, color=col, label=v)
         left += share
@@ -178,7 +180,7 @@ def _figures(spec, rows, base, summary) -> dict[str, tuple[bytes, str]]:
     # flips relative to the base verdict
     flips = [(r, base_v.get(r["problem"])) for r in rows if not r.get("error")]
     fig, ax = plt.subplots(figsize=(7, 0.45 * len(problems) + 1.2))
-    share = [sum(_verdict(r) != b for r, b in flips if r["problem"] == p)
+    share = [sum(verdict(r) != b for r, b in flips if r["problem"] == p)
              / max(1, sum(r["problem"] == p for r, _ in flips)) for p in problems]
     ax.barh(problems, share, color="tab:purple")
     for k, s in enumerate(share):
@@ -221,7 +223,7 @@ def _verdict_blocks(spec, rows, base_v, summary, captions) -> list:
     for p in problems:
         d = summary["problems"].get(p, {})
         br = base_v.get(p, {})
-        tab.append([p, _verdict(br) if br else "–",
+        tab.append([p, verdict(br) if br else "–",
                     f"{br.get('worst_code', '')} {_g(br.get('worst_value'))}" if br else "–",
                     str(sum(d.get(k, 0) for k in ("passed", "failed", "error"))),
                     str(d.get("passed", 0)), str(d.get("failed", 0)), str(d.get("error", 0)),
@@ -271,7 +273,7 @@ def _axis_blocks(spec, rows, problems, axis, captions) -> list:
             for lab in labels:
                 v = [r.get(code) for r in rows if r["problem"] == p
                      and not r.get("error") and key(r) == lab]
-                ok = sum(_verdict(r) == "passed" for r in rows if r["problem"] == p
+                ok = sum(verdict(r) == "passed" for r in rows if r["problem"] == p
                          and key(r) == lab)
                 tot = sum(key(r) == lab for r in rows if r["problem"] == p)
                 cells.append(f"{_stats(v)[1]} ({ok}/{tot} pass)" if v else "–")
@@ -290,13 +292,13 @@ def _flip_blocks(spec, rows, base_v, summary, captions) -> list:
     n = len(rows)
     b = [Heading("Scenarios that flip the verdict", 2)]
     flips = [r for r in rows if not r.get("error") and r["problem"] in base_v
-             and _verdict(r) != _verdict(base_v[r["problem"]])]
+             and verdict(r) != verdict(base_v[r["problem"]])]
     b.append(Para(f"{len(flips)} of {n} scenarios reach another verdict than their base "
                   "problem" + (" (the first 40 below)." if len(flips) > 40 else ".")))
     if flips:
         head = ["scenario", "problem", *spec.axes, "verdict", "worst"]
         b.append(Table(head, [[str(r["scenario"]), r["problem"],
-                               *[_label(r.get(a)) for a in spec.axes], _verdict(r),
+                               *[_label(r.get(a)) for a in spec.axes], verdict(r),
                                f"{r.get('worst_code')} {_g(r.get('worst_value'))}"]
                               for r in flips[:40]]))
     b += _fig("fig_flips", captions)

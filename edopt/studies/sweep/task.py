@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from ...errors import ProblemError
+from ...report.sweep import verdict  # noqa: F401  (re-exported)
 from .scenarios import apply_scenario, base_problem, scenario
 from .spec import SweepSpec
 
@@ -107,13 +108,6 @@ def key_problem(spec: SweepSpec, key) -> int:
 def key_id(key) -> str:
     """The journal's id of a task key: ``"<index>"`` or ``"b<k>"``."""
     return f"b{key[1]}" if _is_base(key) else str(key)
-
-
-def verdict(row: dict) -> str:
-    """``passed``, ``failed`` or ``error`` for a row."""
-    if row.get("error"):
-        return "error"
-    return "passed" if row.get("passed") else "failed"
 
 
 def _cell(x) -> str:
