@@ -29,6 +29,7 @@ from ..optimum.solve import solve_centralized
 from ..optimum.solvers import DEFAULT_SOLVER  # the ground truth's default solver (re-exported)
 from ..errors import DesignError
 from ..model.problem import Problem, Segment
+from ..model.scales import invariant_drift_tolerance
 from .certificate import Certificate, certify
 from .events import Decision, RuleContext, remember, rule_for
 from .weights import GraphDesign
@@ -168,10 +169,6 @@ def _unbalanced_warning(p: Problem) -> str | None:
             "power mismatch and the subgrid need not balance")
 
 
-#: The invariant drift's default tolerance as VF11 sets it (:mod:`edopt.verify.checks`):
-#: max(DRIFT_FLOOR kW, DRIFT_REL · max_j |D_j|); the plan cannot import verification (a
-#: later stage), so the conditioning warning restates it here.
-DRIFT_FLOOR, DRIFT_REL = 1e-6, 1e-10
 #: Warn when the rounding drift predicted by :func:`conditioning_warning` exceeds this
 #: fraction of that tolerance (the measured drift is 1–7 times the prediction).
 DRIFT_WARN_FRACTION = 0.1
@@ -190,7 +187,7 @@ def conditioning_warning(p: Problem) -> str | None:
         D = float(np.max(np.abs(p.subgrid_sum(seg.loads)), initial=0.0))
         T = seg.t_end - seg.t_start
         est = float(np.finfo(float).eps) * K * T * D
-        tol = max(DRIFT_FLOOR, DRIFT_REL * D)
+        tol = invariant_drift_tolerance(p, seg.loads)  # VF11's default tolerance
         if est > DRIFT_WARN_FRACTION * tol and (worst is None or est / tol > worst[0]):
             worst = (est / tol, seg, T, est, tol)
     if worst is None:

@@ -48,6 +48,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
+from ..model.scales import invariant_drift_tolerance
 from ..errors import OptionError
 
 __all__ = ["CheckSpec", "CHECKS", "DEFAULT_TOLERANCES", "SETTLING_BAND", "SegmentContext",
@@ -241,11 +242,8 @@ register("VF10", "R_certificate", "", "R certificate residual for this segment's
 
 
 def _drift_tolerance(ctx) -> float:
-    """1e-6 kW, or 1e-10 of the largest subgrid load where that is larger: the invariant is
-    a sum of powers of that size, so double-precision rounding alone drifts it by ~1e-12
-    of it over a horizon (IEEE 118-bus: 2e-6 kW on a 1.08e6 kW subgrid)."""
-    D = ctx.problem.subgrid_sum(ctx.segment.loads)
-    return max(1e-6, 1e-10 * float(np.max(np.abs(D), initial=0.0)))
+    """:func:`edopt.model.scales.invariant_drift_tolerance` of the segment's loads."""
+    return invariant_drift_tolerance(ctx.problem, ctx.segment.loads)
 
 
 @register("VF11", "invariant_drift", "kW", "drift of the estimator invariant 𝒬ᵀ(χ − ΔP) + P_M",
