@@ -24,12 +24,11 @@ import math
 import time
 
 import numpy as np
-import scipy.sparse as sp
 
 from ..errors import OptionError
 from ..model.problem import Problem
 from ..util.progress import report as report_progress
-from .loop import closed_loop, invariant, power_coordinates, split_state
+from .loop import closed_loop, in_power_coordinates, invariant, power_coordinates, split_state
 from .propagate import propagate, resolve_method
 from .trajectory import LIMIT_TOL, SegmentRun, Trajectory
 
@@ -164,8 +163,7 @@ def simulate(problem: Problem, plan, *, times=(), dt: float | None = None,
                 x[2 * p.n:2 * p.n + p.m] += p.subgrid_sum(np.where(p.is_flexible, dd, 0.0))
         M, g = closed_loop(p, seg, sp_.omega, sp_.R)
         grid = _grid(seg.t_start, seg.t_end, dt, times)
-        Mp = (sp.diags_array(scale) @ M @ sp.diags_array(1.0 / scale)).tocsr()
-        gp = scale * (M @ shift + g)
+        Mp, gp = in_power_coordinates(M, g, scale, shift)
         # within a segment the saturated route reports its fraction of the segment
         within = None if progress is None else (
             lambda f, k=seg.index: progress(round(100 * (k + f)), 100 * nseg, "simulate: % of the horizon"))

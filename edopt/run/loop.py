@@ -35,7 +35,7 @@ from ..model.problem import Problem, Segment
 if TYPE_CHECKING:  # annotations only: the dynamics take any object with .weights, .rho
     from ..design.weights import GraphDesign
 
-__all__ = ["closed_loop", "invariant", "mode_matrices", "power_coordinates", "split_state"]
+__all__ = ["closed_loop", "invariant", "mode_matrices", "power_coordinates", "in_power_coordinates", "split_state"]
 
 
 def power_coordinates(p: Problem) -> tuple[np.ndarray, np.ndarray]:
@@ -49,6 +49,14 @@ def power_coordinates(p: Problem) -> tuple[np.ndarray, np.ndarray]:
     scale = np.concatenate([1.0 / (2 * p.alpha), np.ones(N - p.n)])
     shift = np.concatenate([p.beta, np.zeros(N - p.n)])
     return scale, shift
+
+
+def in_power_coordinates(M: sp.csr_array, g: np.ndarray, scale: np.ndarray,
+                         shift: np.ndarray) -> tuple[sp.csr_array, np.ndarray]:
+    """The loop ẋ = Mx + g in the coordinates x_p = scale·(x − shift) of
+    :func:`power_coordinates`: (D M D⁻¹, D (M·shift + g)) with D = diag(scale)."""
+    Mp = (sp.diags_array(scale) @ M @ sp.diags_array(1.0 / scale)).tocsr()
+    return Mp, scale * (M @ shift + g)
 
 
 def mode_matrices(p: Problem, Mp: sp.csr_array, gp: np.ndarray):

@@ -268,7 +268,7 @@ def _bench_centralized(sizes, repeat, rows, log):
 def _bench_simulate(sizes, repeat, rows, log):
     from ..run.ivp import integrate_ivp
     from ..run.linear import propagate_linear
-    from ..run.loop import closed_loop, power_coordinates
+    from ..run.loop import closed_loop, in_power_coordinates, power_coordinates
     from ..model.io import load_problem
     from ..design.plan import plan
     from ..run.continuous import simulate
@@ -287,8 +287,7 @@ def _bench_simulate(sizes, repeat, rows, log):
         M, g = closed_loop(p, p.segments[0], sp0.omega, sp0.R)
         # the same system in the same (power) coordinates as edopt's propagation
         scale, shift = power_coordinates(p)
-        Mp = (sp.diags_array(scale) @ M @ sp.diags_array(1 / scale)).tocsr()
-        gp = scale * (M @ shift + g)
+        Mp, gp = in_power_coordinates(M, g, scale, shift)
         x0 = scale * (np.concatenate([p.initial.lam, p.initial.chi, p.initial.P_M, p.initial.P_UG]) - shift)
         t_eval = tr.time
         X_exact = np.vstack([tr.lam, tr.chi, tr.P_M, tr.P_UG])
@@ -438,7 +437,7 @@ def _bench_saturated(sizes, repeat, rows, log):
     from dataclasses import replace
 
     from ..run.ivp import integrate_ivp
-    from ..run.loop import closed_loop, power_coordinates
+    from ..run.loop import closed_loop, in_power_coordinates, power_coordinates
     from ..model.io import load_problem
     from ..design.plan import plan
     from ..run.clipped import propagate_clipped
@@ -459,8 +458,7 @@ def _bench_saturated(sizes, repeat, rows, log):
         sp0 = plan(p, ground_truth=False).segments[0]
         M, g = closed_loop(p, seg, sp0.omega, sp0.R)
         scale, shift = power_coordinates(p)
-        Mp = (sp.diags_array(scale) @ M @ sp.diags_array(1 / scale)).tocsr()
-        gp = scale * (M @ shift + g)
+        Mp, gp = in_power_coordinates(M, g, scale, shift)
         x0 = scale * (np.concatenate([p.initial.lam, p.initial.chi, p.initial.P_M,
                                       p.initial.P_UG]) - shift)
         span = seg.t_end - seg.t_start
