@@ -13,11 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .verdicts import verdict
 from .blocks import Figure, Heading, HtmlStyle, Para, Table, to_html, to_markdown
 from ..model.io import write_atomic
 from ..verify.checks import DEFAULT_TOLERANCES
 
-__all__ = ["write_sweep_report", "verdict", "ERROR_CODES", "FLOOR"]
+__all__ = ["write_sweep_report", "ERROR_CODES", "FLOOR"]
 
 #: The errors plotted and tabulated per axis: code -> (label, unit).
 ERROR_CODES = {"VF01": ("MC error max|λ_i − γ_j|", "$/kWh"),
@@ -25,14 +26,6 @@ ERROR_CODES = {"VF01": ("MC error max|λ_i − γ_j|", "$/kWh"),
                "VF06": ("UG output error max|P_UG,k − P_UG,k*|", "kW")}
 #: Values at or below this are drawn at it on the log-scale figures (exact zeros).
 FLOOR = 1e-16
-
-
-def verdict(r) -> str:
-    """``passed``, ``failed`` or ``error`` for a sweep row (the one definition: results.csv
-    and the summary count with it too)."""
-    if r.get("error"):
-        return "error"
-    return "passed" if r.get("passed") else "failed"
 
 
 def _num(x):

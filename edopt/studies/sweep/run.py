@@ -18,7 +18,7 @@ from ...errors import OptionError
 from ...util.progress import Progress
 from .executors import DEFAULT_EXECUTOR, EXECUTORS, check_executor, worker_count
 from .spec import SweepSpec
-from ...report.sweep import verdict
+from ...report.verdicts import verdict
 from .task import SIGNIFICANT, format_csv, key_id, result_columns
 
 __all__ = ["run_sweep", "NONFINITE"]

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from ...errors import ProblemError
-from ...report.sweep import verdict  # noqa: F401  (re-exported)
+from ...report.verdicts import verdict  # noqa: F401  (re-exported)
 from .scenarios import apply_scenario, base_problem, scenario
 from .spec import SweepSpec
 
