@@ -44,13 +44,16 @@ def execution_model(args, **opts) -> tuple[str, dict]:
     """The execution model and its options: continuous, or sampled when --sample is given."""
     if getattr(args, "sample", None) is None:
         if getattr(args, "delay", 0) or getattr(args, "loss", 0.0) or \
-                getattr(args, "seed", None) is not None:
-            raise OptionError("--delay, --loss and --seed need --sample H")
+                getattr(args, "seed", None) is not None or \
+                getattr(args, "loss_compensation", "none") != "none":
+            raise OptionError("--delay, --loss, --seed and --loss-compensation need --sample H")
         return "continuous", opts
     if opts.pop("method", "auto") != "auto":
         raise OptionError("--method applies to the continuous loop, not to --sample")
+    extra = {} if getattr(args, "loss_compensation", "none") == "none" else \
+        {"loss_compensation": args.loss_compensation}
     return "sampled", {"sample": args.sample, "delay": args.delay, "loss": args.loss,
-                       "seed": args.seed, **opts}
+                       "seed": args.seed, **extra, **opts}
 
 
 def run(p, args, *, progress=None, **opts):

@@ -157,6 +157,13 @@ def add_sampled(parser, *, required: bool = False) -> None:
                         help=f"{w}probability a message on a link is lost (default: 0)")
     parser.add_argument("--seed", type=int, default=None, metavar="S",
                         help=f"{w}seed of the loss draws (default: fresh, reported)")
+    if not required:  # the agents do not implement it (the sampled model does)
+        parser.add_argument("--loss-compensation", choices=("none", "running-sum"),
+                            default="none",
+                            help=f"{w}how the estimator's messages survive loss: none (the "
+                            "receiver keeps the last value; the invariant drifts) or "
+                            "running-sum (mass-preserving running sums: P_M settles at the "
+                            "deficit; edopt.run.sampled) (default: none)")
 
 
 def add_out_dir(parser, files: str) -> None:

@@ -73,4 +73,6 @@ def sampled_lines(tr) -> list[str]:
     if e.get("model") != "sampled":
         return []
     return [f"  sampled agents: h = {e['sample']:g} s, delay {e['delay']} step(s), loss "
-            f"{e['loss']:g}, seed {e['seed']}"]
+            f"{e['loss']:g}, seed {e['seed']}"
+            + ("" if e.get("loss_compensation", "none") == "none"
+               else f", loss compensation {e['loss_compensation']}")]

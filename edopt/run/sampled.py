@@ -88,6 +88,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from ..errors import OptionError
 from .loop import closed_loop
 from ..model.problem import Problem
 from .continuous import run_inputs
@@ -96,7 +97,7 @@ from .kernel import (Channels, SegmentStep, by_channel, channel_matrix, check_op
 from .trajectory import LIMIT_TOL, SegmentRun, Trajectory
 
 __all__ = ["simulate_sampled", "SampledTrajectory", "split_loop", "owners",
-           "full_state", "DIVERGENCE_FACTOR", "CHECK_EVERY"]
+           "full_state", "DIVERGENCE_FACTOR", "CHECK_EVERY", "LOSS_COMPENSATIONS"]
 
 #: A run stops when max|x| exceeds this factor times the problem's scale.
 DIVERGENCE_FACTOR = 1e6
@@ -156,8 +157,13 @@ def split_loop(problem: Problem, seg, omega, R):
 
 
 # --------------------------------------------------------------------------- the run
+#: The loss rules of the estimator's messages (module docstring).
+LOSS_COMPENSATIONS = ("none", "running-sum")
+
+
 def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
-                     loss: float = 0.0, seed=None, times=(), dt: float | None = None) -> SampledTrajectory:
+                     loss: float = 0.0, seed=None, times=(), dt: float | None = None,
+                     loss_compensation: str = "none") -> SampledTrajectory:
     """Run the plan's scheme as sampled agents with delayed, lossy links (module doc).
 
     Parameters
@@ -178,6 +184,10 @@ def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
         Extra output times [s] (holding the last sample's state).
     dt : float, optional
         Output grid step [s], rounded to whole steps (default as :func:`simulate`).
+    loss_compensation : {"none", "running-sum"}
+        How the estimator's messages survive loss: ``none`` (the receiver keeps the last
+        value; the invariant drifts) or ``running-sum`` (mass-preserving running sums: the
+        invariant holds and P_M settles at the power deficit; module docstring).
 
     Returns
     -------
@@ -186,24 +196,31 @@ def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
     Raises
     ------
     OptionError
-        Bad sample, delay, loss, seed, time or step; two events within one sample step.
+        Bad sample, delay, loss, seed, time, step or loss_compensation; two events within
+        one sample step.
     """
     t_wall = time.perf_counter()
     p = problem
     h = check_options(sample, delay, loss, seed)
     d = int(delay)
     loss = float(loss)
+    if loss_compensation not in LOSS_COMPENSATIONS:
+        raise OptionError(f"loss_compensation: choose one of {', '.join(LOSS_COMPENSATIONS)}, "
+                          f"found {loss_compensation!r}")
     plan, times, dt = run_inputs(p, plan, times=times, dt=dt, step=h)
     stride = max(int(round(dt / h)), 1)
     ss = np.random.SeedSequence(seed)
     rng = np.random.Generator(np.random.PCG64(ss))
     seed_used = int(ss.entropy) if seed is None else seed
     bounds = sample_bounds([s.segment for s in plan.segments], p.horizon, h)
-    run = _SampledRun(p, plan, h, d, loss, rng, output_columns(bounds, stride, times, h))
+    run = _SampledRun(p, plan, h, d, loss, rng, output_columns(bounds, stride, times, h),
+                      compensate=loss_compensation == "running-sum")
     for s_idx, sp_ in enumerate(plan.segments):
         if run.run_segment(s_idx, sp_, bounds[s_idx + 1]):
             break
     execution = {"model": "sampled", "sample": h, "delay": d, "loss": loss, "seed": seed_used}
+    if loss_compensation != "none":
+        execution["loss_compensation"] = loss_compensation
     return run.trajectory(plan, execution, t_wall)
 
 
@@ -211,7 +228,8 @@ class _SampledRun:
     """One sampled run's state: the ring buffers of x[k], the clipped outputs, the loss
     draws' buffers, the output columns filled so far and the divergence record."""
 
-    def __init__(self, p: Problem, plan, h: float, d: int, loss: float, rng, cols):
+    def __init__(self, p: Problem, plan, h: float, d: int, loss: float, rng, cols, *,
+                 compensate: bool = False):
         n, m, mu = p.n, p.m, p.mu
         self.p, self.plan, self.h, self.d = p, plan, h, d
         self.cols, self.T, self.col, self.k = cols, len(cols), 0, 0
@@ -244,6 +262,12 @@ class _SampledRun:
             self.arrive = np.empty(ch.n_links, bool)
             self.gathered = [np.empty(len(pt["indices"])) for pt in pats]
             self.masks = [np.empty(len(pt["indices"]), bool) for pt in pats]
+        # running-sum compensation of the χ channels: π_c, the mass sent on channel c and not
+        # yet received (module docstring), and the channels' subgrids for the invariant
+        self.compensate = self.lossy and compensate
+        if self.compensate:
+            self.pending = np.zeros(len(ch.chi["indices"]))
+            self.pending_sub = p.dg_subgrid[ch.chi["indices"]]
         # in-flight estimator mass h K2 Σ_{s=k−d}^{k−1} 𝒬ᵀ(o∘χ[s]) (module docstring)
         self.hist0 = d * p.subgrid_sum(ch.out_deg * chi)
         self.runs, self.sat_any = [], np.zeros(n, bool)
@@ -252,14 +276,19 @@ class _SampledRun:
         self.P_new = np.empty(n)
 
     def inflight(self, k):
-        """The estimator mass in flight at step k, minus its value for the initial history."""
+        """The estimator mass in flight at step k, minus its value for the initial history
+        (with loss compensation, plus the mass sent and not yet received, h K2 𝒬_cᵀ π)."""
         d, p = self.d, self.p
+        pend = 0.0
+        if self.compensate:
+            pend = self.h * p.K2 * np.bincount(self.pending_sub, weights=self.pending,
+                                               minlength=p.m)
         if d == 0:
-            return 0.0
+            return pend
         s = np.zeros(p.m)
         for j in range(1, d + 1):
             s += p.subgrid_sum(self.ch.out_deg * self.bufs[1][(k - j) % self.L])
-        return self.h * p.K2 * (s - self.hist0)
+        return self.h * p.K2 * (s - self.hist0) + pend
 
     def inject_loads(self, seg):
         """A load step at the segment's first step: injected locally (simulate.py)."""
@@ -291,6 +320,12 @@ class _SampledRun:
         for i_, (v, pt) in enumerate(zip(delayed, self.pats)):
             np.take(self.arrive, self.links[i_], out=self.masks[i_])
             np.take(v, pt["indices"], out=self.gathered[i_])
+            if i_ == 1 and self.compensate:  # χ: deliver the pending mass on arrival
+                self.pending += self.gathered[1]
+                self.copies[1].fill(0.0)
+                np.copyto(self.copies[1], self.pending, where=self.masks[1])
+                np.copyto(self.pending, 0.0, where=self.masks[1])
+                continue
             np.copyto(self.copies[i_], self.gathered[i_], where=self.masks[i_])
         return self.copies
 
