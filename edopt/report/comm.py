@@ -39,7 +39,9 @@ def _figures(st, out: Path) -> None:
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     for r in st.loss_runs:
-        ax.semilogy(r["time"], np.maximum(r["mc_error"], 1e-16), label=f"p = {r['loss']:g}")
+        comp = r.get("rule", "none") != "none"
+        ax.semilogy(r["time"], np.maximum(r["mc_error"], 1e-16), ls="--" if comp else "-",
+                    label=f"p = {r['loss']:g}" + (f", {r['rule']}" if comp else ""))
     ax.set_xlabel("t [s]")
     ax.set_ylabel("max |λ_i − γ_j| [$/kWh]")
     ax.set_title(f"MC error under loss (h = {st.loss_sample:g} s, d = {st.loss_delay})")
@@ -74,14 +76,19 @@ def comm_blocks(st) -> list:
          Heading(f"MC error under packet loss (h = {st.loss_sample:g} s, d = {st.loss_delay}, seed "
                  f"{st.loss_seed})", 2),
          Figure("loss.png", alt="MC error under loss"),
-         Table(["loss p", "VF01 MC [$/kWh]", "VF03 P_M [kW]", "VF04 balance [kW]", "VF06 UG [kW]",
-                "VF11 drift [kW]", "segment passes"],
-               [[f"{r['loss']:g}", *(f"{r[c]:.3g}" for c in ("VF01", "VF03", "VF04", "VF06", "VF11")),
-                 "yes" if r["passed"] else "no"] for r in st.loss_runs], align="rrrrrrc"),
-         Para("Under loss the MCs still converge (their loop has a unique equilibrium), but a "
-              "stale χ used twice moves the estimator invariant: each P_M,j settles off the deficit "
-              "by exactly its invariant's final change (VF11 is the largest excursion over the "
-              "segment), so subgrids do not balance (VF04).")]
+         Table(["loss p", "estimator's loss rule", "VF01 MC [$/kWh]", "VF03 P_M [kW]",
+                "VF04 balance [kW]", "VF06 UG [kW]", "VF11 drift [kW]", "segment passes"],
+               [[f"{r['loss']:g}", f"`{r.get('rule', 'none')}`",
+                 *(f"{r[c]:.3g}" for c in ("VF01", "VF03", "VF04", "VF06", "VF11")),
+                 "yes" if r["passed"] else "no"] for r in st.loss_runs], align="rlrrrrrc"),
+         Para("Under loss the MCs still converge (their loop has a unique equilibrium), but with "
+              "the rule `none` (the receiver keeps the last value) a stale χ used twice moves the "
+              "estimator invariant: each P_M,j settles off the deficit by exactly its invariant's "
+              "final change (VF11 is the largest excursion over the segment), so subgrids do not "
+              "balance (VF04).  With `running-sum` (`--loss-compensation running-sum`: each χ "
+              "message carries its sender's running sum, so a lost message's mass arrives with "
+              "the next one; proof in `edopt.run.sampled`) the invariant holds and P_M settles "
+              "at the deficit.")]
     return B + link_blocks(st)
 
 

@@ -23,6 +23,8 @@ MAP_STEPS = np.round(np.linspace(0.02, 0.6, 30), 4)
 MAP_DELAYS = np.arange(0, 13)
 LOSSES = (0.0, 0.1, 0.3, 0.5)
 LOSS_SAMPLE, LOSS_DELAY, LOSS_SEED = 0.1, 2, 0
+#: The estimator's loss rules the study runs (edopt.run.sampled): each loss p > 0 under each.
+LOSS_RULES = ("none", "running-sum")
 #: The weight rules compared after a link failure (problems/README.md, "Link events").
 LINK_RULES = ("fixed", "renormalize", "local", "redesign")
 
@@ -61,15 +63,18 @@ def comm_study(problem, plan, *, segment: int = 0, steps=MAP_STEPS, delays=MAP_D
     by_step = [margins(problem, plan, sample=float(h)).segments[segment].delay_margin_steps
                for h in steps]
     runs = []
-    for p_loss in losses:
+    for p_loss, rule in ((p_, r_) for r_ in LOSS_RULES for p_ in losses
+                         if r_ == "none" or p_ > 0):
+        extra = {} if rule == "none" else {"loss_compensation": rule}
         ver = verify_plan(plan, model="sampled", options={
-            "sample": LOSS_SAMPLE, "delay": LOSS_DELAY, "loss": p_loss, "seed": LOSS_SEED})
+            "sample": LOSS_SAMPLE, "delay": LOSS_DELAY, "loss": p_loss, "seed": LOSS_SEED,
+            **extra})
         tr = ver.trajectory
         cols = tr.segment_of_column() == segment
         g = sp_.optimum.gamma[problem.dg_subgrid]
         err = np.max(np.abs(tr.lam[:, cols] - g[:, None]), axis=0)
         s = ver.segments[segment]
-        runs.append({"loss": p_loss, "time": tr.time[cols], "mc_error": err,
+        runs.append({"loss": p_loss, "rule": rule, "time": tr.time[cols], "mc_error": err,
                      **{c: s.check(c).value for c in ("VF01", "VF03", "VF04", "VF06", "VF11")},
                      "passed": s.passed})
     link, link_runs = None, []
