@@ -177,7 +177,7 @@ def test_cli_sampled_simulate_and_verify(capsys):
     assert not vf15["passed"] and 1.4 <= vf15["value"] <= 1.5
     assert ver["execution"]["sample"] == 0.6
     assert main(["simulate", f, "--delay", "2"]) == 2
-    assert "--delay, --loss and --seed need --sample" in capsys.readouterr().err
+    assert "--delay, --loss, --seed and --loss-compensation need --sample" in capsys.readouterr().err
 
 
 def test_communication_report_renders_the_computed_study(tmp_path):
