@@ -8,8 +8,6 @@ with the same sample, delay, loss and seed the agents' trajectory must equal it 
 from __future__ import annotations
 
 import json
-import os
-import signal
 import socket
 import subprocess
 import sys
@@ -258,35 +256,4 @@ def test_serve_two_hosts_and_malformed_bytes(tmp_path):
     assert d["dropped"] >= 2
 
 
-def test_killed_process_stops_the_run(tmp_path):
-    p = short(CASE1, 1200.0)
-    f = tmp_path / "p.toml"
-    write_problem(p, f)
-    out = tmp_path / "out"
-    t0 = time.monotonic()
-    proc = subprocess.Popen([sys.executable, "-m", "edopt", "agents", str(f), "--sample", "0.01",
-                             "--transport", "tcp", "--processes", "2", "--timeout", "2",
-                             "--out", str(out), "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    pid = None
-    line = ""
-    while time.monotonic() - t0 < 60:  # the coordinator names its workers once they listen
-        line = proc.stderr.readline()
-        if "worker p1 pid" in line:
-            pid = int(line.split("pid")[1].split()[0])
-            break
-    assert pid, line
-    time.sleep(1.0)  # the rounds are running
-    os.kill(pid, signal.SIGKILL)
-    t_kill = time.monotonic()
-    stdout, stderr = proc.communicate(timeout=40)
-    assert proc.returncode == 1, stderr
-    assert time.monotonic() - t_kill < 20  # timeout 2 s, then the survivors' grace
-    d = json.loads(stdout)
-    assert d["status"] == "failed"
-    f_ = d["fault"]
-    assert f_["silent_agents"] and f_["round"] is not None
-    assert "killed by signal 9" in f_["processes"]["p1"]
-    assert "silent" in stderr and str(f_["round"]) in stderr
-    saved = json.loads((out / "agents.json").read_text())
-    assert saved["fault"] == f_
+# a killed worker process (dead and blocked agents, agents.json): tests/test_faults.py

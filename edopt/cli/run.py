@@ -187,6 +187,7 @@ def add_agents(a) -> None:
     a.add_argument("--host", default=None, metavar="NAME",
                    help="with --serve: this host's name (default: none)")
     a.add_argument("--result", default=None, help=argparse.SUPPRESS)  # the tcp coordinator's
+    a.add_argument("--parent", type=int, default=None, help=argparse.SUPPRESS)  # its pid
     a.add_argument("--out", default=None, metavar="DIR",
                    help="write trajectory.npz/.csv, final.json and agents.json into DIR (default: none)")
     add_json(a)
@@ -198,7 +199,8 @@ def _agents_print(p, d, run) -> None:
     print(f"{p.name}: {run.schedule.rounds} rounds of h = {run.schedule.sample:g} s as agents "
           f"over {d['transport']} ({d['processes']} process{'es' if d['processes'] != 1 else ''}), "
           f"delay {run.schedule.delay}, loss {run.schedule.loss:g}: {d['messages']} messages "
-          f"({d['lost']} lost, {d['dropped']} dropped as malformed) in {d['wall_time']:.3f} s")
+          f"({d['lost']} lost, {d['dropped']} dropped as malformed, {d['dropped_nan']} of them "
+          f"NaN) in {d['wall_time']:.3f} s")
     for st in d.get("states", []):
         print(f"  t = {st['t']:g} s: MCs of the flexible agents "
               + ", ".join(f"{x:.6f}" for x in np.asarray(st["lambda"])[p.flexible][:8])
@@ -206,9 +208,16 @@ def _agents_print(p, d, run) -> None:
 
 
 def _fault_message(fault) -> str:
+    """The one stderr line of a failed run: the dead agents (their process died) apart from
+    the blocked ones (alive, waiting behind them), and how each process ended."""
     procs = "; ".join(f"{h}: {v}" for h, v in fault.get("processes", {}).items())
-    return (f"edopt agents: run stopped at round {fault.get('round')}: silent agents "
-            + (", ".join(fault.get("silent_agents", [])) or "(none named)")
+    if fault.get("dead"):
+        who = "dead agents " + ", ".join(fault["dead"]) + " (their process died)"
+        if fault.get("blocked"):
+            who += "; blocked agents " + ", ".join(fault["blocked"]) + " (alive, waiting behind them)"
+    else:
+        who = "silent agents " + (", ".join(fault.get("silent_agents", [])) or "(none named)")
+    return (f"edopt agents: run stopped at round {fault.get('round')}: {who}"
             + (f" ({procs})" if procs else ""))
 
 
@@ -246,7 +255,7 @@ def _serve(args, p, pl, timeout) -> int:
         raise OptionError("--serve needs --host NAME (this host's name in the address file)")
     sched = make_schedule(p, sample=args.sample, delay=args.delay, loss=args.loss,
                           seed=args.seed, times=args.at)
-    res = serve(p, pl, sched, args.serve, args.host, timeout=timeout)
+    res = serve(p, pl, sched, args.serve, args.host, timeout=timeout, parent=args.parent)
     if args.result:
         write_atomic(args.result, dumps(to_jsonable(res)))
     if res["faults"]:
@@ -254,7 +263,7 @@ def _serve(args, p, pl, timeout) -> int:
                  "round": min(f["round"] for f in res["faults"]), "reports": res["faults"]}
         d = {"status": "failed", "host": args.host, "fault": fault, "partial": res["partial"],
              "messages": res["sent"], "lost": res["lost"], "dropped": res["dropped"],
-             "wall_time": res["wall_time"]}
+             "dropped_nan": res["dropped_nan"], "wall_time": res["wall_time"]}
         if args.out:  # one host's part, beside the others'
             Path(args.out).mkdir(parents=True, exist_ok=True)
             write_atomic(Path(args.out) / f"agents-{args.host}.json", dumps(d))
@@ -269,7 +278,8 @@ def _serve(args, p, pl, timeout) -> int:
         return 0
     tr = assemble_trajectory(p, pl, sched, res["histories"], "tcp", res["wall_time"], res["hosts"])
     run = AgentRun(tr, "tcp", res["hosts"], res["sent_total"], res["lost_total"],
-                   res["dropped_total"], res["wall_time"], sched, run_time=res["wall_time"])
+                   res["dropped_total"], res["wall_time"], sched, run_time=res["wall_time"],
+                   dropped_nan=res["dropped_nan_total"])
     d = run.to_dict(args.at)
     d["host"] = args.host
     return _emit(args, p, run, d)

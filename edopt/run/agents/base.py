@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 
 import numpy as np
@@ -20,7 +21,7 @@ import numpy as np
 from ...errors import OptionError, SimulationError
 from .spec import VPP, relay_src
 
-__all__ = ["SchemeRole", "AgentFault", "Rejected", "as_number", "import_mango",
+__all__ = ["SchemeRole", "AgentFault", "Rejected", "NotANumber", "as_number", "import_mango",
            "DEFAULT_TIMEOUT", "STARTUP_TIMEOUT"]
 
 logger = logging.getLogger("edopt.agents")
@@ -57,12 +58,22 @@ class Rejected(Exception):
     """A received message that is malformed or unexpected (logged and dropped)."""
 
 
-def as_number(v, key) -> float:
-    """A number (a diverging run's inf or nan is still the sender's state: carried, so the
-    verification can name the divergence instead of a timeout)."""
+class NotANumber(Rejected):
+    """A received value that is NaN (dropped and counted in ``dropped_nan``)."""
+
+
+def as_number(v, key, nan_ok: bool = False) -> float:
+    """A number: not a number (a string, None, NaN) is :class:`Rejected`.  ±inf is carried (a
+    diverging run's overflow is still the sender's state, so the verification names the
+    divergence instead of a timeout); NaN only when ``nan_ok`` (the receiver has seen the
+    run diverge: a diverged sender's inf − inf), else :class:`NotANumber`: in a finite run
+    a NaN can only be an injected or corrupted value."""
     if not isinstance(v, (int, float)) or isinstance(v, bool):
         raise Rejected(f"value {key!r} is not a number: {v!r}")
-    return float(v)
+    x = float(v)
+    if x != x and not nan_ok:
+        raise NotANumber(f"value {key!r} is NaN in a run that has not diverged")
+    return x
 
 
 class SchemeRole:
@@ -92,7 +103,8 @@ class SchemeRole:
         self.control: dict[int, dict] = {}
         self.history: list[list] = []
         self.record_at = {}
-        self.sent = self.lost = self.dropped = 0
+        self.sent = self.lost = self.dropped = self.dropped_nan = 0
+        self.diverged = False  # a non-finite value seen: NaN is then the senders' state
         self.k = 0
         self.fault: AgentFault | None = None
         self.host, self.codec = None, None  # tcp: this process's host name and codec
@@ -156,6 +168,7 @@ class SchemeRole:
             self.accept(content, meta)
         except Rejected as exc:
             self.dropped += 1
+            self.dropped_nan += isinstance(exc, NotANumber)
             logger.warning("%s: dropped a message from %r: %s", self.aid,
                            meta.get("sender_id") if isinstance(meta, dict) else None, exc)
         if self._arrived is not None:
@@ -181,7 +194,7 @@ class SchemeRole:
             v = content.get("v")
             if not isinstance(v, dict):
                 raise Rejected("values missing")
-            vals = {key: as_number(v.get(key), key) for key in self.expects(src)}
+            vals = {key: self.number(v.get(key), key) for key in self.expects(src)}
             if self.mode == "sim":
                 if k >= 0 and k != round(self.context.clock.time) - self.d:
                     raise Rejected(f"round {k} arrived at tick {self.context.clock.time:g}")
@@ -200,6 +213,15 @@ class SchemeRole:
             self.finished = True
         else:
             self.accept_other(kind, sender, content)
+
+    def number(self, v, key) -> float:
+        """A received value (:func:`as_number`); a non-finite one marks the run diverged
+        here, after which NaN is accepted too (also when this agent's own state is)."""
+        nan_ok = self.diverged or not all(math.isfinite(x) for x in self.state())
+        x = as_number(v, key, nan_ok)
+        if not math.isfinite(x):
+            self.diverged = True
+        return x
 
     def accept_other(self, kind, sender, content):
         raise Rejected(f"unexpected message type {kind!r}")
@@ -315,6 +337,7 @@ class SchemeRole:
     async def finish_tcp(self):
         await self._send({"type": "report", "k": self.K, "rows": self.history,
                           "sent": self.sent, "lost": self.lost, "dropped": self.dropped,
+                          "dropped_nan": self.dropped_nan,
                           "host": self.host, "malformed": type(self.codec).malformed},
                          VPP, count=False)
         await self.wait_for(lambda: self.finished, lambda: [VPP], "finish", self.K,

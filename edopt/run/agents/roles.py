@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from .base import (DEFAULT_TIMEOUT, STARTUP_TIMEOUT, AgentFault, Rejected, SchemeRole,
-                   as_number, import_mango)
+                   import_mango)
 from .spec import VPP, Schedule, loss_rule, relay_src
 
 __all__ = ["DGRole", "FlexibleRole", "UGRole", "VPPRole", "ROLES", "agent_classes",
@@ -195,7 +195,8 @@ class VPPRole(SchemeRole):
         if kind == "meter":
             if sender not in self.flexible:
                 raise Rejected(f"meter reading from {sender!r}, not a flexible agent")
-            self.meter.setdefault(content["k"], {})[sender] = as_number(content.get("P_M"), "P_M")
+            self.meter.setdefault(content["k"], {})[sender] = self.number(content.get("P_M"),
+                                                                          "P_M")
             if self.mode == "sim":
                 self.schedule_instant_task(self._advance_sim())
         elif kind == "report":

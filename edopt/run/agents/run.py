@@ -53,10 +53,10 @@ from ...errors import OptionError, SimulationError
 from ...model.problem import Problem
 from ..kernel import Channels
 from .base import DEFAULT_TIMEOUT, import_mango
-from .spec import Schedule, build_specs, dg_aid, make_schedule, ug_aid
+from .spec import Schedule, build_specs, dg_aid, make_schedule, placement_units, ug_aid
 from .transport import read_address_file, run_sim, run_tcp_local
 
-__all__ = ["AgentRun", "assemble_trajectory", "run_agents"]
+__all__ = ["AgentRun", "assemble_trajectory", "fault_summary", "run_agents"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,6 +74,7 @@ class AgentRun:
     fault: dict | None = None
     partial: dict = field(default_factory=dict)
     run_time: float = 0.0  # the rounds alone (tcp: the slowest process, without its start-up)
+    dropped_nan: int = 0  # of ``dropped``: NaN values (a finite run's injected or corrupt data)
 
     @property
     def ok(self) -> bool:
@@ -82,6 +83,7 @@ class AgentRun:
     def to_dict(self, times=()) -> dict:
         base = {"transport": self.transport, "processes": self.processes,
                 "messages": self.messages, "lost": self.lost, "dropped": self.dropped,
+                "dropped_nan": self.dropped_nan,
                 "rounds": self.schedule.rounds, "wall_time": self.wall_time,
                 "run_time": self.run_time,
                 "execution": self.execution}
@@ -172,20 +174,36 @@ def assemble_trajectory(p: Problem, plan, sched: Schedule, histories: dict[str, 
 
 
 
-def _fault_summary(results: dict, exits: dict, placed: dict) -> dict:
-    """A failed tcp run's fault: the silent agents, the first round waited at, the agents
-    of processes that died, and how each process ended."""
+def fault_summary(results: dict, exits: dict, placed: dict, stopped=()) -> dict:
+    """A failed tcp run's fault: who is to blame, who only waited, and how each process ended.
+
+    ``results`` (host → its result, :func:`~edopt.run.agents.transport.serve`), ``exits``
+    (host → exit status), ``placed`` (agent → host), ``stopped`` (the hosts the coordinator
+    had to stop after the survivors' grace).  A process is *dead* when it ended on its own
+    with a status other than 0 or 1 (killed by a signal, a crash); 1 is an agent's timeout.
+
+    - ``dead``: the agents of the dead processes (they fell silent with their process);
+    - ``blocked``: the other agents a survivor's timeout names: alive, but silent because
+      they were waiting behind a dead one (or behind each other);
+    - ``silent_agents``: ``dead`` when a process died, else every agent named (no process
+      died: the silent ones are those the timeouts name);
+    - ``round``: the first round waited at; ``reports``: every agent's timeout.
+    """
     reports = [f for r in results.values() for f in r.get("faults", [])]
-    dead = [h for h, c in exits.items() if c not in (0, 1)]
-    silent = sorted({m for f in reports for m in f["missing"]}
-                    | {a for a, h in placed.items() if h in dead and not reports})
+    dead_hosts = {h for h, c in exits.items() if c not in (0, 1) and h not in stopped}
+    dead = sorted(a for a, h in placed.items() if h in dead_hosts)
+    named = {m for f in reports for m in f["missing"]}
+    blocked = sorted(named - set(dead))
     rounds = [f["round"] for f in reports]
-    return {"silent_agents": silent, "round": min(rounds) if rounds else None,
-            "reports": reports,
-            "agents_of_dead_processes": sorted(a for a, h in placed.items() if h in dead),
-            "processes": {h: ("exited 0" if c == 0 else "timed out (exit 1)" if c == 1 else
-                              f"killed by signal {-c}" if c is not None and c < 0 else
-                              f"exit status {c}") for h, c in exits.items()}}
+
+    def ended(h, c):
+        if h in stopped:
+            return "stopped by the coordinator (SIGTERM after the survivors' grace)"
+        return ("exited 0" if c == 0 else "timed out (exit 1)" if c == 1 else
+                f"killed by signal {-c}" if c is not None and c < 0 else f"exit status {c}")
+    return {"silent_agents": dead if dead else sorted(named), "dead": dead, "blocked": blocked,
+            "round": min(rounds) if rounds else None, "reports": reports,
+            "processes": {h: ended(h, c) for h, c in exits.items()}}
 
 
 def run_agents(problem: Problem, plan, *, sample: float, delay: int = 0, loss: float = 0.0,
@@ -236,19 +254,21 @@ def run_agents(problem: Problem, plan, *, sample: float, delay: int = 0, loss: f
         if processes != 1:
             raise OptionError("processes: the sim transport runs in one process")
         t1 = time.perf_counter()
-        hist, sent, lost, dropped = asyncio.run(run_sim(p, plan, sched, specs, inject))
+        hist, sent, lost, dropped, nan = asyncio.run(run_sim(p, plan, sched, specs, inject))
         t2 = time.perf_counter()
         tr = assemble_trajectory(p, plan, sched, hist, "sim", t2 - t0, 1)
-        return AgentRun(tr, "sim", 1, sent, lost, dropped, t2 - t0, sched, run_time=t2 - t1)
-    return _run_tcp(p, plan, sched, min(int(processes), len(specs)), timeout, problem_file,
-                    on_start)
+        return AgentRun(tr, "sim", 1, sent, lost, dropped, t2 - t0, sched, run_time=t2 - t1,
+                        dropped_nan=nan)
+    # at most one process per placement unit (a subgrid, a UG, the VPP)
+    return _run_tcp(p, plan, sched, min(int(processes), len(placement_units(p))), timeout,
+                    problem_file, on_start)
 
 
 def _run_tcp(p, plan, sched, n_proc, timeout, problem_file, on_start) -> AgentRun:
     """The ``tcp`` transport of :func:`run_agents`: n_proc local processes, then the
     Trajectory from the VPP host's collected rows, or the fault."""
-    results, exits, hosts, wall, tmp = run_tcp_local(p, plan, sched, n_proc, timeout,
-                                                      problem_file, on_start)
+    results, exits, hosts, wall, tmp, stopped = run_tcp_local(p, plan, sched, n_proc, timeout,
+                                                               problem_file, on_start)
     placed = read_address_file(tmp / "addresses.toml", p)[1]
     full = [r for r in results.values() if "histories" in r]
     run_time = max((r.get("wall_time", 0.0) for r in results.values()), default=0.0)
@@ -257,11 +277,11 @@ def _run_tcp(p, plan, sched, n_proc, timeout, problem_file, on_start) -> AgentRu
         tr = assemble_trajectory(p, plan, sched, r["histories"], "tcp", wall, n_proc)
         shutil.rmtree(tmp, ignore_errors=True)
         return AgentRun(tr, "tcp", n_proc, r["sent_total"], r["lost_total"], r["dropped_total"],
-                        wall, sched, run_time=run_time)
-    fault = _fault_summary(results, exits, placed)
+                        wall, sched, run_time=run_time, dropped_nan=r["dropped_nan_total"])
+    fault = fault_summary(results, exits, placed, stopped)
     fault["logs"] = str(tmp)  # each process's log and result, kept for the post-mortem
     partial = {a: v for r in results.values() for a, v in r.get("partial", {}).items()}
     return AgentRun(None, "tcp", n_proc, sum(r.get("sent", 0) for r in results.values()),
                     sum(r.get("lost", 0) for r in results.values()),
                     sum(r.get("dropped", 0) for r in results.values()), wall, sched, fault,
-                    partial, run_time)
+                    partial, run_time, sum(r.get("dropped_nan", 0) for r in results.values()))

@@ -30,8 +30,9 @@ from ...model.problem import Problem
 from ..kernel import (Channels, SegmentStep, check_options, loss_threshold, output_columns,
                       sample_bounds, sample_index)
 
-__all__ = ["VPP", "dg_aid", "ug_aid", "relay_src", "agent_ids", "links", "loss_mask", "loss_rule",
-           "Schedule", "make_schedule", "segment_rows", "build_specs"]
+__all__ = ["VPP", "dg_aid", "ug_aid", "relay_src", "agent_ids", "placement_units", "place",
+           "links", "loss_mask", "loss_rule", "Schedule", "make_schedule", "segment_rows",
+           "build_specs"]
 
 #: The VPP agent's id.
 VPP = "vpp"
@@ -55,6 +56,51 @@ def relay_src(j: int) -> str:
 def agent_ids(p: Problem) -> list[str]:
     """Every agent id in agent-index order: DGs (file order), UGs, the VPP."""
     return [dg_aid(p, i) for i in range(p.n)] + [ug_aid(p, k) for k in range(p.mu)] + [VPP]
+
+
+def placement_units(p: Problem) -> list[list[str]]:
+    """The agents that a placement keeps in one process, in agent order: each subgrid's DGs
+    (its flexible agent, the leader, with its followers; subgrids in the order of their
+    first DG in the file), then each UG, then the VPP."""
+    order: dict[int, list[str]] = {}
+    for i in range(p.n):
+        order.setdefault(int(p.dg_subgrid[i]), []).append(dg_aid(p, i))
+    return list(order.values()) + [[ug_aid(p, k)] for k in range(p.mu)] + [[VPP]]
+
+
+def place(p: Problem, hosts, fixed: dict[str, str] | None = None) -> dict[str, str]:
+    """Agent id → host: ``fixed`` as given, every other agent in contiguous blocks of
+    :func:`placement_units` over ``hosts`` (in order), balanced by agent count, a unit
+    never split (a subgrid's leader and DGs share one process).
+
+    An unplaced DG of a subgrid that ``fixed`` places in part joins its first placed
+    member's host.  With more hosts than free units the last hosts get none.
+    """
+    hosts = list(hosts)
+    out = dict(fixed or {})
+    free = []
+    for unit in placement_units(p):
+        held = [out[a] for a in unit if a in out]
+        if held:
+            out.update({a: held[0] for a in unit if a not in out})
+        else:
+            free.append(unit)
+    left = sum(len(u) for u in free)
+    i = 0
+    for c, h in enumerate(hosts):
+        hosts_left = len(hosts) - c
+        target = left / hosts_left
+        acc = 0
+        # take a unit while it brings the block nearer its share, leaving one unit for
+        # every later host; the last host takes the rest
+        while i < len(free) and (hosts_left == 1 or acc == 0
+                                 or (acc + len(free[i]) / 2 <= target
+                                     and len(free) - i > hosts_left - 1)):
+            out.update({a: h for a in free[i]})
+            acc += len(free[i])
+            i += 1
+        left -= acc
+    return out
 
 
 def links(p: Problem) -> list[tuple[str, str]]:

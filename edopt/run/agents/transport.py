@@ -26,15 +26,15 @@ import time
 import tomllib
 from pathlib import Path
 
-import numpy as np
-
 from ...errors import OptionError, ProblemError, SimulationError
 from ...model.problem import Problem
+from ...util.orphan import exit_with_parent
 from .base import DEFAULT_TIMEOUT, STARTUP_TIMEOUT, import_mango
 from .roles import make_agents
-from .spec import VPP, Schedule, agent_ids, build_specs, loss_rule, relay_src
+from .spec import VPP, Schedule, agent_ids, build_specs, loss_rule, place, relay_src
 
-__all__ = ["run_sim", "read_address_file", "write_address_file", "serve", "run_tcp_local"]
+__all__ = ["run_sim", "read_address_file", "write_address_file", "serve", "run_totals",
+           "run_tcp_local"]
 
 logger = logging.getLogger("edopt.agents")
 
@@ -77,8 +77,8 @@ async def run_sim(p: Problem, plan, sched: Schedule, specs: dict, inject=None):
     """Run every agent in one mango simulation world (``sim``): one tick per round.
 
     ``inject(world, k)``, if given, is awaited before tick k (tests use it to send stray
-    messages).  Returns ``(histories, delivered, lost, dropped)``: each agent's recorded
-    rows and the message counts.
+    messages).  Returns ``(histories, delivered, lost, dropped, dropped_nan)``: each agent's
+    recorded rows and the message counts (``dropped_nan``: the dropped NaN values).
     """
     from mango import create_world
 
@@ -98,10 +98,11 @@ async def run_sim(p: Problem, plan, sched: Schedule, specs: dict, inject=None):
         histories = {a: ag.history for a, ag in agents.items()}
         sent = world.messages_delivered_count
         dropped = sum(ag.dropped for ag in agents.values())
+        dropped_nan = sum(ag.dropped_nan for ag in agents.values())
         for ag in agents.values():
             if ag.k <= ag.K and ag.spec["role"] != "vpp":
                 raise SimulationError(f"agent {ag.aid} stopped at round {ag.k}")
-    return histories, sent, comm.lost, dropped
+    return histories, sent, comm.lost, dropped, dropped_nan
 
 
 
@@ -149,7 +150,8 @@ def read_address_file(path, p: Problem) -> tuple[dict[str, tuple[str, int]], dic
     ``[hosts]`` maps a host name to ``"ip:port"`` (one mango container each); the optional
     ``[agents]`` maps agent names to host names (``dg:NAME``, ``ug:NAME``, ``vpp``, or a
     bare DG/UG name when unambiguous); unlisted agents are spread over the hosts in
-    contiguous blocks, in agent order (a subgrid's DGs stay together).
+    contiguous blocks, in agent order, a subgrid's leader and DGs always on one host
+    (:func:`~edopt.run.agents.spec.place`).
     """
     path = Path(path)
     try:
@@ -185,12 +187,7 @@ def read_address_file(path, p: Problem) -> tuple[dict[str, tuple[str, int]], dic
         else:
             raise ProblemError(f"[agents] {key}: not an agent of problem {p.name!r} (or "
                                "ambiguous: write dg:NAME or ug:NAME)", str(path))
-    rest = [a for a in ids if a not in placed]
-    names = list(hosts)
-    for c, chunk in enumerate(np.array_split(np.array(rest, dtype=object), len(names))):
-        for a in chunk:
-            placed[str(a)] = names[c]
-    return hosts, placed
+    return hosts, place(p, list(hosts), placed)
 
 
 def write_address_file(path, hosts: dict[str, tuple[str, int]], placed: dict[str, str] | None = None):
@@ -234,27 +231,45 @@ async def _serve_async(p, plan, sched, specs, hosts, placed, host, timeout):
               "sent": sum(ag.sent for ag in agents.values()),
               "lost": sum(ag.lost for ag in agents.values()),
               "dropped": sum(ag.dropped for ag in agents.values()) + type(codec).malformed,
+              "dropped_nan": sum(ag.dropped_nan for ag in agents.values()),
               "partial": {a: {"round": ag.k, "last": ag.history[-1] if ag.history else None}
                           for a, ag in agents.items()}}
     if VPP in agents and not faults:
         vpp = agents[VPP]
         result["histories"] = {a: r["rows"] for a, r in vpp.reports.items()}
-        result["sent_total"] = vpp.sent + sum(r["sent"] for r in vpp.reports.values())
-        result["lost_total"] = vpp.lost + sum(r["lost"] for r in vpp.reports.values())
-        malformed = {r["host"]: r["malformed"] for r in vpp.reports.values()}
-        malformed[host] = type(codec).malformed
-        result["dropped_total"] = sum(ag.dropped for ag in agents.values()) + sum(
-            r["dropped"] for r in vpp.reports.values()) + sum(malformed.values())
+        own = {"sent": vpp.sent, "lost": vpp.lost, "dropped": vpp.dropped,
+               "dropped_nan": vpp.dropped_nan}
+        result.update(run_totals(own, vpp.reports, host, type(codec).malformed))
     return result
 
 
+def run_totals(vpp: dict, reports: dict, host: str, malformed: int) -> dict:
+    """A run's message counts, on the VPP's host: the VPP's own counts (``vpp``) plus each
+    other agent's final report (``reports``, agent id → report), each agent counted once
+    whatever its host (the VPP's host's other agents too: they report like the others),
+    plus each host's malformed frames once (``malformed``: this host's codec count)."""
+    mal = {r["host"]: r["malformed"] for r in reports.values()}
+    mal[host] = malformed
+    rs = list(reports.values())
+    return {"sent_total": vpp["sent"] + sum(r["sent"] for r in rs),
+            "lost_total": vpp["lost"] + sum(r["lost"] for r in rs),
+            "dropped_total": vpp["dropped"] + sum(r["dropped"] for r in rs) + sum(mal.values()),
+            "dropped_nan_total": vpp["dropped_nan"] + sum(r.get("dropped_nan", 0) for r in rs)}
+
+
 def serve(p: Problem, plan, sched: Schedule, address_file, host: str, *,
-          timeout: float = DEFAULT_TIMEOUT) -> dict:
+          timeout: float = DEFAULT_TIMEOUT, parent: int | None = None) -> dict:
     """Run one host's containers of a multi-host run (see :func:`read_address_file`).
 
+    ``parent``: the pid of the coordinator that started this process (:func:`run_tcp_local`);
+    the process exits (status :data:`~edopt.util.orphan.ORPHAN_EXIT`) within a fraction of
+    the timeout once that process is gone (killed by SIGKILL, say), never left running.
     Returns this host's result: its faults, message counts and, on the host of the VPP,
     every agent's recorded rows (the agents report to the VPP at the end).
     """
+    if parent is not None:
+        exit_with_parent(parent, interval=min(0.5, timeout / 4),
+                         what=f"edopt agents --host {host}")
     import_mango()
     if sched.loss > 0 and not sched.seed_given:
         raise OptionError("seed: a run across hosts with loss needs --seed S, the same on "
@@ -265,11 +280,12 @@ def serve(p: Problem, plan, sched: Schedule, address_file, host: str, *,
 
 
 def _serve_command(problem_file, sched, address_file, host, out, timeout, objective) -> list[str]:
-    """The ``edopt agents --serve`` command line of one local process."""
+    """The ``edopt agents --serve`` command line of one local process (``--parent``: this
+    process, which the worker outlives by at most a fraction of the timeout)."""
     cmd = [sys.executable, "-m", "edopt", "agents", str(problem_file), "--sample",
            repr(sched.sample), "--delay", str(sched.delay), "--loss", repr(sched.loss),
            "--serve", str(address_file), "--host", host, "--result", str(out),
-           "--timeout", repr(timeout)]
+           "--timeout", repr(timeout), "--parent", str(os.getpid())]
     if sched.seed is not None:
         cmd += ["--seed", str(sched.seed)]
     if objective:
@@ -300,9 +316,10 @@ def run_tcp_local(p: Problem, plan, sched: Schedule, processes: int, timeout: fl
     address file.
 
     ``on_start(pids, hosts)``, if given, is called once every container listens.  Returns
-    ``(results, exits, hosts, wall, tmp)``: each host's result (:func:`serve`), each
-    process's exit status, the hosts, the wall time [s] and the directory with the address
-    file, each process's log and result.
+    ``(results, exits, hosts, wall, tmp, stopped)``: each host's result (:func:`serve`), each
+    process's exit status, the hosts, the wall time [s], the directory with the address
+    file, each process's log and result, and the hosts this call had to stop (SIGTERM: still
+    running after the survivors' grace once another process failed).
     """
     from ...model.io import write_problem
 
@@ -341,9 +358,9 @@ def run_tcp_local(p: Problem, plan, sched: Schedule, processes: int, timeout: fl
                 break  # the survivors had their timeout to name the silent agents
             time.sleep(0.02)
     finally:
-        for pr in procs.values():
-            if pr.poll() is None:
-                pr.send_signal(signal.SIGTERM)
+        stopped = {h for h, pr in procs.items() if pr.poll() is None}
+        for h in stopped:
+            procs[h].send_signal(signal.SIGTERM)
         for pr in procs.values():
             try:
                 pr.wait(5)
@@ -359,4 +376,4 @@ def run_tcp_local(p: Problem, plan, sched: Schedule, processes: int, timeout: fl
         f = tmp / f"{h}.json"
         if f.exists():
             results[h] = json.loads(f.read_text())
-    return results, exits, hosts, wall, tmp
+    return results, exits, hosts, wall, tmp, stopped
