@@ -96,6 +96,7 @@ def test_the_journal_is_strict_json_and_resume_reads_the_markers_back(tmp_path, 
     def diverged(spec, keys, on_row, workers, scheduler):  # rows whose checks overflowed
         for key in keys:
             row = lost_row(spec, key, RuntimeError("x"))
+            del row["retryable"]  # a result, not a lost worker
             row.update(error="", passed=False, worst_code="VF01", worst_value=float("-inf"),
                        VF01=float("inf"), VF02=float("nan"))
             on_row(key, row)

@@ -27,7 +27,8 @@ AGENTS = dict(help="run the scheme as message-passing agents (mango-agents)",
               description="Run the plan's scheme as mango agents, one per DG, UG and the VPP, in "
               "sampled rounds (forward Euler every --sample seconds, messages delayed by --delay "
               "samples, lost with probability --loss). Exit 0 when the run completes, 1 when an "
-              "agent fell silent (the silent agents and the round are named), 2 for bad input.",
+              "agent fell silent (the round, the dead agents of a process that died and the "
+              "blocked ones waiting behind them are named), 2 for bad input.",
               epilog="exit status: 0 the run completed; 1 an agent fell silent (named, with the "
               "round); 2 bad input, usage or output location.")
 
@@ -199,8 +200,8 @@ def _agents_print(p, d, run) -> None:
     print(f"{p.name}: {run.schedule.rounds} rounds of h = {run.schedule.sample:g} s as agents "
           f"over {d['transport']} ({d['processes']} process{'es' if d['processes'] != 1 else ''}), "
           f"delay {run.schedule.delay}, loss {run.schedule.loss:g}: {d['messages']} messages "
-          f"({d['lost']} lost, {d['dropped']} dropped as malformed, {d['dropped_nan']} of them "
-          f"NaN) in {d['wall_time']:.3f} s")
+          f"({d['lost']} lost, {d['dropped']} dropped as malformed or unexpected, "
+          f"{d['dropped_nan']} of them NaN) in {d['wall_time']:.3f} s")
     for st in d.get("states", []):
         print(f"  t = {st['t']:g} s: MCs of the flexible agents "
               + ", ".join(f"{x:.6f}" for x in np.asarray(st["lambda"])[p.flexible][:8])
@@ -214,7 +215,8 @@ def _fault_message(fault) -> str:
     if fault.get("dead"):
         who = "dead agents " + ", ".join(fault["dead"]) + " (their process died)"
         if fault.get("blocked"):
-            who += "; blocked agents " + ", ".join(fault["blocked"]) + " (alive, waiting behind them)"
+            who += ("; blocked agents " + ", ".join(fault["blocked"])
+                    + " (alive, waiting behind them)")
     else:
         who = "silent agents " + (", ".join(fault.get("silent_agents", [])) or "(none named)")
     return (f"edopt agents: run stopped at round {fault.get('round')}: {who}"

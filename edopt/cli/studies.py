@@ -44,7 +44,8 @@ def add_sweep(w) -> None:
     w.add_argument("--limit", type=int, default=None, metavar="N",
                    help="run only the first N scenarios (default: all)")
     w.add_argument("--resume", action="store_true",
-                   help="keep the rows of DIR/journal.jsonl and run only the missing ones (default: off)")
+                   help="keep the rows of DIR/journal.jsonl and run only the missing ones and those "
+                   "whose worker failed (default: off)")
     add_quiet(w, "no progress line on stderr (default: off)", short=False)
 
 

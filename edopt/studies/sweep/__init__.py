@@ -23,7 +23,8 @@ operations, and hence ``results.csv``, are the same byte for byte.  Numbers in
 ``summary.json`` only.
 
 Each finished row is appended to ``DIR/journal.jsonl`` (one JSON line, flushed and
-synced); ``resume=True`` reads its complete lines and runs only what is missing.  The
+synced); ``resume=True`` reads its complete lines and runs only what is missing or was
+lost with its worker (a ``retryable`` row).  The
 final files are written under temporary names and renamed.
 
 Modules, in the order a sweep uses them: :mod:`.spec` (the spec and its validation),

@@ -5,8 +5,10 @@ worker set-up.
 
 A runner is called as ``run(spec, keys, on_row, workers, scheduler)``: it runs
 :func:`~edopt.studies.sweep.task.run_task` for every key, calls ``on_row(key, row)`` in this
-process as each row arrives (a lost worker gives an error row), and returns the line that
-names where the tasks ran (``summary.json``'s ``executor``).
+process as each row arrives (a lost worker gives an error row marked ``retryable``, which
+``--resume`` reruns; the ``process`` executor first rebuilds its pool and reruns the lost
+tasks itself), and returns the line that names where the tasks ran (``summary.json``'s
+``executor``).
 """
 from __future__ import annotations
 
@@ -17,10 +19,11 @@ from dataclasses import dataclass
 from typing import Callable
 
 from ...errors import OptionError
+from ...util.orphan import exit_with_parent
 from .task import key_id, lost_row, run_task
 
-__all__ = ["Executor", "EXECUTORS", "DEFAULT_EXECUTOR", "THREAD_ENV", "executor_help",
-           "check_executor", "worker_count"]
+__all__ = ["Executor", "EXECUTORS", "DEFAULT_EXECUTOR", "THREAD_ENV", "MAX_REBUILDS",
+           "executor_help", "check_executor", "worker_count"]
 
 #: One BLAS/OpenMP thread in every executor (set before a worker imports numpy).
 THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
@@ -46,8 +49,11 @@ def _env_is_single_threaded() -> bool:
     return all(os.environ.get(k) == "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"))
 
 
-def _worker_init():  # pragma: no cover - runs in the worker processes
+def _worker_init(parent: int):  # pragma: no cover - runs in the worker processes
+    """A pool worker's set-up: one BLAS thread, and exit when the sweep is gone (a sweep
+    killed by SIGKILL leaves no worker, and so no resource tracker, behind)."""
     os.environ.update(THREAD_ENV)
+    exit_with_parent(parent, what="edopt sweep worker")
 
 
 def _serial_limits():
@@ -72,12 +78,48 @@ def _run_serial(spec, keys, on_row, workers, scheduler):
     return "serial (in process)"
 
 
-def _run_process(spec, keys, on_row, workers, scheduler, info=None):
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+#: How many times a sweep rebuilds a broken process pool (a worker died) and reruns the
+#: tasks it lost, before those become retryable error rows (``--resume`` runs them again).
+MAX_REBUILDS = 2
 
-    ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                             initializer=_worker_init)
+
+def _run_process(spec, keys, on_row, workers, scheduler, info=None):
+    """The ``process`` executor: a spawn-context pool of ``workers``.
+
+    A worker that dies (killed, out of memory) breaks the whole pool: every task it had not
+    finished fails with BrokenProcessPool.  That is the machine's failure, not the
+    scenario's: the pool is rebuilt and those tasks are rerun, at most :data:`MAX_REBUILDS`
+    times; then each still lost is an error row marked ``retryable`` (:func:`lost_row`),
+    which ``--resume`` runs again."""
+    import multiprocessing as mp
+
+    pending, rebuilds = list(keys), 0
+    while pending:
+        broken = _pool_pass(spec, pending, on_row, workers, mp.get_context("spawn"))
+        if not broken:
+            break
+        if rebuilds == MAX_REBUILDS:
+            for key, exc in broken:
+                on_row(key, lost_row(spec, key, exc))
+            break
+        rebuilds += 1
+        print(f"edopt sweep: warning: a worker died ({type(broken[0][1]).__name__}); "
+              f"{len(broken)} task(s) rerun on a new pool (rebuild {rebuilds} of "
+              f"{MAX_REBUILDS})", file=sys.stderr, flush=True)
+        pending = [key for key, _ in broken]
+    return (info or f"process ({workers} workers)") + (f"; pool rebuilt {rebuilds}x"
+                                                        if rebuilds else "")
+
+
+def _pool_pass(spec, keys, on_row, workers, ctx) -> list:
+    """Run ``keys`` on one pool; return the (key, exception) of the tasks a broken pool
+    lost (their rows not written), the others' rows given to ``on_row``."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
+                             initargs=(os.getpid(),))
+    broken = []
     try:
         with _thread_env():  # the workers start at submit and inherit it
             futs = {ex.submit(run_task, spec, key): key for key in keys}
@@ -85,14 +127,17 @@ def _run_process(spec, keys, on_row, workers, scheduler, info=None):
             key = futs[f]
             try:
                 row = f.result()
-            except Exception as exc:  # the worker died (BrokenProcessPool)
+            except BrokenProcessPool as exc:  # a worker died: rerun, not a result
+                broken.append((key, exc))
+                continue
+            except Exception as exc:  # the task could not reach a worker (pickling)
                 row = lost_row(spec, key, exc)
             on_row(key, row)
     except BaseException:  # Ctrl-C (or a failing on_row): stop now, not after every task
         _stop_pool(ex)
         raise
     ex.shutdown(wait=True)
-    return info or f"process ({workers} workers)"
+    return broken
 
 
 def _stop_pool(ex) -> None:

@@ -106,7 +106,8 @@ def run_sweep(spec: SweepSpec, out, *, executor: str = DEFAULT_EXECUTOR,
     limit : int, optional
         Run only the first ``limit`` scenarios (the files then say ``complete: false``).
     resume : bool
-        Keep the rows of ``out/journal.jsonl`` and run only the missing ones.
+        Keep the rows of ``out/journal.jsonl`` and run only the missing ones and the
+        ``retryable`` ones (a worker failed: not a scenario's result).
     quiet : bool
         No progress line on stderr.
     report : bool
@@ -142,7 +143,8 @@ def _run(spec, out, jpath, executor, workers, scheduler, limit, resume, quiet, r
     N = len(spec)
     n_run = N if limit is None else min(limit, N)
     keys = [("base", k) for k in range(len(spec.problems))] + list(range(n_run))
-    todo = [k for k in keys if key_id(k) not in done]
+    # a retryable row (its worker failed, :func:`~.task.lost_row`) is not a result: rerun
+    todo = [k for k in keys if key_id(k) not in done or done[key_id(k)].get("retryable")]
     workers = worker_count(executor, workers, len(todo))
     t0 = time.perf_counter()
     prog = Progress(enabled=not quiet, delay=0.0, interval=0.5, clock=time.perf_counter,

@@ -81,9 +81,14 @@ def run_task(spec: SweepSpec, key) -> dict:
 
 
 def lost_row(spec: SweepSpec, key, exc: BaseException) -> dict:
-    """The error row of a task whose worker failed (a process died, a scheduler gone)."""
+    """The error row of a task whose worker failed (a process died, a scheduler gone):
+    not the scenario's result, so it is marked ``retryable`` (``--resume`` runs it again;
+    the mark is in the journal, not in results.csv)."""
     row = {"scenario": _label(key), "problem": spec.problems[key_problem(spec, key)][0]}
-    return _failed(row, f"worker failed: {type(exc).__name__}: {exc}")
+    _failed(row, f"worker failed (retryable: --resume runs it again): "
+                 f"{type(exc).__name__}: {exc}")
+    row["retryable"] = True
+    return row
 
 
 def _failed(row: dict, message: str) -> dict:
