@@ -217,8 +217,12 @@ class SchemeRole:
     def number(self, v, key) -> float:
         """A received value (:func:`as_number`); a non-finite one marks the run diverged
         here, after which NaN is accepted too (also when this agent's own state is)."""
-        nan_ok = self.diverged or not all(math.isfinite(x) for x in self.state())
-        x = as_number(v, key, nan_ok)
+        try:
+            x = as_number(v, key, self.diverged)
+        except NotANumber:
+            if all(math.isfinite(y) for y in self.state()):
+                raise
+            self.diverged, x = True, math.nan  # this agent has diverged itself
         if not math.isfinite(x):
             self.diverged = True
         return x
