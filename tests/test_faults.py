@@ -144,25 +144,26 @@ def _send_frames(addr, frames) -> None:
 def test_fault_summary_names_dead_and_blocked_agents():
     from edopt.run.agents.run import fault_summary
     placed = {"dg:a": "p0", "dg:b": "p0", "dg:c": "p1", "dg:d": "p1", "ug:u": "p2", "vpp": "p2"}
-    # p1 was killed; dg:a (p0) timed out waiting for dg:b (p0, alive but blocked behind
-    # dg:c) and for dg:c; ug:u (p2) for dg:d
+    # p1 was killed
+    # dg:a (p0) timed out waiting for dg:b (p0, alive but blocked behind dg:c) and dg:c;
+    # ug:u (p2) for dg:d and the VPP's relay of P_M,0 (the VPP waited for a meter reading)
     results = {"p0": {"faults": [{"agent": "dg:a", "round": 7, "missing": ["dg:b", "dg:c"],
                                   "what": "round-6 data"}]},
-               "p2": {"faults": [{"agent": "ug:u", "round": 8, "missing": ["dg:d"],
+               "p2": {"faults": [{"agent": "ug:u", "round": 8, "missing": ["dg:d", "vpp/0"],
                                   "what": "round-7 data"}]}}
     f = fault_summary(results, {"p0": 1, "p1": -9, "p2": 1}, placed)
-    assert f["dead"] == ["dg:c", "dg:d"] and f["blocked"] == ["dg:b"]
+    assert f["dead"] == ["dg:c", "dg:d"] and f["blocked"] == ["dg:b", "vpp"]
     assert f["silent_agents"] == ["dg:c", "dg:d"] and f["round"] == 7
     assert f["processes"] == {"p0": "timed out (exit 1)", "p1": "killed by signal 9",
                               "p2": "timed out (exit 1)"}
     # a survivor the coordinator had to stop (SIGTERM) is not dead
     f = fault_summary(results, {"p0": -15, "p1": -9, "p2": 1}, placed, stopped={"p0"})
-    assert f["dead"] == ["dg:c", "dg:d"] and f["blocked"] == ["dg:b"]
+    assert f["dead"] == ["dg:c", "dg:d"] and f["blocked"] == ["dg:b", "vpp"]
     assert f["processes"]["p0"].startswith("stopped by the coordinator")
     # no process died (a timeout alone): the agents named are the silent ones
     f = fault_summary(results, {"p0": 1, "p1": 1, "p2": 1}, placed)
-    assert f["dead"] == [] and f["silent_agents"] == ["dg:b", "dg:c", "dg:d"]
-    assert f["blocked"] == ["dg:b", "dg:c", "dg:d"]
+    assert f["dead"] == [] and f["silent_agents"] == ["dg:b", "dg:c", "dg:d", "vpp"]
+    assert f["blocked"] == f["silent_agents"]
 
 
 def test_a_killed_worker_names_its_agents_dead_and_the_others_blocked(tmp_path):
@@ -187,7 +188,7 @@ def test_a_killed_worker_names_its_agents_dead_and_the_others_blocked(tmp_path):
     assert fault["dead"] == on_p1 == fault["silent_agents"]
     assert not set(fault["blocked"]) & set(on_p1)
     assert all(placed[a] != "p1" for a in fault["blocked"])
-    named = {m for r in fault["reports"] for m in r["missing"]}
+    named = {"vpp" if m.startswith("vpp/") else m for r in fault["reports"] for m in r["missing"]}
     assert set(fault["blocked"]) == named - set(on_p1)
     assert fault["processes"]["p1"] == "killed by signal 9"
     assert json.loads((out / "agents.json").read_text())["fault"] == fault

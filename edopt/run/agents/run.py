@@ -53,7 +53,8 @@ from ...errors import OptionError, SimulationError
 from ...model.problem import Problem
 from ..kernel import Channels
 from .base import DEFAULT_TIMEOUT, import_mango
-from .spec import Schedule, build_specs, dg_aid, make_schedule, placement_units, ug_aid
+from .spec import (Schedule, build_specs, dg_aid, make_schedule, placement_units, source_agent,
+                   ug_aid)
 from .transport import read_address_file, run_sim, run_tcp_local
 
 __all__ = ["AgentRun", "assemble_trajectory", "fault_summary", "run_agents"]
@@ -183,8 +184,9 @@ def fault_summary(results: dict, exits: dict, placed: dict, stopped=()) -> dict:
     with a status other than 0 or 1 (killed by a signal, a crash); 1 is an agent's timeout.
 
     - ``dead``: the agents of the dead processes (they fell silent with their process);
-    - ``blocked``: the other agents a survivor's timeout names: alive, but silent because
-      they were waiting behind a dead one (or behind each other);
+    - ``blocked``: the other agents a survivor's timeout names (the VPP for its relays
+      ``vpp/j``): alive, but silent because they were waiting behind a dead one (or behind
+      each other);
     - ``silent_agents``: ``dead`` when a process died, else every agent named (no process
       died: the silent ones are those the timeouts name);
     - ``round``: the first round waited at; ``reports``: every agent's timeout.
@@ -192,7 +194,7 @@ def fault_summary(results: dict, exits: dict, placed: dict, stopped=()) -> dict:
     reports = [f for r in results.values() for f in r.get("faults", [])]
     dead_hosts = {h for h, c in exits.items() if c not in (0, 1) and h not in stopped}
     dead = sorted(a for a, h in placed.items() if h in dead_hosts)
-    named = {m for f in reports for m in f["missing"]}
+    named = {source_agent(m) for f in reports for m in f["missing"]}  # a relay: the VPP
     blocked = sorted(named - set(dead))
     rounds = [f["round"] for f in reports]
 

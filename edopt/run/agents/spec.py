@@ -30,7 +30,7 @@ from ...model.problem import Problem
 from ..kernel import (Channels, SegmentStep, check_options, loss_threshold, output_columns,
                       sample_bounds, sample_index)
 
-__all__ = ["VPP", "dg_aid", "ug_aid", "relay_src", "agent_ids", "placement_units", "place",
+__all__ = ["VPP", "dg_aid", "ug_aid", "relay_src", "source_agent", "agent_ids", "placement_units", "place",
            "links", "loss_mask", "loss_rule", "Schedule", "make_schedule", "segment_rows",
            "build_specs"]
 
@@ -51,6 +51,12 @@ def ug_aid(p: Problem, k: int) -> str:
 def relay_src(j: int) -> str:
     """The source name of the VPP's relay of P_M,j (a UG agent's memory key)."""
     return f"{VPP}/{int(j)}"
+
+
+def source_agent(src: str) -> str:
+    """The agent that sends on source ``src``: the VPP for its relays ``"vpp/j"``, else
+    ``src`` itself."""
+    return VPP if src.startswith(VPP + "/") else src
 
 
 def agent_ids(p: Problem) -> list[str]:
