@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -183,6 +184,7 @@ def test_a_killed_worker_names_its_agents_dead_and_the_others_blocked(tmp_path):
         proc.communicate()
     assert proc.returncode == 1, stderr
     fault = json.loads(stdout)["fault"]
+    shutil.rmtree(fault["logs"], ignore_errors=True)  # the post-mortem folder a fault keeps
     placed = place(p, ["p0", "p1", "p2"])
     on_p1 = sorted(a for a, h in placed.items() if h == "p1")
     assert fault["dead"] == on_p1 == fault["silent_agents"]
@@ -356,8 +358,12 @@ def test_workers_exit_when_the_coordinator_is_killed(tmp_path):
     _, f = _problem(tmp_path, 1200.0)
     proc, workers = _start_agents(f, "--sample", 0.01, "--processes", 2, "--timeout", 2)
     pids = [w[0] for w in workers.values()]
+    tmp = None
     try:
         assert len(pids) == 2, workers
+        if LINUX:  # the killed coordinator's folder (address file, logs): removed below
+            cmd = Path(f"/proc/{pids[0]}/cmdline").read_bytes().split(b"\0")
+            tmp = Path(cmd[cmd.index(b"--serve") + 1].decode()).parent
         assert not any(_gone(q) for q in pids)  # the rounds are running
         proc.kill()
         proc.wait(30)
@@ -366,6 +372,8 @@ def test_workers_exit_when_the_coordinator_is_killed(tmp_path):
     finally:
         _kill_all(pids + [proc.pid])
         proc.communicate()
+        if tmp is not None and tmp.name.startswith("edopt-agents-"):
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="POSIX")
