@@ -339,8 +339,8 @@ weights = "redesign"
     pl = plan(p)
     s = pl.segments[2]
     A_seg, _ = p.adjacency(s.segment)
-    np.testing.assert_allclose(s.omega.rho, spectral_radius(A_seg)[0], rtol=1e-12, atol=0)
-    assert s.omega.rho < spectral_radius(p.A)[0] - 0.05  # 1.2976 against 1.3953
+    np.testing.assert_allclose(s.omega.rho, spectral_radius(A_seg).rho, rtol=1e-12, atol=0)
+    assert s.omega.rho < spectral_radius(p.A).rho - 0.05  # 1.2976 against 1.3953
     W = s.omega.weights.toarray()
     assert np.all(W[A_seg.toarray() == 0] == 0)  # nothing on the failed edge
     assert s.cert_omega.ok and s.cert_omega.residual < 1e-12

@@ -10,7 +10,7 @@ Hurwitz: structurally (a weakly chained diagonally dominant M-matrix, see
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -19,21 +19,43 @@ from scipy.sparse.csgraph import connected_components
 from ..model.graphs import reached_from
 from .rows import edges_of
 
-__all__ = ["Certificate", "certify", "certify_edges", "EIG_CHECK_MAX", "HURWITZ_TOL"]
+__all__ = ["Certificate", "certify", "carry_rho", "certify_edges", "eig_check_at", "EIG_CHECK_MAX",
+           "EIG_AUTO_MAX", "HURWITZ_TOL"]
 
-#: Largest m for dense eigenvalue checks (Perron vector, spectral abscissa).
+#: Largest m for dense eigenvalue checks asked for (``eig_check=True``).
 EIG_CHECK_MAX = 2000
+#: Largest m for the dense eigenvalue checks by default (``eig_check=None``): above it the
+#: structural verdict and the Collatz–Wielandt bracket decide (issue 30: the dense check
+#: at m = 1000 cost 80× the design).
+EIG_AUTO_MAX = 200
 #: The eigenvalue route calls S Hurwitz only when its abscissa is below −HURWITZ_TOL
 #: (S = (𝒜∘Ω)/ρ − I − B has O(1) entries; LAPACK's abscissa is accurate to ~1e-14 there,
 #: and a band of 1e-9 keeps a rounding-level "rate" from passing as stability).
 HURWITZ_TOL = 1e-9
 
 
-def _abscissa(S: sp.csr_array) -> float | None:
-    """Largest real part of the eigenvalues of S (dense up to EIG_CHECK_MAX, else None)."""
+def _abscissa(S: sp.csr_array) -> tuple[float | None, str | None]:
+    """Largest real part of the eigenvalues of S (dense), or None and the reason why not.
+
+    Never raises: a matrix with a non-finite entry (a ρ that overflowed) or one LAPACK
+    does not converge on gives None with the reason, and the structural verdict decides.
+    """
     if S.shape[0] > EIG_CHECK_MAX:
-        return None
-    return float(np.max(np.linalg.eigvals(S.toarray()).real))
+        return None, f"m = {S.shape[0]} > {EIG_CHECK_MAX}: no dense eigenvalue check"
+    if not np.all(np.isfinite(S.data)):
+        return None, "S has a non-finite entry: no dense eigenvalue check"
+    try:
+        return float(np.max(np.linalg.eigvals(S.toarray()).real)), None
+    except (np.linalg.LinAlgError, MemoryError) as exc:
+        return None, f"dense eigenvalues failed ({exc})"
+
+
+def eig_check_at(m: int, eig_check: bool | None) -> bool:
+    """Whether the dense checks run: on request (True, up to :data:`EIG_CHECK_MAX`), never
+    (False), or by default (None) up to :data:`EIG_AUTO_MAX` agents."""
+    if eig_check is None:
+        return m <= EIG_AUTO_MAX
+    return bool(eig_check) and m <= EIG_CHECK_MAX
 
 
 @dataclass(frozen=True)
@@ -48,7 +70,8 @@ class Certificate:
     equations, |E| unknowns, rank = number of rows with an edge.
 
     ``abscissa`` is the numerical spectral abscissa of S = (𝒜∘Ω)/ρ − I − B (error
-    dynamics (lame); dense, m <= EIG_CHECK_MAX).  ``reachable``: every agent hears,
+    dynamics (lame); dense, by default for m <= EIG_AUTO_MAX, on request up to
+    EIG_CHECK_MAX; ``eig_note`` says why it is None when it was due).  ``reachable``: every agent hears,
     through the support, from a pinned one.  ``hurwitz`` is decided by
     ``hurwitz_route``:
 
@@ -58,6 +81,11 @@ class Certificate:
       When not reachable the exact abscissa is 0 and ``rate`` is 0.
     - ``"eigenvalue"`` otherwise: Hurwitz iff abscissa < −:data:`HURWITZ_TOL`.
     - None (``hurwitz`` None) when neither applies (no eigen check at this size).
+
+    ``rho_lower``/``rho_upper``/``rho_converged``: the Collatz–Wielandt bracket of ρ
+    when edopt computed ρ (:func:`edopt.design.spectra.spectral_radius`); a ρ that did
+    not converge fails ``ok`` (the design is consistent with the ρ it used, but that
+    number is not ρ(𝒜)).
 
     ``rate`` = K·(−abscissa) when Hurwitz.  For objective ``fastest`` the rate is the
     design's own certified Collatz–Wielandt value (any m; the dense abscissa, when
@@ -97,12 +125,20 @@ class Certificate:
     optimality_gap: float | None = None
     iterations: int | None = None
     optimal: bool | None = None
+    eig_note: str | None = None  # why the dense checks did not run or failed
+    # ρ as edopt computed it (None when the caller gave ρ): its Collatz–Wielandt bracket
+    # and whether that met the tolerance (edopt.design.spectra.PerronRoot)
+    rho_lower: float | None = None
+    rho_upper: float | None = None
+    rho_converged: bool | None = None
 
     @property
     def ok(self) -> bool:
-        """All that the Lemma and Theorem TH1 need: Ω >= 0, residual, irreducible, stable."""
+        """All that the Lemma and Theorem TH1 need: Ω >= 0, residual, irreducible, stable,
+        and a ρ that converged when edopt computed it."""
         return bool(self.nonnegative and self.residual <= self.residual_tol and self.perron
-                    and self.reachable and self.hurwitz is not False)
+                    and self.reachable and self.hurwitz is not False
+                    and self.rho_converged is not False)
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -110,8 +146,16 @@ class Certificate:
         return d
 
 
+RHO_FIELDS = ("rho_lower", "rho_upper", "rho_converged")
+
+
+def carry_rho(cert: Certificate, source: Certificate) -> Certificate:
+    """``cert`` with the ρ bracket of ``source`` (a re-certification of the same ρ)."""
+    return replace(cert, **{k: getattr(source, k) for k in RHO_FIELDS})
+
+
 def certify(A, weights, v, rho: float, pinned, *, K: float = 1.0,
-            residual_tol: float = 1e-9, eig_check: bool = True) -> Certificate:
+            residual_tol: float = 1e-9, eig_check: bool | None = None) -> Certificate:
     """Certify weights on graph 𝒜 for target v with normalisation ρ and pinned set B.
 
     Parameters
@@ -128,6 +172,9 @@ def certify(A, weights, v, rho: float, pinned, *, K: float = 1.0,
         The diagonal of B (or ℋ).
     K : float
         Gain 𝒦₁ (or 𝒦₂) for the convergence rate.
+    eig_check : bool or None
+        Dense eigenvalue checks: on request (True), never (False), or up to
+        :data:`EIG_AUTO_MAX` agents (None, the default); see :func:`eig_check_at`.
     """
     A = sp.csr_array(A, dtype=float)
     A.sum_duplicates()
@@ -138,8 +185,15 @@ def certify(A, weights, v, rho: float, pinned, *, K: float = 1.0,
                           residual_tol=residual_tol, eig_check=eig_check)
 
 
-def certify_edges(m, rows, cols, w, v, rho, pinned, *, K, residual_tol, eig_check) -> Certificate:
+def certify_edges(m, rows, cols, w, v, rho, pinned, *, K, residual_tol,
+                  eig_check: bool | None = None, graph_strong: bool = False) -> Certificate:
     """:func:`certify` on an edge list with one weight per edge (the O(|E|) path).
+
+    ``graph_strong``: the caller has found the graph of *all* the edges strongly
+    connected (:func:`edopt.design.weights.design_graph` does, once); when every weight
+    is positive the support is that graph, and no second search runs.  A strongly
+    connected support with a pinned agent is reachable without a search either.  The
+    dense checks run as :func:`eig_check_at` says (default: m <= :data:`EIG_AUTO_MAX`).
 
     Notes
     -----
@@ -160,22 +214,34 @@ def certify_edges(m, rows, cols, w, v, rho, pinned, *, K, residual_tol, eig_chec
     """
     v = np.asarray(v, float)
     pinned = np.asarray(pinned, bool)
-    AO = sp.csr_array((w, (rows, cols)), shape=(m, m))
-    res_vec = AO @ v - rho * v
+    rows, cols, w = np.asarray(rows), np.asarray(cols), np.asarray(w, float)
+    res_vec = np.bincount(rows, weights=w * v[cols], minlength=m) - rho * v
     res_abs = float(np.max(np.abs(res_vec), initial=0.0))
     scale = float(np.max(np.abs(rho * v), initial=0.0)) or 1.0
-    residual = res_abs / scale
+    residual = res_abs / scale if np.isfinite(res_abs) else np.inf
     # the support is the pattern of positive weights: Perron–Frobenius needs nothing more
     used = w > 0
-    support = sp.csr_array((np.ones(int(used.sum())), (rows[used], cols[used])), shape=(m, m))
-    irreducible = m == 1 or connected_components(support, directed=True, connection="strong")[0] == 1
-    # information flows sender -> receiver: BFS from pinned agents on the transpose graph
-    reach = reached_from(support.T.tocsr(), np.flatnonzero(pinned))
-    reachable = bool(reach.all())
+    n_used = int(used.sum())
+    if m == 1 or (graph_strong and n_used == len(w)):
+        irreducible = True  # the caller's one strong-connectivity pass of the same pattern
+    else:
+        support = sp.csr_array((np.ones(n_used), (rows[used], cols[used])), shape=(m, m))
+        irreducible = connected_components(support, directed=True, connection="strong")[0] == 1
+    if irreducible:
+        reachable = bool(pinned.any())  # strongly connected: every agent hears every other
+    else:
+        # information flows sender -> receiver: BFS from pinned agents on the transpose
+        reach = reached_from(sp.csr_array((np.ones(n_used), (cols[used], rows[used])),
+                                          shape=(m, m)), np.flatnonzero(pinned))
+        reachable = bool(reach.all())
     rows_with_edge = int(np.count_nonzero(np.bincount(rows, minlength=m)))
     nonneg = bool(np.all(w >= 0))
-    S = (AO / rho - sp.eye_array(m) - sp.diags_array(pinned.astype(float))).tocsr()
-    absc = _abscissa(S) if eig_check else None
+    eig = eig_check_at(m, eig_check)
+    absc, eig_note = None, None
+    if eig:
+        AO = sp.csr_array((w, (rows, cols)), shape=(m, m))
+        S = (AO / rho - sp.eye_array(m) - sp.diags_array(pinned.astype(float))).tocsr()
+        absc, eig_note = _abscissa(S)
     hurwitz_eig = None if absc is None else bool(absc < -HURWITZ_TOL)
     if nonneg and bool(np.all(v > 0)) and residual <= residual_tol:
         route, hurwitz = "structural", reachable
@@ -190,13 +256,16 @@ def certify_edges(m, rows, cols, w, v, rho, pinned, *, K, residual_tol, eig_chec
     else:
         rate = None if absc is None else float(K * -absc)
     eig_rho = eig_err = None
-    if eig_check and m <= EIG_CHECK_MAX and len(w):
-        ev, V = np.linalg.eig(AO.toarray())
-        k = int(np.argmax(ev.real))
-        x = V[:, k].real
-        x = x / x[np.argmax(np.abs(x))]
-        eig_rho = float(ev[k].real)
-        eig_err = float(np.max(np.abs(x - v / v[np.argmax(np.abs(v))])))
+    if absc is not None and len(w):
+        try:
+            ev, V = np.linalg.eig(AO.toarray())
+            k = int(np.argmax(ev.real))
+            x = V[:, k].real
+            x = x / x[np.argmax(np.abs(x))]
+            eig_rho = float(ev[k].real)
+            eig_err = float(np.max(np.abs(x - v / v[np.argmax(np.abs(v))])))
+        except np.linalg.LinAlgError as exc:
+            eig_note = f"dense Perron vector failed ({exc})"
     return Certificate(
         m=m, edges=len(rows), edges_used=int(used.sum()),
         min_weight=float(w.min()) if len(w) else 0.0,
@@ -208,5 +277,5 @@ def certify_edges(m, rows, cols, w, v, rho, pinned, *, K, residual_tol, eig_chec
         remark_predicts_determined=bool(len(np.unique(v)) == m),
         reachable=reachable, abscissa=absc, hurwitz=hurwitz, rate=rate,
         eig_rho=eig_rho, eig_vector_error=eig_err, residual_tol=residual_tol,
-        hurwitz_route=route, hurwitz_eig=hurwitz_eig)
+        hurwitz_route=route, hurwitz_eig=hurwitz_eig, eig_note=eig_note)
 

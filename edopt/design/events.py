@@ -58,11 +58,11 @@ import scipy.sparse as sp
 from ..errors import OptionError
 from ..model.problem import Problem
 from ..model.timeline import WEIGHT_RULES, Segment
-from .certificate import certify
+from .certificate import carry_rho, certify
 from .objectives import check_registry
 from .rows import edges_of, waterfill
-from .spectra import spectral_radius
-from .weights import GraphDesign, design_graph, design_weights, file_order_to_csr, given_design
+from .weights import (GraphDesign, design_graph, design_weights, file_order_to_csr, given_design,
+                      graph_rho)
 
 __all__ = ["Decision", "RuleContext", "RuleResult", "RULES", "rule_for", "initial", "remember"]
 
@@ -94,8 +94,9 @@ class RuleContext:
         The segment starting at the event (its rule is ``segment.weights``).
     objective : str
         The design objective for a redesign.
-    eig_check : bool
-        Whether Ω's certificates run the dense eigen checks (R's always do).
+    eig_check : bool or None
+        Whether Ω's certificates run the dense eigen checks (None: by size, see
+        :func:`edopt.design.certificate.eig_check_at`; R's always do).
     ug_target : (mu,)
         The UG targets Wᵀ P_M* of the segment's reachable point (R's Perron vector).
     A, G : csr_array
@@ -109,7 +110,7 @@ class RuleContext:
     problem: Problem
     segment: Segment
     objective: str
-    eig_check: bool
+    eig_check: bool | None
     ug_target: np.ndarray
     A: sp.csr_array
     G: sp.csr_array
@@ -252,7 +253,8 @@ def _follow_links(rule: str, rows_rule: Callable, adj_before, adj, prev: GraphDe
     w, action, reason, warns = rows_rule(change)
     m = adj.shape[0]
     Wm = sp.csr_array((w, (r_all, c_all)), shape=(m, m))
-    cert = certify(adj, Wm, v, prev.rho, pinned, K=K, eig_check=eig_check)
+    cert = carry_rho(certify(adj, Wm, v, prev.rho, pinned, K=K, eig_check=eig_check),
+                     prev.certificate)
     gd = GraphDesign(prev.objective, prev.method, Wm, v, prev.rho, cert, 0.0,
                      lo=prev.lo, hi=prev.hi, notes=prev.notes + (f"link event: rule {rule}",))
     return gd, Decision(graph, action, reason), warns
@@ -395,10 +397,10 @@ def explicit(ctx: RuleContext) -> RuleResult:
         why = "event rule `explicit`" + (
             f"; the given weight(s) on link(s) not in force set to 0: {dropped}" if dropped else "")
         if graph == "omega":
-            om = given_design(ctx.A, W.toarray(), seg.target_prices, spectral_radius(ctx.A)[0],
+            om = given_design(ctx.A, W.toarray(), seg.target_prices, graph_rho(ctx.A, "omega"),
                               p.pinned, K=p.K1, eig_check=ctx.eig_check)
         else:
-            R = given_design(ctx.G, W.toarray(), ctx.ug_target, spectral_radius(ctx.G)[0], p.ug_pinned,
+            R = given_design(ctx.G, W.toarray(), ctx.ug_target, graph_rho(ctx.G, "R"), p.ug_pinned,
                              K=p.K2, eig_check=True)
         decs.append(Decision(graph, "given", why))
     if seg.links_changed:
@@ -413,8 +415,8 @@ def explicit(ctx: RuleContext) -> RuleResult:
 def _kept_in_force(gd: GraphDesign, adj, pinned, K, eig_check) -> GraphDesign:
     """A kept design restricted to the graph in force, with its certificate there."""
     Wm = sp.csr_array(sp.csr_array(adj, dtype=float).astype(bool).multiply(gd.weights), dtype=float)
-    return replace(gd, weights=Wm, certificate=certify(adj, Wm, gd.v, gd.rho, pinned, K=K,
-                                                       eig_check=eig_check))
+    return replace(gd, weights=Wm, certificate=carry_rho(
+        certify(adj, Wm, gd.v, gd.rho, pinned, K=K, eig_check=eig_check), gd.certificate))
 
 
 #: Every event weight rule, name -> function(RuleContext) -> RuleResult.  A new rule is

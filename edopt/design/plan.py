@@ -30,7 +30,7 @@ from ..optimum.solvers import DEFAULT_SOLVER  # the ground truth's default solve
 from ..errors import DesignError
 from ..model.problem import Problem, Segment
 from ..model.scales import invariant_drift_tolerance
-from .certificate import Certificate, certify
+from .certificate import EIG_AUTO_MAX, Certificate, carry_rho, certify
 from .events import Decision, RuleContext, remember, rule_for
 from .weights import GraphDesign
 
@@ -38,9 +38,9 @@ __all__ = ["Plan", "SegmentPlan", "Decision", "plan", "with_ground_truth", "cond
            "EIG_CHECK_MAX_PLAN", "DEFAULT_SOLVER"]
 
 #: Largest m for which the plan's certificates run the dense eigen checks (spectral
-#: abscissa, Perron vector); above it the certificate relies on irreducibility and
-#: reachability and says ``hurwitz = None``.  ``edopt weights`` checks up to 2000.
-EIG_CHECK_MAX_PLAN = 300
+#: abscissa, Perron vector): the certificates' default; above it the structural verdict
+#: (Ω >= 0, (sle), reachability) and the Collatz–Wielandt bracket decide.
+EIG_CHECK_MAX_PLAN = EIG_AUTO_MAX
 
 
 @dataclass(frozen=True, eq=False)
@@ -274,9 +274,10 @@ def _segment_plan(ctx: RuleContext, out, reach: DispatchResult, solver: str | No
     the graphs in force, and the ground truth solved by ``solver`` (None: not solved)."""
     p, seg = ctx.problem, ctx.segment
     om, R = out.omega, out.R
-    cert_om = certify(ctx.A, om.weights, seg.target_prices, om.rho, p.pinned, K=p.K1,
-                      eig_check=ctx.eig_check)
-    cert_R = certify(ctx.G, R.weights, ctx.ug_target, R.rho, p.ug_pinned, K=p.K2)
+    cert_om = carry_rho(certify(ctx.A, om.weights, seg.target_prices, om.rho, p.pinned, K=p.K1,
+                                eig_check=ctx.eig_check), om.certificate)
+    cert_R = carry_rho(certify(ctx.G, R.weights, ctx.ug_target, R.rho, p.ug_pinned, K=p.K2,
+                               eig_check=True), R.certificate)
     opt = solve_centralized(p, t=seg.t_start, solver=solver) if solver is not None else None
     return SegmentPlan(seg, opt, reach, om, R, cert_om, cert_R, out.decisions, warnings)
 

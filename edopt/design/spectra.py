@@ -7,21 +7,36 @@ positive vector x,
 
 (Collatz 1942, Wielandt 1950; Horn & Johnson, *Matrix Analysis*, 2nd ed., Cor. 8.1.29),
 so a returned root comes with its own proof of accuracy, whichever route produced the
-vector.  The routes, tried in order (:func:`perron_root`):
+vector.
 
-1. ``dense``: LAPACK eig for m <= :data:`DENSE_RHO_MAX`;
-2. ``power``: power iteration on the primitive N + sI (s = 1), stopped by the bracket.
-   Fast on well-connected graphs (random digraphs converge in tens of iterations), slow
-   when the spectrum crowds the Perron root: on a long near-periodic cycle the ratio
-   |λ₂ + 1| / (ρ + 1) is 1 − O(1/m²), i.e. ~10⁸ iterations at m = 5000;
-3. ``shift-invert``: inverse iteration on (σI − N)⁻¹ with σ above the bracket's upper end.
-   For σ > ρ(N) that inverse is a nonnegative matrix (an M-matrix inverse) whose Perron
-   root 1/(σ − ρ) strictly dominates, so the iterate stays positive and converges at the
-   ratio (σ − ρ)/|σ − λ₂|, whatever the cycle structure; σ tracks the bracket down;
-4. ``dense`` again for m <= :data:`DENSE_FALLBACK_MAX` when a sparse LU is impossible,
-   then ARPACK, and finally the best bracket reached so far (``converged = False``).
+**A balanced basis.**  A Perron vector can span more than the floating-point range (a
+clique with a long directed tail: x decays like ρ⁻ᵏ along the tail, 40⁻²⁰⁰ ≈ 1e-320).
+Every route therefore works on a diagonal similarity D⁻¹ N D, D = diag(eˡ), with the
+log-scale l kept apart (:class:`_Scaled`): D⁻¹ N D is nonnegative with the same spectrum,
+and its bracket at x is N's bracket at D x, so nothing is lost.  Whenever an iterate's
+smallest entry falls below :data:`RESCALE_MIN` the iterate is absorbed into l (the
+iteration goes on, mathematically unchanged, at x = 1).  The answer carries ``log_x``
+(finite everywhere) beside ``x = exp(log_x)``, which may underflow to 0 where the true
+vector is below 1e-308.
 
-No route raises on a nonnegative input: the caller gets an answer and its bracket.
+The routes, tried in order (:func:`perron_root`):
+
+1. ``dense``: LAPACK eig for m <= :data:`DENSE_RHO_MAX`, kept when its bracket closes;
+2. ``power``: power iteration on N + sI, stopped by the bracket (checked every few
+   steps: a check costs a few vector passes, a mat-vec more).  With ``shift=None`` s = 0
+   first (fastest when N is primitive: on a random sparse digraph the spectrum beyond ρ
+   fills a disk, for which the plain power iteration is the optimal polynomial method),
+   and s = :data:`AUTO_SHIFT`·ρ (N + sI is primitive for any irreducible N and s > 0)
+   when the bracket does not contract at s = 0 within :data:`AUTO_PROBE` steps (a
+   periodic graph);
+3. ``shift-invert``: inverse iteration on (σI − N)⁻¹ with σ above the bracket's upper
+   end, when the power iteration predicts too many steps (a long near-periodic cycle);
+4. ARPACK for m <= :data:`ARPACK_MAX`, more power steps, ``dense`` on the balanced
+   matrix for m <= :data:`DENSE_FALLBACK_MAX`, and finally the best bracket reached
+   (``converged = False``).
+
+No route raises on a nonnegative input: the caller gets an answer and its bracket, and
+must look at ``converged`` (``docs/explanation/perron.md``).
 """
 from __future__ import annotations
 
@@ -33,26 +48,42 @@ import numpy as np
 import scipy.sparse as sp
 
 __all__ = ["PerronRoot", "perron_root", "spectral_radius", "metzler_abscissa",
-           "DENSE_RHO_MAX", "DENSE_FALLBACK_MAX"]
+           "DENSE_RHO_MAX", "DENSE_FALLBACK_MAX", "RHO_TOL"]
 
 #: Largest m for which ρ comes from a dense eigen-decomposition first.
 DENSE_RHO_MAX = 200
 #: Largest m for the dense fallback when the sparse routes cannot answer.
 DENSE_FALLBACK_MAX = 2000
+#: Largest m for the ARPACK fallback (above it ARPACK's restarts cost minutes).
+ARPACK_MAX = 100_000
 #: Power iterations tried before the iteration's own contraction estimate decides whether
 #: to go on or to switch to shift-invert.
 POWER_PROBE = 300
+#: Steps at shift 0 before ``shift=None`` judges the contraction (and may move to s = 1).
+AUTO_PROBE = 24
+#: Contraction per step at shift 0 above which ``shift=None`` moves to s = 1.
+AUTO_SLOW = 0.9
+#: The shift ``shift=None`` moves to, relative to the bracket's upper end.
+AUTO_SHIFT = 0.5
 #: Largest LU size (entries) the shift-invert route may allocate (~0.5 GB).
 ENVELOPE_MAX = 60_000_000
+#: An iterate whose smallest entry (max 1) falls below this is absorbed into the basis.
+RESCALE_MIN = 1e-100
+#: Relative bracket width :func:`spectral_radius` asks for by default: ρ(𝒜) is the
+#: normalisation of eq. (MC), printed to 10 digits; the design uses the value it is given,
+#: so any accuracy is consistent, and 1e-11 saves ~8 power steps over 1e-13.
+RHO_TOL = 1e-11
 
 
 @dataclass(frozen=True, eq=False)
 class PerronRoot:
     """ρ(N) of a nonnegative N, its Perron vector and the Collatz–Wielandt bracket.
 
-    ``lower <= rho <= upper`` is certified by the positive vector ``x`` (normalised to
-    max 1) whenever ``x > 0``; ``route`` names the method that produced ``x``;
-    ``converged`` says the relative width met the requested tolerance.
+    ``lower <= rho <= upper`` is certified by the positive vector exp(``log_x``)
+    (normalised to max 1); ``x = exp(log_x)`` may hold zeros where that vector is below
+    the floating-point range.  ``route`` names the method that produced the vector;
+    ``converged`` says the relative width met the requested tolerance; ``matvecs``
+    counts products with N (a dense solve counts 0).
     """
 
     rho: float
@@ -62,15 +93,64 @@ class PerronRoot:
     route: str
     iterations: int
     converged: bool
+    log_x: np.ndarray | None = None
+    matvecs: int = 0
 
     @property
     def width(self) -> float:
         """Relative width (upper − lower)/upper of the bracket."""
         return float((self.upper - self.lower) / max(abs(self.upper), 1e-300))
 
+    def to_dict(self) -> dict:
+        """The root, its bracket and how it was found (JSON-safe, without the vector)."""
+        return {"rho": self.rho, "lower": self.lower, "upper": self.upper,
+                "width": self.width, "converged": self.converged, "route": self.route,
+                "iterations": self.iterations, "matvecs": self.matvecs}
 
-def _bracket(N, x: np.ndarray) -> tuple[float, float, np.ndarray]:
-    """Collatz–Wielandt bounds of N at x (x normalised to max 1); (−inf, inf) if x ≯ 0."""
+
+class _Scaled:
+    """N in the basis D⁻¹ N D, D = diag(eˡ) (module docstring): ``M`` and the log-scale l."""
+
+    def __init__(self, N: sp.csr_array):
+        self.N = N
+        self.l = np.zeros(N.shape[0])
+        self.M = N
+        self._rows = None
+        self.matvecs = 0
+
+    def matvec(self, x):
+        self.matvecs += 1
+        return self.M @ x
+
+    def to(self, lx: np.ndarray) -> None:
+        """Move to the basis D = diag(exp(lx)) (then the vector exp(lx) is x = 1 here)."""
+        lx = lx - lx.max()
+        if np.array_equal(lx, self.l):
+            return
+        if self._rows is None:
+            self._rows = np.repeat(np.arange(self.N.shape[0]), np.diff(self.N.indptr))
+        self.l = lx
+        # entry (i, j) of D⁻¹ N D is N_ij x_j / x_i <= (N x)_i / x_i: bounded near x*;
+        # the clip only guards a wild start
+        e = np.clip(lx[self.N.indices] - lx[self._rows], -745.0, 700.0)
+        self.M = sp.csr_array((self.N.data * np.exp(e), self.N.indices, self.N.indptr),
+                              shape=self.N.shape)
+
+    def absorb(self, x: np.ndarray) -> np.ndarray:
+        """Absorb the positive iterate x into the basis; returns x = 1 in the new one."""
+        self.to(self.l + np.log(x))
+        return np.ones(len(x))
+
+    def log_of(self, x: np.ndarray) -> np.ndarray:
+        """log of the vector x (this basis) in N's basis, max 0 (−inf where x = 0)."""
+        with np.errstate(divide="ignore"):
+            lx = self.l + np.log(np.abs(x))
+        top = float(np.max(lx, initial=-np.inf))
+        return lx - top if np.isfinite(top) else np.zeros(len(x))
+
+
+def _bracket(M, x: np.ndarray, y=None) -> tuple[float, float, np.ndarray]:
+    """Collatz–Wielandt bounds of M at x (x normalised to max 1); (−inf, inf) if x ≯ 0."""
     x = np.abs(np.asarray(x, float).real)
     top = float(np.max(x, initial=0.0))
     if not np.isfinite(top) or top == 0.0:
@@ -78,53 +158,106 @@ def _bracket(N, x: np.ndarray) -> tuple[float, float, np.ndarray]:
     x = x / top
     if np.any(x <= 0):
         return -np.inf, np.inf, x
-    r = (N @ x) / x
+    r = ((M @ x) if y is None else y / top) / x
     return float(r.min()), float(r.max()), x
 
 
-def _power(N, x, tol, max_iter, shift: float = 1.0, probe: bool = True):
-    """Power iteration on N + shift·I from x; stops early when it would take too long.
+def _power(B: _Scaled, x, tol, max_iter, shift, probe: bool = True):
+    """Power iteration on B.M + s·I from x (this basis); the bracket is checked every
+    ``every`` steps (every step once it is close).
 
-    Returns (lower, upper, x, iterations, converged, left).  With ``probe``, after
-    :data:`POWER_PROBE` steps the bracket's observed contraction per step predicts the
-    steps ``left``; if that exceeds 10·POWER_PROBE the caller may choose a faster route.
+    ``shift=None``: s = 0, and s = AUTO_SHIFT·upper if the bracket has not contracted by
+    :data:`AUTO_SLOW` per step after :data:`AUTO_PROBE` steps.  Returns (lower, upper,
+    x, iterations, converged, left): with ``probe``, after :data:`POWER_PROBE` steps the
+    bracket's observed contraction predicts the steps ``left``; if that exceeds
+    10·POWER_PROBE the iteration stops so that the caller may choose a faster route.
     """
-    lo_, hi_, x = _bracket(N, x)
-    widths = []
-    for it in range(1, max_iter + 1):
-        y = N @ x
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = y / x
-        lo_, hi_ = float(ratio.min()), float(ratio.max())
-        if hi_ - lo_ <= tol * max(abs(hi_), 1e-300):
-            return lo_, hi_, x, it, True, 0.0
-        widths.append(hi_ - lo_)
-        x = y + shift * x
-        x = x / x.max()
-        if probe and (it == POWER_PROBE or (it > POWER_PROBE and it % 1000 == 0)):
-            w_then, w_now = widths[-POWER_PROBE // 2], widths[-1]
-            q = (w_now / w_then) ** (1.0 / (POWER_PROBE // 2 - 1)) if w_then > 0 else 0.0
-            need = tol * max(abs(hi_), 1e-300) / max(w_now, 1e-300)
-            left = math.log(need) / math.log(q) if 0 < q < 1 else math.inf
-            if left > 10 * POWER_PROBE:
-                return lo_, hi_, x, it, False, left
-    return lo_, hi_, x, max_iter, False, math.inf
+    auto = shift is None
+    s = 0.0 if auto else float(shift)
+    lo_, hi_, xc = -np.inf, np.inf, x  # the last check: xc certifies [lo_, hi_]
+    widths: list[tuple[int, float]] = []  # (step, width) at each check since the last shift
+    period = None
+    # at s = 0 a tail of length L is flushed exactly in L steps: wait that long (bounded)
+    patience = max(POWER_PROBE, min(B.N.shape[0], 10 * POWER_PROBE)) if auto else POWER_PROBE
+    every = 4
+    it = 0
+    while it < max_iter:
+        it += 1
+        y = B.matvec(x)
+        if it % every == 0 or it <= 2 or it == max_iter:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = y / x
+            lo_, hi_, xc = float(ratio.min()), float(ratio.max()), x
+            w = hi_ - lo_
+            if w <= tol * max(abs(hi_), 1e-300):
+                return lo_, hi_, x, it, True, 0.0
+            widths.append((it, w))
+            i0, w0 = widths[len(widths) // 2]  # contraction over the later half
+            if it - i0 >= 8 and np.isfinite(w) and w0 > 0:
+                q = (w / w0) ** (1.0 / (it - i0)) if w > 0 else 0.0
+                need = tol * max(abs(hi_), 1e-300) / max(w, 1e-300)
+                left = math.log(need) / math.log(q) if 0 < q < 1 else math.inf
+                every = 1 if left < 6 else 4
+                if auto and s == 0.0 and it >= AUTO_PROBE and not q < AUTO_SLOW \
+                        and period is None:
+                    # not contracting at s = 0: periodic (then N + sI, primitive for any
+                    # s > 0; s = ρ/2 maps −ρ to ρ/2), or a long tail still being
+                    # flushed (exactly, in as many steps as it is long: keep s = 0)
+                    period = _period(B.N)
+                    if period > 1:
+                        s, widths = AUTO_SHIFT * hi_, []
+                elif probe and it >= patience and left > 10 * POWER_PROBE:
+                    return lo_, hi_, x, it, False, left
+        if s:
+            y = y + s * x
+        top = float(y.max())
+        if not (np.isfinite(top) and top > 0):
+            break
+        if s < 0 and not y.min() > 0:
+            s = 0.0  # a shift below the diagonal lost positivity: back to N itself
+            continue
+        x = y / top
+        if x.min() < RESCALE_MIN:
+            if not x.min() > 0:
+                break  # a zero entry: reducible input, the bracket cannot close
+            xc = xc / x  # the checked vector in the new basis
+            xc = xc / xc.max()
+            x = B.absorb(x)
+    return lo_, hi_, xc, it, False, math.inf
 
 
-def _arpack(N, x, tol):
+def _period(N) -> int:
+    """Period of the graph of N (gcd of its cycle lengths; 1: primitive when irreducible).
+
+    With BFS levels from node 0, every edge i → j (N_ij != 0) has level_i + 1 − level_j
+    divisible by the period, and the gcd of these is the period (Jarvis & Shier 1996).
+    One BFS, in C; edges that node 0 does not reach are left out.
+    """
+    from scipy.sparse.csgraph import shortest_path
+
+    level = shortest_path(N, unweighted=True, indices=0, directed=True)
+    r = np.repeat(np.arange(N.shape[0]), np.diff(N.indptr))
+    c = N.indices
+    ok = np.isfinite(level[r]) & np.isfinite(level[c])
+    d = np.abs(level[r[ok]] + 1 - level[c[ok]]).astype(np.int64)
+    g = int(np.gcd.reduce(d)) if len(d) else 0
+    return g if g > 0 else 1
+
+
+def _arpack(M, x, tol):
     """ARPACK's rightmost eigenvector (Arnoldi, warm-started at x), phase-normalised."""
     from scipy.sparse.linalg import eigs
 
-    m = N.shape[0]
+    m = M.shape[0]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        _, V = eigs(N, k=1, which="LR", tol=tol, v0=x, ncv=min(m - 1, 40), maxiter=max(10 * m, 1000))
+        _, V = eigs(M, k=1, which="LR", tol=tol, v0=x, ncv=min(m - 1, 40), maxiter=max(10 * m, 1000))
     y = V[:, 0]
     y = y / y[np.argmax(np.abs(y))]  # a complex phase would make the real part meaningless
     return y.real
 
 
-def _envelope_lu(Mc, sigma):
+def _envelope_lu(Np, sigma):
     """LU of σI − N in reverse Cuthill–McKee order, without pivoting.
 
     σI − N is a nonsingular M-matrix for σ > ρ(N), so Gaussian elimination needs no
@@ -133,9 +266,8 @@ def _envelope_lu(Mc, sigma):
     """
     from scipy.sparse.linalg import splu
 
-    N, _ = Mc
-    m = N.shape[0]
-    return splu((sigma * sp.eye_array(m, format="csc") - N).tocsc(), permc_spec="NATURAL",
+    m = Np.shape[0]
+    return splu((sigma * sp.eye_array(m, format="csc") - Np).tocsc(), permc_spec="NATURAL",
                 diag_pivot_thresh=0.0, options={"SymmetricMode": False})
 
 
@@ -152,32 +284,28 @@ def _rcm(N):
     np.minimum.at(first, rows, P.indices)
     first = np.minimum(first, np.arange(P.shape[0]))
     envelope = int(np.sum(np.arange(P.shape[0]) - first))
-    return sp.csc_array(N[perm][:, perm]), perm, envelope
+    return perm, envelope
 
 
-def _shift_invert(N, x, lower, upper, tol, max_iter: int = 60, rcm=None):
-    """Inverse iteration x ← (σI − N)⁻¹x with σ > ρ(N) (above the CW upper bound).
+def _shift_invert(M, x, lower, upper, tol, perm, max_iter: int = 60):
+    """Inverse iteration x ← (σI − M)⁻¹x with σ > ρ(M) (above the CW upper bound).
 
-    Raises MemoryError when the LU's envelope exceeds :data:`ENVELOPE_MAX` (a graph that
-    mixes fast enough for power iteration to be slow is rare; one with a huge envelope
-    is left to the next route); :func:`perron_root` catches it.
+    M is the balanced matrix (same pattern as N, so N's ordering ``perm`` serves).
     """
-    Np, perm, envelope = _rcm(N) if rcm is None else rcm
-    if 2 * envelope + N.shape[0] > ENVELOPE_MAX:
-        raise MemoryError(f"shift-invert LU envelope {envelope} too large")
+    Np = sp.csc_array(M[perm][:, perm])
     inv = np.empty_like(perm)
     inv[perm] = np.arange(len(perm))
     gap = max(upper - lower, 1e-6 * max(abs(upper), 1.0))
     sigma = upper + gap
-    lu = _envelope_lu((Np, perm), sigma)
+    lu = _envelope_lu(Np, sigma)
     best = (lower, upper, x)
     for it in range(1, max_iter + 1):
         y = lu.solve(x[perm])[inv]
-        lo_, hi_, x = _bracket(N, y)
+        lo_, hi_, x = _bracket(M, y)
         if not np.isfinite(hi_):  # lost positivity to rounding: refactor closer above ρ
             x = best[2]
             sigma = best[1] + 0.5 * (sigma - best[1])
-            lu = _envelope_lu((Np, perm), sigma)
+            lu = _envelope_lu(Np, sigma)
             continue
         if hi_ - lo_ < best[1] - best[0]:
             best = (lo_, hi_, x)
@@ -188,19 +316,19 @@ def _shift_invert(N, x, lower, upper, tol, max_iter: int = 60, rcm=None):
         new = hi_ + max(hi_ - lo_, 1e-14 * max(abs(hi_), 1.0))
         if (sigma - hi_) > 4.0 * (new - hi_):
             sigma = new
-            lu = _envelope_lu((Np, perm), sigma)
+            lu = _envelope_lu(Np, sigma)
     return best[0], best[1], best[2], max_iter, False
 
 
-def _dense(N) -> np.ndarray:
-    M = N.toarray() if sp.issparse(N) else np.asarray(N, float)
-    w, V = np.linalg.eig(M)
+def _dense(M) -> np.ndarray:
+    D = M.toarray() if sp.issparse(M) else np.asarray(M, float)
+    w, V = np.linalg.eig(D)
     k = int(np.argmax(w.real))
     return np.abs(V[:, k].real)
 
 
 def perron_root(N, *, tol: float = 1e-13, max_iter: int = 100_000, x0=None,
-                shift: float = 1.0) -> PerronRoot:
+                shift: float | None = None) -> PerronRoot:
     """ρ(N), its Perron vector and a Collatz–Wielandt bracket, for a nonnegative N.
 
     Parameters
@@ -214,9 +342,10 @@ def perron_root(N, *, tol: float = 1e-13, max_iter: int = 100_000, x0=None,
         Power iterations at most.
     x0 : (m,) positive, optional
         Warm start (e.g. the previous Perron vector of a nearby matrix).
-    shift : float
-        Power iteration runs on N + shift·I (1 makes any irreducible N primitive; 0 is
-        faster when N is known to be primitive and its second eigenvalue is real).
+    shift : float or None
+        Power iteration runs on N + shift·I; None (default) tries 0 and moves to
+        :data:`AUTO_SHIFT`·ρ if that does not contract (any s > 0 makes an irreducible N
+        primitive).  A negative shift is tried while the iterate stays positive.
 
     Returns
     -------
@@ -225,94 +354,120 @@ def perron_root(N, *, tol: float = 1e-13, max_iter: int = 100_000, x0=None,
         order of the routes.
     """
     N = sp.csr_array(N, dtype=float)
+    N.sum_duplicates()
     m = N.shape[0]
     if m == 0:
-        return PerronRoot(0.0, np.zeros(0), 0.0, 0.0, "empty", 0, True)
+        return PerronRoot(0.0, np.zeros(0), 0.0, 0.0, "empty", 0, True, np.zeros(0))
     if N.nnz == 0:
-        return PerronRoot(0.0, np.ones(m), 0.0, 0.0, "zero", 0, True)
-    cands = []  # (lower, upper, x, route, iterations)
+        return PerronRoot(0.0, np.ones(m), 0.0, 0.0, "zero", 0, True, np.zeros(m))
+    B = _Scaled(N)
+    cands = []  # (lower, upper, log x, route, iterations)
 
-    def done(lo_, hi_, x, route, it, conv):
+    def done(lo_, hi_, lx, route, it, conv):
         rho = 0.5 * (lo_ + hi_) if np.isfinite(hi_) and np.isfinite(lo_) else float(hi_)
-        return PerronRoot(float(rho), x / max(float(x.max()), 1e-300), float(lo_), float(hi_),
-                          route, int(it), bool(conv))
+        with np.errstate(under="ignore"):
+            x = np.exp(lx)
+        return PerronRoot(float(rho), x, float(lo_), float(hi_), route, int(it), bool(conv),
+                          lx, B.matvecs)
 
     def ok(lo_, hi_):
         # 10·tol: a dense eigenvector's bracket is as good as rounding allows
         return bool(np.isfinite(lo_) and np.isfinite(hi_)
                     and hi_ - lo_ <= 10 * tol * max(abs(hi_), 1e-300))
 
+    def power(x, n, probe=True):
+        lo_, hi_, x, it, conv, left = _power(B, x, tol, n, shift, probe)
+        return lo_, hi_, B.log_of(x), it, conv, left
+
     if m <= DENSE_RHO_MAX:
         lo_, hi_, x = _bracket(N, _dense(N))
         if ok(lo_, hi_):
             # polish with a few power steps: the bracket certifies it either way
-            plo, phi, px, it, conv, _ = _power(N, x, tol, 50, probe=False)
+            plo, phi, plx, it, conv, _ = power(x, 50, probe=False)
             if phi - plo < hi_ - lo_:
-                return done(plo, phi, px, "dense", it, True)
-            return done(lo_, hi_, x, "dense", 0, True)
-        cands.append((lo_, hi_, x, "dense", 0))
-    x = np.ones(m) if x0 is None else np.abs(np.asarray(x0, float))
-    if not np.all(x > 0):
-        x = np.ones(m)
-    lo_, hi_, x, it, conv, left = _power(N, x, tol, max_iter, shift)
+                return done(plo, phi, plx, "dense", it, True)
+            return done(lo_, hi_, B.log_of(x), "dense", 0, True)
+        if np.isfinite(hi_ - lo_):
+            cands.append((lo_, hi_, B.log_of(x), "dense", 0))
+    x = np.ones(m)
+    if x0 is not None:
+        x0 = np.abs(np.asarray(x0, float))
+        if x0.shape == (m,) and np.all(x0 > 0) and np.all(np.isfinite(x0)):
+            x = x0 / x0.max()
+            if x.min() < RESCALE_MIN:
+                x = B.absorb(x)
+    lo_, hi_, lx, it, conv, left = power(x, max_iter)
     if conv:
-        return done(lo_, hi_, x, "power", it, True)
-    cands.append((lo_, hi_, x, "power", it))
+        return done(lo_, hi_, lx, "power", it, True)
+    cands.append((lo_, hi_, lx, "power", it))
     # power iteration is slow here: shift-invert when its LU is cheaper than the power
     # steps still needed (a long cycle: tiny envelope), else Arnoldi, else keep iterating
     if np.isfinite(hi_) and np.isfinite(lo_):
         try:
-            Np, perm, envelope = _rcm(N)
+            perm, envelope = _rcm(N)
             lu_cost = envelope * (envelope / m + 1.0)  # ~ flops of a banded LU
             if 2 * envelope + m <= ENVELOPE_MAX and lu_cost < left * (N.nnz + m):
+                B.to(lx)
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    slo, shi, sx, sit, sconv = _shift_invert(N, x, lo_, hi_, tol,
-                                                             rcm=(Np, perm, envelope))
+                    slo, shi, sx, sit, sconv = _shift_invert(B.M, np.ones(m), lo_, hi_, tol, perm)
                 if sconv:
-                    return done(slo, shi, sx, "shift-invert", it + sit, True)
-                cands.append((slo, shi, sx, "shift-invert", it + sit))
+                    return done(slo, shi, B.log_of(sx), "shift-invert", it + sit, True)
+                cands.append((slo, shi, B.log_of(sx), "shift-invert", it + sit))
         except (MemoryError, RuntimeError, ValueError, np.linalg.LinAlgError):
             pass
-    try:
-        ax = _arpack(N, x, tol)
-        alo, ahi, ax = _bracket(N, ax)
-        if np.isfinite(ahi) and not ok(alo, ahi):  # polish: a few power steps from near x*
-            alo, ahi, ax, pit, _, _ = _power(N, ax, tol, 200, shift, probe=False)
-        if ok(alo, ahi):
-            return done(alo, ahi, ax, "arpack", it, True)
-        cands.append((alo, ahi, ax, "arpack", it))
-    except Exception:  # ARPACK's no-convergence and friends: go on  # noqa: BLE001
-        pass
-    best = min((c for c in cands if np.isfinite(c[1] - c[0])), key=lambda c: c[1] - c[0],
-               default=None)
+    finite = [c for c in cands if np.isfinite(c[1] - c[0])]
+    best = min(finite, key=lambda c: c[1] - c[0], default=None)
+    if best is not None:
+        B.to(best[2])  # the balanced basis of the best vector so far
+    if m <= ARPACK_MAX:
+        try:
+            ax = _arpack(B.M, np.ones(m), tol)
+            alo, ahi, ax = _bracket(B.M, ax)
+            if np.isfinite(ahi) and not ok(alo, ahi):  # polish: a few power steps from near x*
+                alo, ahi, ax, _, _, _ = _power(B, ax, tol, 200, shift, probe=False)
+            if ok(alo, ahi):
+                return done(alo, ahi, B.log_of(ax), "arpack", it, True)
+            if np.isfinite(ahi - alo):
+                cands.append((alo, ahi, B.log_of(ax), "arpack", it))
+        except Exception:  # ARPACK's no-convergence and friends: go on  # noqa: BLE001
+            pass
+    finite = [c for c in cands if np.isfinite(c[1] - c[0])]
+    best = min(finite, key=lambda c: c[1] - c[0], default=None)
     if best is not None and it < max_iter:
-        plo, phi, px, pit, pconv, _ = _power(N, best[2], tol, max_iter - it, shift,
-                                             probe=False)
+        B.to(best[2])
+        plo, phi, plx, pit, pconv, _ = power(np.ones(m), max_iter - it, probe=False)
         if pconv:
-            return done(plo, phi, px, "power", it + pit, True)
-        cands.append((plo, phi, px, "power", it + pit))
+            return done(plo, phi, plx, "power", it + pit, True)
+        if np.isfinite(phi - plo):
+            cands.append((plo, phi, plx, "power", it + pit))
+    finite = [c for c in cands if np.isfinite(c[1] - c[0])]
+    best = min(finite, key=lambda c: c[1] - c[0], default=None)
+    if best is not None:
+        B.to(best[2])  # the balanced basis of the best vector so far
     if m <= DENSE_FALLBACK_MAX:
         try:
-            dlo, dhi, dx = _bracket(N, _dense(N))
+            dlo, dhi, dx = _bracket(B.M, _dense(B.M))
             if ok(dlo, dhi):
-                return done(dlo, dhi, dx, "dense", 0, True)
-            cands.append((dlo, dhi, dx, "dense", 0))
+                return done(dlo, dhi, B.log_of(dx), "dense", it, True)
+            if np.isfinite(dhi - dlo):
+                cands.append((dlo, dhi, B.log_of(dx), "dense", it))
         except (MemoryError, np.linalg.LinAlgError):
             pass
     finite = [c for c in cands if np.isfinite(c[0]) and np.isfinite(c[1])]
-    lo_, hi_, x, route, it = min(finite, key=lambda c: c[1] - c[0]) if finite else cands[-1]
-    return done(lo_, hi_, x, route, it, ok(lo_, hi_))
+    lo_, hi_, lx, route, it = min(finite, key=lambda c: c[1] - c[0]) if finite else cands[-1]
+    return done(lo_, hi_, lx, route, it, ok(lo_, hi_))
 
 
-def spectral_radius(A, *, tol: float = 1e-13, max_iter: int = 100_000) -> tuple[float, np.ndarray]:
-    """ρ(𝒜) and its Perron vector (max 1), for a nonnegative irreducible 𝒜.
+def spectral_radius(A, *, tol: float = RHO_TOL, max_iter: int = 100_000) -> PerronRoot:
+    """ρ(𝒜) with its Collatz–Wielandt bracket and ``converged`` flag, for a nonnegative 𝒜.
 
-    :func:`perron_root` without the bracket; it always answers (dense eig, power
-    iteration with the Collatz–Wielandt bracket, shift-invert, dense fallback, ARPACK).
+    :func:`perron_root` at the tolerance :data:`RHO_TOL`; it always answers (dense eig,
+    power iteration in a balanced basis, shift-invert, dense fallback, ARPACK).  A caller
+    that uses ``.rho`` must look at ``.converged``: a root that did not converge is only
+    known to lie in [``.lower``, ``.upper``].
     """
-    r = perron_root(A, tol=tol, max_iter=max_iter)
-    return r.rho, r.x
+    return perron_root(A, tol=tol, max_iter=max_iter)
 
 
 def metzler_abscissa(S, *, tol: float = 1e-12, x0=None) -> PerronRoot:
@@ -326,4 +481,4 @@ def metzler_abscissa(S, *, tol: float = 1e-12, x0=None) -> PerronRoot:
     s = max(float(-S.diagonal().min(initial=0.0)), 0.0) + 1.0
     r = perron_root(S + s * sp.eye_array(S.shape[0], format="csr"), tol=tol, x0=x0)
     return PerronRoot(r.rho - s, r.x, r.lower - s, r.upper - s, r.route, r.iterations,
-                      r.converged)
+                      r.converged, r.log_x, r.matvecs)

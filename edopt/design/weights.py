@@ -50,16 +50,16 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..model.graphs import strong_connectivity
-from ..errors import DesignError, OptionError
+from ..errors import DesignError, OptionError, SolverError
 from ..model.problem import Problem
 from .certificate import EIG_CHECK_MAX, Certificate, certify, certify_edges  # noqa: F401  (re-exported)
 from .objectives import OBJECTIVES, REGISTRY, Objective  # noqa: F401  (re-exported)
 from .rows import RowProblem, edges_of, min_norm_edges
 from ..optimum.solvers import DEFAULT_SOLVER  # the cvxpy solver used when none is named (re-exported)
-from .spectra import DENSE_RHO_MAX, spectral_radius  # noqa: F401  (re-exported)
+from .spectra import DENSE_RHO_MAX, PerronRoot, spectral_radius  # noqa: F401  (re-exported)
 
 __all__ = ["DEFAULT_SOLVER", "WeightDesign", "GraphDesign", "design_graph", "design_weights",
-           "given_design", "file_order_to_csr", "min_norm",
+           "given_design", "file_order_to_csr", "min_norm", "graph_rho", "rho_notes",
            # re-exported from their homes (objectives, certificate, spectra)
            "OBJECTIVES", "REGISTRY", "Objective", "Certificate", "certify", "spectral_radius",
            "EIG_CHECK_MAX"]
@@ -144,14 +144,16 @@ def design_graph(A, v, *, rho: float | None = None, objective: str = "min-norm",
                  lo: float | None = None, hi: float | None = None, f=None, prior=None,
                  method: str = "closed-form", solver: str | None = None, names=None,
                  pinned=None, K: float = 1.0, what: str = "omega",
-                 eig_check: bool = True) -> GraphDesign:
+                 eig_check: bool | None = None) -> GraphDesign:
     """Design weights on one graph (𝒜 for Ω, or G for R) for target v.
 
     Parameters
     ----------
     A : (m, m) sparse or dense binary adjacency; edge (i, j) means i hears j.
     v : (m,) positive target.
-    rho : ρ(𝒜); computed by :func:`spectral_radius` when None.
+    rho : ρ(𝒜); computed by :func:`spectral_radius` when None (then its bracket and
+        ``converged`` flag go into the certificate, and a ρ that did not converge fails it
+        with a note).
     objective : a name in :data:`REGISTRY`.
     lo, hi : per-edge bounds (lo defaults to 0: Ω >= 0 is always enforced; for
         ``fastest`` lo must be > 0 and defaults to :func:`edopt.design.fastest.default_lo`).
@@ -161,6 +163,8 @@ def design_graph(A, v, *, rho: float | None = None, objective: str = "min-norm",
     solver : cvxpy solver for ``method="cvxpy"`` (default :data:`DEFAULT_SOLVER`).
     pinned : (m,) bool pinned set for the certificate (default: agent 0).
     K : the gain for the rate (and the ``fastest`` objective).
+    eig_check : dense eigenvalue checks in the certificate: True (on request), False, or
+        None (default: up to :data:`edopt.design.certificate.EIG_AUTO_MAX` agents).
 
     Notes
     -----
@@ -179,14 +183,20 @@ def design_graph(A, v, *, rho: float | None = None, objective: str = "min-norm",
     _check_graph(A, v, names, what)
     hi_ = np.inf if hi is None else float(hi)
     _check_lo(entry, objective, lo)
+    root = None
     if rho is None:
-        rho = spectral_radius(A)[0]
+        root = graph_rho(A, what)
+        rho = root.rho
+        notes = rho_notes(root, what)
+    else:
+        notes = ()
     rows, cols = edges_of(A)
     if pinned is None:
         pinned = np.zeros(m, bool)
         pinned[0] = True
     pinned = np.asarray(pinned, bool)
-    lo_, notes = _bounds(entry, objective, lo, hi_, (rows, cols, m, v, float(rho)), what)
+    lo_, lo_notes = _bounds(entry, objective, lo, hi_, (rows, cols, m, v, float(rho)), what)
+    notes = lo_notes + notes
     _row_bounds(rows, m, lo_, hi_, v[cols], rho * v, names, what)
     f, w0 = _costs(entry, objective, f, prior, rows, cols)
     rp = RowProblem(rows, cols, m, v, float(rho), lo_, hi_, f=f, w0=w0, pinned=pinned,
@@ -196,6 +206,9 @@ def design_graph(A, v, *, rho: float | None = None, objective: str = "min-norm",
     dt = time.perf_counter() - t0
     Om = sp.csr_array((w, (rows, cols)), shape=(m, m))
     cert = _certificate(rp, w, info, eig_check)
+    if root is not None:
+        cert = replace(cert, rho_lower=root.lower, rho_upper=root.upper,
+                       rho_converged=root.converged)
     return GraphDesign(objective, used, Om, v, float(rho), cert, dt, status, lo=lo_, hi=hi_,
                        notes=notes, info=info)
 
@@ -279,10 +292,14 @@ def _solve(entry: Objective, rp: RowProblem, method: str, solver):
     return out.weights, "optimal", "closed-form", out
 
 
-def _certificate(rp: RowProblem, w, info, eig_check: bool) -> Certificate:
-    """The certificate of the designed edges, with the objective's own facts (``fastest``)."""
+def _certificate(rp: RowProblem, w, info, eig_check: bool | None) -> Certificate:
+    """The certificate of the designed edges, with the objective's own facts (``fastest``).
+
+    The graph was found strongly connected once (:func:`_check_graph`): the certificate
+    reuses that verdict where the support is the whole graph.
+    """
     cert = certify_edges(rp.m, rp.rows, rp.cols, w, rp.v, rp.rho, rp.pinned, K=rp.K,
-                         residual_tol=1e-9, eig_check=eig_check)
+                         residual_tol=1e-9, eig_check=eig_check, graph_strong=True)
     if info is not None:
         extra = info.certificate_fields()
         if cert.hurwitz is False:
@@ -354,6 +371,8 @@ class WeightDesign:
             "omega": self.omega.weights.toarray() if self.problem.m <= 5000 else None,
             "R": self.R.weights.toarray(),
             "spectral_radius": self.omega.rho, "spectral_radius_G": self.R.rho,
+            "spectral_radius_bracket": _bracket_of(self.omega.certificate),
+            "spectral_radius_G_bracket": _bracket_of(self.R.certificate),
             "target": self.omega.v, "target_R": self.R.v,
             "certificate": self.omega.certificate.to_dict(),
             "certificate_R": self.R.certificate.to_dict(),
@@ -361,10 +380,15 @@ class WeightDesign:
         }
 
 
+def _bracket_of(c: Certificate):
+    """[lower, upper] of an edopt-computed ρ, None when the caller gave ρ."""
+    return None if c.rho_lower is None else [c.rho_lower, c.rho_upper]
+
+
 def design_weights(problem: Problem, *, t: float = 0.0, objective: str | None = None,
                    lo: float | None = None, hi: float | None = None, f=None, prior=None,
                    method: str = "closed-form", solver: str | None = None,
-                   ug_target=None, eig_check: bool = True) -> WeightDesign:
+                   ug_target=None, eig_check: bool | None = None) -> WeightDesign:
     """Design Ω (target Wρ on 𝒜, pinned B, gain K1) and R (target Wᵀ P_M* on G, pinned ℋ,
     gain K2) for the data in force at t.
 
@@ -421,16 +445,45 @@ def file_order_to_csr(problem: Problem, f) -> np.ndarray:
     return f[np.argsort(e[:, 0] * problem.m + e[:, 1], kind="stable")]
 
 
-def given_design(A, W, v, rho: float, pinned, *, K: float = 1.0,
-                 eig_check: bool = True) -> GraphDesign:
+def given_design(A, W, v, rho: float | PerronRoot, pinned, *, K: float = 1.0,
+                 eig_check: bool | None = None) -> GraphDesign:
     """Explicit weights W on graph A: certified against target v, not designed.
 
     ``rho`` is the normalisation ρ of the graph in force (eq. (MC)), as for explicit
-    matrices at t = 0.
+    matrices at t = 0: a number, or edopt's :class:`PerronRoot` of it (then its bracket
+    and ``converged`` flag go into the certificate).
     """
     Wm = sp.csr_array(np.asarray(W, float))
-    return GraphDesign("explicit", "given", Wm, np.asarray(v, float), rho,
-                       certify(A, Wm, v, rho, pinned, K=K, eig_check=eig_check), 0.0)
+    root = rho if isinstance(rho, PerronRoot) else None
+    r = root.rho if root is not None else float(rho)
+    cert = certify(A, Wm, v, r, pinned, K=K, eig_check=eig_check)
+    notes = ()
+    if root is not None:
+        cert = replace(cert, rho_lower=root.lower, rho_upper=root.upper,
+                       rho_converged=root.converged)
+        notes = rho_notes(root, "explicit weights")
+    return GraphDesign("explicit", "given", Wm, np.asarray(v, float), r, cert, 0.0,
+                       notes=notes)
+
+
+def graph_rho(A, what: str) -> PerronRoot:
+    """ρ of a design graph (:func:`spectral_radius`); a non-finite answer is a solver
+    failure (it cannot normalise eq. (MC)), raised with the bracket reached."""
+    root = spectral_radius(A)
+    if not np.isfinite(root.rho):
+        raise SolverError(f"{what}: ρ of the graph could not be computed (Collatz–Wielandt "
+                          f"bracket [{root.lower:.6g}, {root.upper:.6g}], route {root.route})")
+    return root
+
+
+def rho_notes(root: PerronRoot, what: str) -> tuple[str, ...]:
+    """The note a design carries when its ρ did not converge (the certificate fails)."""
+    if root.converged:
+        return ()
+    return (f"{what}: ρ did not converge: Collatz–Wielandt bracket [{root.lower:.10g}, "
+            f"{root.upper:.10g}] (relative width {root.width:.1e}, route {root.route}, "
+            f"{root.iterations} iterations); the design uses ρ = {root.rho:.10g} and its "
+            "certificate fails (rho_converged false)",)
 
 
 def _given_or_designed(A, v, given, objective, lo, hi, f, prior, method, solver, names, pinned,
@@ -439,4 +492,4 @@ def _given_or_designed(A, v, given, objective, lo, hi, f, prior, method, solver,
         return design_graph(A, v, objective=objective, lo=lo, hi=hi, f=f, prior=prior,
                             method=method, solver=solver, names=names, pinned=pinned, K=K,
                             what=what, eig_check=eig_check)
-    return given_design(A, given, v, spectral_radius(A)[0], pinned, K=K, eig_check=eig_check)
+    return given_design(A, given, v, graph_rho(A, what), pinned, K=K, eig_check=eig_check)

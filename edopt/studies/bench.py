@@ -87,7 +87,7 @@ def _bench_weights(sizes, repeat, rows, log):
     for m in sizes["pinv"]:
         A = _graph(m)
         v = np.random.default_rng(m).uniform(0.1, 1.0, m)
-        rho = spectral_radius(A)[0]
+        rho = spectral_radius(A).rho
         Ad = A.toarray()
         tracemalloc.start()
         W_dense = min_norm_pinv(Ad, v, rho)
@@ -125,7 +125,7 @@ def _bench_objectives(sizes, repeat, rows, log):
     for m in sizes["objectives"]:
         A = _graph(m)
         v = np.random.default_rng(m).uniform(0.1, 1.0, m)
-        rho = spectral_radius(A)[0]
+        rho = spectral_radius(A).rho
         f = np.random.default_rng(0).uniform(0.5, 2.0, A.nnz)
         for obj, kind in OBJECTIVES.items():
             kw = dict(objective=obj, rho=rho, f=f if obj == "lp" else None, lo=0.01, eig_check=False)
@@ -160,7 +160,7 @@ def _fastest_case(m):
     v = rng.uniform(0.1, 1.0, m)
     pinned = rng.random(m) < 0.05
     pinned[0] = True
-    return A, v, spectral_radius(A)[0], pinned
+    return A, v, spectral_radius(A).rho, pinned
 
 
 def _slsqp_fastest(A, v, rho, pinned, lo, w0, *, budget=SLSQP_BUDGET, maxiter=500):

@@ -14,6 +14,8 @@ prices), and checks, per problem:
   vector against a dense eigen-decomposition, Hurwitz against the dense spectral abscissa;
 - ``steady-state``: the simulated scheme's final state against the optimum (VF01–VF07),
   on a horizon of 40 time constants of the certified rate;
+- ``perron``: a clique with long tails whose Perron vector spans > 1e300 and whose ρ is
+  known exactly (:mod:`edopt.studies.perron_cases`), one per problem;
 - ``refusal``: a problem edopt cannot design (one subgrid, one UG, a UG that exports)
   must be refused with a DesignError naming it, never a traceback.
 
@@ -345,6 +347,7 @@ def _steady_state(p: Problem, pl, i: int, run: _Run):
 def campaign(count: int = 100, seed: int = 0, *, progress=None) -> Campaign:
     """Run ``count`` problems from ``SeedSequence(seed)`` (see the module docstring)."""
     from ..design.plan import plan
+    from .perron_cases import check as perron_check
 
     t0 = time.perf_counter()
     run = _Run()
@@ -357,6 +360,7 @@ def campaign(count: int = 100, seed: int = 0, *, progress=None) -> Campaign:
             run.fail("generator", i, str(exc).splitlines()[0])
             continue
         try:
+            perron_check(np.random.default_rng(ss.spawn(1)[0]), i, run)  # own stream
             _ground_truth(p, i, run)
             try:
                 pl = plan(p)
