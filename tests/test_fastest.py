@@ -231,9 +231,9 @@ def test_bench_fastest_against_slsqp_stays_under_the_bound():
     from edopt.studies.bench import _bench_fastest
     rows = []
     _bench_fastest({"fastest": [300], "fastest_slsqp": [8]}, 1, rows, lambda r: None)
-    assert [r.group for r in rows] == ["fastest (selective greedy)", "fastest vs SLSQP",
-                                       "fastest vs SLSQP"]
-    assert "optimal True" in rows[0].accuracy and rows[2].ratio > 0
-    slsqp = float(rows[1].accuracy.split()[1])
-    ours, bound = float(rows[2].accuracy.split()[1]), float(rows[2].accuracy.split()[3][:-2])
+    assert [r.group for r in rows] == ["fastest (selective greedy)"] * 2 + ["fastest vs SLSQP"] * 2
+    assert rows[0].note.startswith("baseline") and "mat-vecs" in rows[1].accuracy
+    assert "optimal True" in rows[1].accuracy and rows[3].ratio > 0
+    slsqp = float(rows[2].accuracy.split()[1])
+    ours, bound = float(rows[3].accuracy.split()[1]), float(rows[3].accuracy.split()[3][:-2])
     assert slsqp <= bound + 1e-9 and ours >= slsqp - 1e-9  # a local optimum cannot beat the bound

@@ -79,7 +79,8 @@ class FastestResult:
     design with these bounds; ``history`` holds the rate after each accepted iteration,
     non-decreasing up to the brackets' widths (~1e-13·K: the last steps may raise the
     rate by less, while they still tighten the bound); ``iterations`` counts
-    Perron-vector computations.
+    Perron-vector computations (``matvecs`` the products with T they took, each
+    warm-started at the previous vector).
     """
 
     weights: np.ndarray  # one per edge, CSR order
@@ -94,6 +95,7 @@ class FastestResult:
     perron: np.ndarray
     lo: float
     hi: float
+    matvecs: int = 0  # products with T over every Perron computation
 
     def certificate_fields(self) -> dict:
         """The fields this design adds to (or sets in) its :class:`~edopt.design.certificate.Certificate`."""
@@ -152,10 +154,12 @@ def fastest(rp: RowProblem, *, max_iter: int = 200, tol: float = 1e-13) -> Faste
     history: list[float] = []
     best = None
     it = 0
+    matvecs = 0
     while it < max_iter:
         T = sp.csr_array((w / rp.rho, (rows, cols)), shape=(m, m)) + eye
         pr = perron_root(T, tol=tol, x0=x, shift=shift)  # warm-started at the last x
         it += 1
+        matvecs += pr.matvecs
         r_lo, r_hi = _rate_at(rp, w, pr.x, b)
         rate = 0.5 * (r_lo + r_hi)
         noise = 2.0 * (r_hi - r_lo) + 1e-15 * rp.K
@@ -182,4 +186,4 @@ def fastest(rp: RowProblem, *, max_iter: int = 200, tol: float = 1e-13) -> Faste
         weights=w, rate=float(rate), rate_lower=float(r_lo), rate_upper=float(r_hi),
         rate_bound=float(bound), optimality_gap=float(bound - rate),
         optimal=bool(bound - r_lo <= GAP_RTOL * abs(bound) + GAP_ATOL * rp.K), iterations=it,
-        history=tuple(history), perron=x, lo=float(rp.lo), hi=float(rp.hi))
+        history=tuple(history), perron=x, lo=float(rp.lo), hi=float(rp.hi), matvecs=matvecs)

@@ -82,6 +82,7 @@ def _graph(m, seed=1):
 
 def _bench_weights(sizes, repeat, rows, log):
     from ..design.lemma import min_norm_pinv
+    from ..design.spectra import RHO_TOL
     from ..design.weights import design_graph, min_norm, spectral_radius
 
     for m in sizes["pinv"]:
@@ -109,14 +110,45 @@ def _bench_weights(sizes, repeat, rows, log):
     for m in sizes["design"]:
         A = _graph(m)
         v = np.random.default_rng(m).uniform(0.1, 1.0, m)
-        tr, nr, (rho, _) = _time(lambda: spectral_radius(A), min(repeat, 3))
+        x1 = np.ones(m)
+        tm, nm, _ = _time(lambda: A @ x1, max(repeat, 10))
+        tb, nb, (bare_rho, bare_it) = _time(lambda: _bare_power(A, RHO_TOL), min(repeat, 3))
+        tr, nr, root = _time(lambda: spectral_radius(A), min(repeat, 3))
+        rho = root.rho
         ts, ns, d = _time(lambda: design_graph(A, v, rho=rho, eig_check=False), repeat)
+        ta, na, da = _time(lambda: design_graph(A, v), min(repeat, 3))
         c = d.certificate
+        rows.append(Row("weights: ρ(𝒜) (power iteration, CW bracket)", m, "one sparse mat-vec",
+                        tm, nm, f"|E| = {A.nnz}", note="baseline: the floor's unit"))
+        rows.append(Row("weights: ρ(𝒜) (power iteration, CW bracket)", m,
+                        "bare power iteration (numpy, same stopping rule)", tb, nb,
+                        f"ρ = {bare_rho:.6f}, {bare_it} mat-vecs = {tb / tm:.0f} mat-vecs' worth",
+                        note="baseline"))
         rows.append(Row("weights: ρ(𝒜) (power iteration, CW bracket)", m, "edopt", tr, nr,
-                        f"ρ = {rho:.6f}, |E| = {A.nnz}"))
+                        f"ρ = {rho:.6f}, width {root.width:.1e}, converged {root.converged}, "
+                        f"{root.matvecs} mat-vecs = {tr / tm:.0f} mat-vecs' worth", tb / tr))
         rows.append(Row("weights: min-norm design + certificate", m, "edopt", ts, ns,
                         f"residual {c.residual:.1e}, min ω {c.min_weight:.2e}, strongly connected {c.irreducible}"))
-        log(rows[-2]), log(rows[-1])
+        rows.append(Row("weights: design + certificate + ρ (defaults)", m, "edopt", ta, na,
+                        f"ρ converged {da.certificate.rho_converged}, Hurwitz "
+                        f"{da.certificate.hurwitz} ({da.certificate.hurwitz_route}), dense check "
+                        f"{da.certificate.abscissa is not None}"))
+        for r in rows[-5:]:
+            log(r)
+
+
+def _bare_power(A, tol):
+    """Plain power iteration x ← Ax/max, stopped by the Collatz–Wielandt bracket at every
+    step (an independent ten lines: the floor edopt's route is measured against)."""
+    x = np.ones(A.shape[0])
+    for it in range(1, 10_000):
+        y = A @ x
+        r = y / x
+        lo, hi = r.min(), r.max()
+        if hi - lo <= tol * hi:
+            return 0.5 * (lo + hi), it
+        x = y / y.max()
+    return 0.5 * (lo + hi), it
 
 
 def _bench_objectives(sizes, repeat, rows, log):
@@ -215,11 +247,20 @@ def _bench_fastest(sizes, repeat, rows, log):
 
     for m in sizes.get("fastest", []):
         A, v, rho, pinned = _fastest_case(m)
+        T = (A / rho + sp.eye_array(m)).tocsr()  # T's pattern and size (eq. (lame) + 2I)
+        x1 = np.ones(m)
+        tm, nm, _ = _time(lambda: T @ x1, max(repeat, 10))
+        rows.append(Row("fastest (selective greedy)", m, "one sparse mat-vec with T", tm, nm,
+                        f"{T.nnz} nonzeros", note="baseline: the floor's unit"))
+        log(rows[-1])
         t, n, d = _time(lambda: run(A, v, rho, pinned), repeat)
         c = d.certificate
-        rows.append(Row("fastest (selective greedy)", m, "edopt fastest", t, n,
+        mv = d.info.matvecs
+        rows.append(Row("fastest (selective greedy)", m, "edopt fastest + certificate", t, n,
                         f"{A.nnz} edges; rate {c.rate:.6g}, bound {c.rate_bound:.6g}, gap "
-                        f"{c.optimality_gap:.1e}, {c.iterations} iterations, optimal {c.optimal}"))
+                        f"{c.optimality_gap:.1e}, {c.iterations} iterations, optimal {c.optimal}; "
+                        f"{mv} mat-vecs ({mv / max(c.iterations, 1):.0f} per Perron solve, warm "
+                        f"starts) = {t / tm:.0f} mat-vecs' worth"))
         log(rows[-1])
     for m in sizes.get("fastest_slsqp", []):
         A, v, rho, pinned = _fastest_case(m)
