@@ -106,9 +106,22 @@ def _check_graph(A: sp.csr_array, v: np.ndarray, names, what: str) -> None:
     for i in np.flatnonzero(~(v > 0)):
         issues.append(f"{what}: target of {names[i]!r} is {v[i]:.6g}; the Lemma needs a positive "
                       "Perron vector (every entry > 0)")
-    issues += strong_connectivity(A, names, f"{what}: the graph")
+    if not _strongly_connected(A):  # the message (components, who cannot hear whom)
+        issues += strong_connectivity(A, names, f"{what}: the graph")
     if issues:
         raise DesignError("; ".join(issues), code="design.graph", field=what)
+
+
+def _strongly_connected(A: sp.csr_array) -> bool:
+    """Node 0 reaches every node and every node reaches node 0: two BFS in C, about half
+    the cost of scipy's strong components at m = 10⁶ (the only search the design and its
+    certificate run on a strongly connected graph)."""
+    from scipy.sparse.csgraph import breadth_first_order
+
+    m = A.shape[0]
+    return bool(len(breadth_first_order(A, 0, directed=True, return_predecessors=False)) == m
+                and len(breadth_first_order(A.T.tocsr(), 0, directed=True,
+                                            return_predecessors=False)) == m)
 
 
 def _row_bounds(rows, m, lo, hi, v_cols, c, names, what):
