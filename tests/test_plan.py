@@ -204,3 +204,49 @@ def test_weight_rule_names_have_one_source():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode != 0
     assert "in edopt.model.timeline.WEIGHT_RULES but not registered: 'toy'" in r.stderr, r.stderr
+
+
+def _rule(write, case, rule):
+    """Paper case ``case`` with every event's weight rule set to ``rule``."""
+    text = (PAPER / f"{case}.toml").read_text()
+    return load_problem(write(text.replace('weights = "fixed"', f'weights = "{rule}"')))
+
+
+def test_keep_omega_rule_keeps_omega_and_designs_R_for_the_new_targets(write):
+    """Case 2's second reading: Ω is Case 1's (the same object), R solves (G∘R)v = ρ(G)v
+    for this segment's v = Wᵀ P_M* (an independent product) and is the R `redesign` gives."""
+    p = _rule(write, "case2", "keep-omega")
+    pl, full = plan(p), plan(_rule(write, "case2", "redesign"))
+    s0 = pl.segments[0]
+    G = p.G.toarray()
+    rho_G = max(abs(np.linalg.eigvals(G)))
+    for s, r in zip(pl.segments[1:], full.segments[1:]):
+        assert s.omega is s0.omega
+        assert [(d.graph, d.action) for d in s.decisions] == [("omega", "kept"), ("R", "designed")]
+        v = s.ug_target
+        np.testing.assert_allclose((G * s.R.weights.toarray()) @ v, rho_G * v, rtol=0, atol=1e-9 * v.max())
+        np.testing.assert_allclose(s.R.weights.toarray(), r.R.weights.toarray(), rtol=1e-12, atol=0)
+        assert s.cert_R.ok and not s.cert_omega.ok
+    # Case 3: the prices do not change, so the kept Ω is the redesigned one: the same plan
+    k3, r3 = plan(_rule(write, "case3", "keep-omega")), plan(_rule(write, "case3", "redesign"))
+    for s, r in zip(k3.segments, r3.segments):
+        np.testing.assert_allclose(s.omega.weights.toarray(), r.omega.weights.toarray(), rtol=1e-12, atol=0)
+        np.testing.assert_allclose(s.R.weights.toarray(), r.R.weights.toarray(), rtol=1e-12, atol=0)
+        assert s.cert_omega.ok and s.cert_R.ok
+
+
+def test_keep_omega_with_a_nonpositive_ug_target_keeps_R_and_says_so(write, case1_text):
+    p = load_problem(write(case1_text + """
+[[event]]
+time = 600.0
+prices = [1.5, 1.6, 1.7]
+weights = "keep-omega"
+"""))
+    pl = plan(p, ground_truth=False)
+    s0, s1 = pl.segments
+    assert s1.omega is s0.omega and s1.R is s0.R
+    (dR,) = [d for d in s1.decisions if d.graph == "R"]
+    assert dR.action == "kept" and "UG 'UG1'" in dR.reason and "positive target" in dR.reason
+    assert any("R is kept" in w for w in pl.warnings)
+    (d,) = [d for d in p.diagnose() if "keep-omega" in d.where + d.message]
+    assert d.severity == "warning" and "t = 600" in d.where + d.message

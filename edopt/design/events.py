@@ -15,7 +15,11 @@ the model does not name, or a name without a rule, fails at import with both lis
 
 Weight rules at an event (``Event.weights``):
 
-- ``fixed``: Ω and R stay as they were (the paper's Cases 2 and 3);
+- ``fixed``: Ω and R stay as they were (edopt's first reading of the paper's Cases 2 and 3);
+- ``keep-omega``: Ω stays as with ``fixed``, R is designed anew for the segment's UG
+  targets Wᵀ P_M* as with ``redesign`` (kept, with a warning, when a UG target is <= 0):
+  the second reading of Cases 2 and 3, where the paper keeps “the communication weights
+  between clusters” (Ω) and says nothing of R;
 - ``redesign``: Ω and R are designed anew for the segment's targets; when a UG's target
   Wᵀ P_M* is <= 0 the Lemma cannot give R (a Perron vector is positive), so Ω is
   redesigned and R is *kept*, a recorded decision with its reason and a warning;
@@ -354,6 +358,31 @@ def _redesign_on(ctx: RuleContext) -> RuleResult:
     return RuleResult(om, R, tuple(decs), tuple(ws))
 
 
+# ------------------------------------------------------------------ keep-omega
+def keep_omega(ctx: RuleContext) -> RuleResult:
+    """``keep-omega``: Ω kept as ``fixed`` keeps it (a failed edge's weight disappears),
+    R designed anew by the Lemma for the segment's UG targets Wᵀ P_M* on the graph G in
+    force, as ``redesign`` designs it; R is kept when a UG target is not positive."""
+    p, ug_target = ctx.problem, ctx.ug_target
+    kept = fixed(ctx)
+    d_om = Decision("omega", kept.decisions[0].action, kept.decisions[0].reason.replace(
+        "event rule `fixed`", "event rule `keep-omega` (Ω as `fixed`)"))
+    k = _first_bad_ug(ug_target)
+    if k is not None:
+        why = (f"R: desired output of UG {p.ug_names[k]!r} is {ug_target[k]:.6g} kW; the "
+               "Lemma needs a positive target")
+        return RuleResult(kept.omega, kept.R, (d_om, Decision("R", "kept", why)),
+                          kept.warnings + (ctx.stamp(f"{why}; R is kept from the previous "
+                                                     "segment"),))
+    spec = p.weights
+    R = design_graph(ctx.G, ug_target, objective=ctx.objective if ctx.objective != "lp" else
+                     "min-norm", lo=spec.lo, hi=spec.hi, names=p.ug_names, pinned=p.ug_pinned,
+                     K=p.K2, what="R", eig_check=True)
+    return RuleResult(kept.omega, R, (d_om, Decision("R", "designed", "event rule `keep-omega`: "
+                                                      "R designed for this segment's Wᵀ P_M*")),
+                      kept.warnings)
+
+
 # ------------------------------------------------------------------ explicit
 def _in_force(given, adj, names) -> tuple[sp.csr_array, str]:
     """The given matrix on the graph in force (entries elsewhere set to 0), and the
@@ -425,6 +454,7 @@ RULES: dict[str, Callable[[RuleContext], RuleResult]] = {
     "explicit": explicit,
     "renormalize": renormalize,
     "local": local,
+    "keep-omega": keep_omega,
 }
 check_registry(RULES, WEIGHT_RULES, what="weight rule", source="edopt.model.timeline.WEIGHT_RULES")
 

@@ -57,7 +57,8 @@ def diagnose(p) -> tuple[Diagnostic, ...]:
     """What the weight design will meet, for the data in force (validate-time checks).
 
     Construction checks only the structure (:meth:`Problem.check`); these depend on the
-    data in force at each design point, t = 0 and every ``redesign`` event, where the Lemma
+    data in force at each design point, t = 0 and every ``redesign`` event (R only at a
+    ``keep-omega`` event), where the Lemma
     (lemwt) needs at least 2 agents and positive targets (eq. (sle)):
 
     * Ω: every target price W_j ρ > 0 (eq. (MCc)).  An error: the design fails.
@@ -82,6 +83,10 @@ def diagnose(p) -> tuple[Diagnostic, ...]:
             where = f"event[{seg.index - 1}] (t = {seg.t_start:g} s): "
             when = f"from t = {seg.t_start:g} s (weights = 'redesign')"
             design_om = design_R = True
+        elif seg.weights == "keep-omega":  # Ω kept, R designed anew
+            where = f"event[{seg.index - 1}] (t = {seg.t_start:g} s): "
+            when = f"from t = {seg.t_start:g} s (weights = 'keep-omega')"
+            design_om, design_R = False, True
         else:
             continue
         if design_om:
@@ -90,7 +95,8 @@ def diagnose(p) -> tuple[Diagnostic, ...]:
             out += diagnose_R(p, seg, where, when, "error" if seg.index == 0 else "warning")
     for seg in p.segments:
         # a link event, or a later redesign on a graph that still has links down
-        if seg.links_changed or (seg.weights == "redesign" and seg.graph_in_force_differs):
+        if seg.links_changed or (seg.weights in ("redesign", "keep-omega")
+                                 and seg.graph_in_force_differs):
             out += diagnose_links(p, seg)
     return tuple(out + diagnose_balance(p))
 
@@ -131,9 +137,9 @@ def diagnose_links(p, seg: Segment) -> list[Diagnostic]:
                   for m_ in strong_connectivity(adj, names, f"digraph {sym}",
                                                 field=f"{label} in force")]
         for issue in found:
-            if seg.weights == "redesign":
-                out.append(Diagnostic("error", where, f"{issue.message}; weights = 'redesign' "
-                                      "cannot design on this graph (the Lemma needs it strongly "
+            if seg.weights == "redesign" or (seg.weights == "keep-omega" and sym == "G"):
+                out.append(Diagnostic("error", where, f"{issue.message}; weights = "
+                                      f"{seg.weights!r} cannot design on this graph (the Lemma needs it strongly "
                                       "connected)", issue.code))
             else:
                 out.append(Diagnostic("warning", where, f"{issue.message}; with weights = "

@@ -236,6 +236,9 @@ def _choices(p, case) -> list[str]:
                        "to the estimator (the paper's model has no limits)")
     if any(e.weights == "fixed" for e in p.events):
         choices.append("weights marked `fixed` keep the previous segment's Ω and R")
+    if any(e.weights == "keep-omega" for e in p.events):
+        choices.append("weights marked `keep-omega` keep the previous segment's Ω and design R anew "
+                       "for the segment's UG targets Wᵀ P_M*")
     return choices
 
 
@@ -329,6 +332,11 @@ def _finding_blocks(ver: Verification) -> list:
             why = (" The weights were kept from the previous segment (rule `fixed`); they were designed for "
                    "the previous targets, so the Perron vector of 𝒜∘Ω (or G∘R) is no longer this segment's "
                    "target and the consensus converges to the old direction scaled by the pinned agents' value.")
+        elif sv.weights == "keep-omega":
+            why = (" Ω was kept from the previous segment (rule `keep-omega`, R designed anew): Ω was designed "
+                   "for the previous target prices, so the Perron vector of 𝒜∘Ω is no longer this segment's Wρ "
+                   "and the MCs converge to the old direction scaled by the pinned agents' value; R is this "
+                   "segment's, so a UG error here comes from the MCs and P_M, not from R.")
         B.append(Para(f"Segment [{sv.t_start:g}, {sv.t_end:g}) s fails {len(f)} check(s): "
                       + "; ".join(f"{c.code} {c.name} = {check_text(c)} "
                                   f"(tolerance {fmt(c.tolerance)})" + (f" at {c.where}" if c.where else "")
