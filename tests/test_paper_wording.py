@@ -153,4 +153,124 @@ def test_toml_headers_claim_only_the_times_the_paper_gives(path):
 def test_kept_R_is_worded_as_edopts_reading(case):
     rep = (ROOT / "reports" / "paper" / case / "report.md").read_text()
     assert "what the paper states" not in rep and "as the paper states it" not in rep
-    assert "is edopt's reading" in rep
+    assert "is edopt's first reading; the second (`" + case + "-redesign-R`) keeps Ω and redesigns R" in rep
+
+
+# ------------------------------------------------------------ the errata and the readings
+def _ver(case):
+    return json.loads((ROOT / "reports" / "paper" / case / "verification.json").read_text())
+
+
+def _values(case, code):
+    """One value per segment of a check, from the committed verification.json."""
+    return [next(c["value"] for c in s["checks"] if c["code"] == code) for s in _ver(case)["segments"]]
+
+
+def _failed_codes(case):
+    return sorted({c["code"] for s in _ver(case)["segments"] for c in s["checks"]
+                   if not c["passed"] and not c["ignored"]})
+
+
+def _toml(case):
+    import tomllib
+    return tomllib.loads((PAPER / f"{case}.toml").read_text())
+
+
+def test_readings_table_is_the_committed_verifications():
+    part = INDEX.split("## Readings of Cases 2 and 3")[1].split("\n## ")[0]
+    rows = [[c.strip() for c in ln.strip("|").split("|")] for ln in part.splitlines()
+            if ln.startswith("| Case")]
+    assert [r[2] for r in rows] == ["`case2`", "`case2-redesign-R`", "`case2-redesign`",
+                                    "`case3`", "`case3-redesign-R`", "`case3-redesign`"]
+    for case_, reading, prob, verdict, failing, vf01, vf06 in rows:
+        case = prob.strip("`")
+        assert verdict == ("PASSED" if _ver(case)["passed"] else "**FAILED**"), case
+        assert failing == (", ".join(_failed_codes(case)) or "-"), case
+        for text, code in ((vf01, "VF01"), (vf06, "VF06")):
+            worst = max(_values(case, code))
+            if text.startswith("<"):
+                assert worst <= float(text.split()[1]), (case, code)  # JSON holds the floor
+            else:
+                assert text.split()[0] == f"{worst:.3g}", (case, code, text)
+        # the second reading is Ω kept, R redesigned: written so in the file
+        rule = {"-redesign-R": "keep-omega", "-redesign": "redesign"}.get(case[5:], "fixed")
+        assert {e["weights"] for e in _toml(case)["event"]} == {rule}, case
+    # λ's steady state does not involve R: both readings of Case 2 have the same MC error
+    np.testing.assert_allclose(_values("case2", "VF01"), _values("case2-redesign-R", "VF01"), rtol=1e-9, atol=0)
+    np.testing.assert_allclose(_values("case2", "VF14"), _values("case2-redesign-R", "VF14"), rtol=1e-9, atol=0)
+    # Case 3 fails on R alone: Ω kept with R redesigned passes
+    assert not _ver("case3")["passed"] and _ver("case3-redesign-R")["passed"]
+    assert set(_failed_codes("case3")) <= {"VF05", "VF06", "VF08", "VF10"}
+
+
+def test_h_erratum_quotes_both_pinnings():
+    text = _erratum("The sizes of the printed-R failures depend on ℋ")
+    for base, every in (("case1-printed", "case1-printed-pin-all"), ("case3", "case3-pin-all")):
+        assert _toml(base)["vpp"]["ug_pinned"] == ["UG1"]
+        assert _toml(every)["vpp"]["ug_pinned"] == ["UG1", "UG2", "UG3"]
+        a, b = max(_values(base, "VF06")), max(_values(every, "VF06"))
+        assert f"by {a:.4g} kW with ℋ pinning UG 1 (`{base}`) and by {b:.4g} kW with ℋ = I (`{every}`)" in text
+        assert 0 < b < a
+    # the issue's numbers: 563.2 → 142.2 kW (Case 1 printed), 189.5 → 79.2 kW (Case 3, R kept)
+    np.testing.assert_allclose([max(_values(c, "VF06")) for c in
+                                ("case1-printed", "case1-printed-pin-all", "case3", "case3-pin-all")],
+                               [563.2, 142.2, 189.5, 79.2], rtol=0, atol=0.05)
+    # one UG pinned: the UG outputs settle exactly in the printed R's ratio 3 : 5 : 2 (to its
+    # rounding); every UG pinned: not
+    for case, ratio in (("case1-printed", True), ("case1-printed-pin-all", False)):
+        last = (ROOT / "reports" / "paper" / case / "fig_f_ug.csv").read_text().splitlines()[-1]
+        u = np.array([float(x) for x in last.split(",")[1:4]])
+        assert np.allclose(10 * u / u.sum(), [3, 5, 2], atol=1e-3) is ratio
+    assert "563.2 kW" in _erratum("The printed R cannot")
+
+
+def test_errata_numbers_are_the_committed_data():
+    """Every number the errata quote, against the committed verification.json files or an
+    independent computation from the problem files."""
+    case1 = _toml("case1")
+    edges = case1["communication"]["flexible_edges"]
+    m = len(case1["subgrid"])
+    receivers = [r for r, _ in edges]
+    multi = sum(receivers.count(s["name"]) > 1 for s in case1["subgrid"])
+    assert f"{len(edges)} unknowns for {m} equations (rank {m})" in _erratum("The Remark on when")
+    assert (f"{multi} of the {m} rows have two in-edges ({len(edges)} unknowns for {m} equations, "
+            f"rank {m})") in _erratum("Lemma 5's proof")
+    assert "the paper's cases pin SG1 only" in _erratum("Theorem 2's proof")
+    assert case1["vpp"]["pinned"] == ["SG1"]
+    vf14 = max(_values("case2", "VF14"))
+    assert f"VF14 = {vf14:.3g} $/kWh" in _erratum("Containment (Table I)")
+    vf11 = max(_values("case1", "VF11"))
+    assert vf11 <= 1e-9 and "VF11 (the invariant's drift) is < 1e-09 kW" in _erratum("The estimator's theorem")
+    # UG targets of Case 1: the optimum's P_UG* (fig_f_ug.csv), and the printed R's ratio
+    last = (ROOT / "reports" / "paper" / "case1" / "fig_f_ug.csv").read_text().splitlines()[-1]
+    u = np.array([float(x) for x in last.split(",")[4:7]])
+    assert f"[{', '.join(f'{x:.1f}' for x in u)}] kW" in _erratum("The printed R cannot")
+    # Eq. (Wt2): the min-norm design for W₂ρ by rows (ω_ij = ρ v_i v_j / Σ_k v_k², eq. (Wm))
+    from edopt.paper import WT2
+    A = np.zeros((m, m))
+    idx = {s["name"]: k for k, s in enumerate(case1["subgrid"])}
+    for r, c in edges:
+        A[idx[r], idx[c]] = 1
+    rho = max(abs(np.linalg.eigvals(A)))
+    v = np.array([0.23, 0.2, 0.55, 0.57, 0.42, 0.47, 0.38, 0.39])
+    om = np.array([[rho * v[i] * v[j] / (A[i] * v ** 2).sum() if A[i, j] else 0 for j in range(m)]
+                   for i in range(m)])
+    dev = np.abs(om - WT2)
+    i, j = np.unravel_index(np.argmax(dev), dev.shape)
+    text = _erratum("Eq. (Wt2) is not")
+    assert f"up to {dev.max():.2e} (SG{i + 1} ← SG{j + 1}: {om[i, j]:.5f} vs the printed {WT2[i, j]:.4f})" in text
+    b = json.loads((ROOT / "reports" / "paper" / "case4-printed" / "verification.json").read_text())
+    assert f"{_values('case4-printed', 'VF09')[1]:.2e}" in text
+    assert f"above the {b['rounding_bounds'][1]['omega_residual']:.2e} that rounding" in text
+    # Tables I/II: each list of passing/failing runs is the committed verdicts
+    tables = _erratum("Tables I and II")
+    runs = sorted(p.stem for p in PAPER.glob("*.toml") if "printed" not in p.stem)
+    for codes, label in ((("VF01",), "(VF01, every agent's MC against its cluster's W_jρ: "),
+                         (("VF02", "VF03", "VF06"), "(VF02, VF03, VF06, the optimum the VPP prescribes: "),
+                         (("VF04",), "VF04, every subgrid balanced: ")):
+        ok = [c for c in runs if not set(codes) & set(_failed_codes(c))]
+        bad = [c for c in runs if c not in ok]
+        want = (f"passes in {', '.join(f'`{c}`' for c in ok) or 'none'}; "
+                f"fails in {', '.join(f'`{c}`' for c in bad) or 'none'}")
+        assert label + want in tables, label
+

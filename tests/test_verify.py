@@ -18,6 +18,8 @@ from conftest import PAPER, ROOT
 EXPECTED = {  # verdicts for every shipped paper case
     "case1": True, "case1-printed": False, "case1-fastest": True, "case2": False, "case2-redesign": True,
     "case3": False, "case3-redesign": True, "case4": True, "case4-printed": False,
+    "case2-redesign-R": False, "case3-redesign-R": True, "case1-printed-pin-all": False,
+    "case3-pin-all": False,
 }
 
 

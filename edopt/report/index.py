@@ -1,6 +1,7 @@
 """The index of many verification reports: ``index.md`` and ``index.html``, one row per
 problem (verdict, worst check, settling time, link), the files that could not be verified,
-and for the paper's cases the errata (:func:`edopt.paper.errata`).
+and for the paper's cases the verdicts of both readings of Cases 2 and 3
+(:func:`edopt.paper.readings`) and the errata (:func:`edopt.paper.errata`).
 """
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from .blocks import Heading, Para, Table, to_html, to_markdown
 from .numbers import NOISE_FACTOR, check_text, fmt, value_text
 from .verification import html_style
 from ..model.io import write_atomic
-from ..paper import errata
+from ..paper import errata, readings
 from ..verify.verification import Verification
 
 __all__ = ["write_index"]
@@ -40,6 +41,20 @@ def _errata_blocks(entries) -> list:
     return tail
 
 
+def _readings_blocks(entries) -> list:
+    """The section "Readings of Cases 2 and 3" (empty unless their problems are among ``entries``)."""
+    rows = readings({v.problem.name: v for _, v, _ in entries}, check_text)
+    if not rows:
+        return []
+    return [Heading("Readings of Cases 2 and 3", 2),
+            Para("Case 2 keeps “the communication weights between clusters” (Ω) of Case 1 and Case 3 "
+                 "is “based on Case 1”; neither says what happens to R. Keeping Ω and R, or keeping Ω "
+                 "and redesigning R for the new targets, are edopt's two readings; each is run, beside "
+                 "the redesign of both, which is not the paper's setting."),
+            Table(["case", "reading", "problem", "verdict", "failing checks", "worst VF01 (MCs)",
+                   "worst VF06 (UG outputs)"], rows, align="l" * 7)]
+
+
 def write_index(entries: list[tuple[str, Verification, str]], out, *,
                 invalid: list[tuple[str, str]] = ()) -> None:
     """index.md and index.html: one row per problem (verdict, worst check, settling time),
@@ -60,7 +75,7 @@ def write_index(entries: list[tuple[str, Verification, str]], out, *,
     extra = f" {len(bad)} file(s) could not be verified (INVALID rows)." if bad else ""
     blocks = [Heading("edopt verification index"),
               Para(f"{npass} of {len(entries)} problem(s) pass every check.{extra}")]
-    tail = _errata_blocks(entries)
+    tail = _readings_blocks(entries) + _errata_blocks(entries)
 
     def table(ext):
         return Table(head, [r[:-1] + [f"[report]({r[-1]}/report.{ext})"] for r in rows] + bad,

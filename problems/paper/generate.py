@@ -42,7 +42,7 @@ HEADER = """\
 # {timing}
 # NOT in the paper (edopt's defaults, see README): DG costs and bus loads
 # (adapted from the 5-generator IEEE 14-bus set of Yang, Tan and Xu, a/10 and b/25),
-# K1 = K2 = 1, H pins UG 1 only, Case 3's load steps (x1.2 at 400 s, x0.9 of the
+# K1 = K2 = 1, {H}, Case 3's load steps (x1.2 at 400 s, x0.9 of the
 # original from 800 s), initial state lambda(0) = beta, chi(0) = 0,
 # P_M(0) = D - sum P(0), P_UG(0) = W^T P_M(0).
 # {limits}
@@ -72,20 +72,23 @@ def _edges(M, names):
 
 
 def case(name, title, description, events=(), *, limits=None, weights=None, printed="",
-         generator="problems/paper/generate.py", timing=TIMING[1]):
+         generator="problems/paper/generate.py", timing=TIMING[1], ug_pinned=("UG1",)):
     """The TOML text of one paper case.
 
     ``limits``: ``(p_min, p_max)`` for every DG [kW], or None for the paper's limit-free
     model.  ``weights``: lines of the ``[weights]`` table (default: the min-norm design).
     ``timing``: the header line saying which times the paper gives (:data:`TIMING`).
+    ``ug_pinned``: the UGs ℋ pins (the paper never gives ℋ; edopt's default pins UG 1).
     """
     sg = [f"SG{j + 1}" for j in range(8)]
     ug = [f"UG{k + 1}" for k in range(3)]
     lim_note = NO_LIMITS if limits is None else (
         f"Generator limits: edopt's p_min = {limits[0]:g}, p_max = {limits[1]:g} kW for every DG "
         "(NOT in the paper).")
+    H = ("H pins UG 1 only" if tuple(ug_pinned) == ("UG1",) else
+         "H pins " + ", ".join(ug_pinned) + (" (H = I)" if len(ug_pinned) == 3 else ""))
     out = [HEADER.format(title=title, generator=generator, printed=printed, limits=lim_note,
-                         timing=timing),
+                         timing=timing, H=H),
            "[problem]", f'name = "{name}"',
            f'description = "{description}"', "horizon = 1200.0  # [s]", "K1 = 1.0", "K2 = 1.0", ""]
     for k, u in enumerate(ug):
@@ -99,7 +102,7 @@ def case(name, title, description, events=(), *, limits=None, weights=None, prin
                 out += [f"p_min = {float(limits[0])!r}  # [kW]", f"p_max = {float(limits[1])!r}  # [kW]"]
             out += [f"load = {LOADS[i]}  # [kW]", ""]
     out += ["[vpp]", "# rows: subgrids SG1..SG8; columns: UG1..UG3 (eq. (W1))", f"W = {_mat(W1)}",
-            'pinned = ["SG1"]', 'ug_pinned = ["UG1"]', "",
+            'pinned = ["SG1"]', "ug_pinned = [" + ", ".join(f'"{u}"' for u in ug_pinned) + "]", "",
             "[communication]", "# [receiver, sender]: row i, column j of A with a_ij = 1",
             f"flexible_edges = {_edges(A, sg)}", f"ug_edges = {_edges(G, ug)}", "",
             "[weights]"] + (weights or ['objective = "min-norm"  # eq. (opti1), solved by eq. (Wm)']) + [""]
@@ -120,6 +123,8 @@ FASTEST_WEIGHTS = ['objective = "fastest"  # max rate K1·(−abscissa), selecti
 def cases(limits=None):
     """{stem: (title, events, extra keyword arguments of :func:`case`)} of every paper case."""
     fixed, redesign = 'weights = "fixed"', 'weights = "redesign"'
+    keep_omega = 'weights = "keep-omega"  # Omega kept, R redesigned for the new targets'
+    every_ug = {"ug_pinned": ("UG1", "UG2", "UG3")}  # H = I: every UG hears the VPP
     price = lambda rule: [["time = 400.0", "prices = [0.2, 0.4, 0.6]", rule],  # noqa: E731
                           ["time = 800.0", "prices = [0.1, 0.6, 0.8]", rule]]
     load = lambda rule: [["time = 400.0", "load_scale = 1.2  # every bus load x1.2", rule],  # noqa: E731
@@ -135,9 +140,21 @@ def cases(limits=None):
                            "printed": PRINTED.format(which="Omega and R of eq. (Wt1)")}),
         "case1-fastest": ("Case 1 with the fastest-convergence weights (objective fastest, NOT in "
                           "the paper)", [], {"weights": FASTEST_WEIGHTS}),
-        "case2": ("Case 2: tiered prices, Case 1's weights kept (as the paper states)", price(fixed), {}),
+        "case1-printed-pin-all": ("Case 1 run with the printed Omega and R of eq. (Wt1), every UG "
+                                  "pinned (H = I, NOT edopt's default)", [],
+                                  {"weights": PRINTED_WEIGHTS, **every_ug,
+                                   "printed": PRINTED.format(which="Omega and R of eq. (Wt1)")}),
+        "case2": ("Case 2: tiered prices, Case 1's Omega and R kept (edopt's first reading: the paper "
+                  "keeps Omega and says nothing of R)", price(fixed), {}),
+        "case2-redesign-R": ("Case 2: tiered prices, Case 1's Omega kept, R redesigned at each price "
+                             "change (edopt's second reading)", price(keep_omega), {}),
         "case2-redesign": ("Case 2 with the weights redesigned at each price change", price(redesign), {}),
-        "case3": ("Case 3: load switching, based on Case 1 (weights kept)", load(fixed), {}),
+        "case3": ("Case 3: load switching, based on Case 1 (edopt's first reading: Omega and R kept)",
+                  load(fixed), {}),
+        "case3-redesign-R": ("Case 3: load switching, based on Case 1 (edopt's second reading: Omega "
+                             "kept, R redesigned at each load change)", load(keep_omega), {}),
+        "case3-pin-all": ("Case 3: load switching, Omega and R kept (first reading), every UG pinned "
+                          "(H = I, NOT edopt's default)", load(fixed), dict(every_ug)),
         "case3-redesign": ("Case 3 with the weights redesigned at each load change", load(redesign), {}),
         "case4": ("Case 4: changing aggregation coefficients, weights redesigned by the Lemma",
                   w_events(redesign), {}),

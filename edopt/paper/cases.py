@@ -1,7 +1,5 @@
 """What the paper prints and claims, as data: its weight matrices (eqs. (Wt1), (Wt2),
-(Wt3)), its claim for each case quoted, what edopt ran for it, the report notes, and the
-errata found along the way (the rounding analysis of the printed matrices is computed by
-the verify stage, :mod:`edopt.verify.rounding`).
+(Wt3)), its claim for each case quoted, what edopt ran for it and the report notes.
 
 Keyed by the shipped problems' names (``[problem] name`` in problems/paper/*.toml and
 problems/limits/*.toml); :func:`paper_case` is the only lookup.  Reports render these; no
@@ -9,20 +7,12 @@ report code tests names.
 """
 from __future__ import annotations
 
-import math
-import re
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-__all__ = ["WT1", "WT2", "WT3", "R_WT1", "PaperCase", "ClaimPart",
-           "paper_case", "printed_omega", "printed_R", "perron_ratio", "errata",
-           "PRINTED_DECIMALS", "PAPER_FIGURE_PANELS", "BENCHMARKS", "benchmark_row",
-           "complexity_numbers"]
-
-#: The committed full benchmark run the complexity erratum quotes (``edopt bench --out``).
-BENCHMARKS = Path(__file__).resolve().parents[1] / "reports" / "benchmarks.md"
+__all__ = ["WT1", "WT2", "WT3", "R_WT1", "PaperCase", "ClaimPart", "paper_case", "printed_omega",
+           "printed_R", "perron_ratio", "PRINTED_DECIMALS", "PAPER_FIGURE_PANELS"]
 
 #: The paper prints its matrices to 4 decimals: a deviation up to half a unit of the last
 #: place (5e-5) is rounding.
@@ -159,6 +149,12 @@ _FIXED2 = ("With Case 1's Ω kept, λ_F's steady state solves (I + B − (𝒜�
 _FIXED3 = ("The MCs and P_M are right (the prices did not change, so Case 1's Ω still has the "
            "right Perron vector); R was designed for Case 1's UG targets Wᵀ P_M*, which the load "
            "step changes (every P_M,j grows by the same step, so Wᵀ P_M* changes direction).")
+_KEEP_OMEGA2 = ("With Case 1's Ω kept the MCs and P_M fail exactly as in `case2` (λ's steady "
+                "state involves only 𝒜, Ω, B and Wρ, not R); R is designed for this period's "
+                "Wᵀ P_M*, so the UG error left is what the wrong P_M carries into the UG "
+                "references.")
+_H_NOTE = ("The paper never gives ℋ (the UG pinning matrix of eq. (ci2)); the failure remains, "
+           "its size depends on ℋ (see the index's errata).")
 _PRINTED = ("The printed matrices are rounded to 4 decimals: each deviation below is set "
             "against the size that rounding can explain (|δω| <= 5e-5 on every edge); what "
             "exceeds it is structural.")
@@ -176,6 +172,15 @@ _CASES = {
         refuted_note="The printed R fixes the UG ratio 3 : 5 : 2, not Wᵀ P_M*: UG 1 (pinned) "
                      "follows its reference and UGs 2 and 3 follow it in that ratio, so the UGs "
                      "do not supply what the subgrids draw. That is not rounding."),
+    "paper-case1-printed-pin-all": PaperCase(
+        (WT1,), claim=_CLAIM1, figures=_FIG[1], printed=True,
+        ran="Case 1 run as printed (Ω and R of eq. (Wt1), explicit in the file) with every UG "
+            "pinned (ℋ = I) instead of edopt's default (ℋ pins UG 1 only, `case1-printed`). "
+            + _H_NOTE + " " + _PRINTED,
+        refuted_note="The printed R fixes the UG ratio 3 : 5 : 2, not Wᵀ P_M*; with every UG "
+                     "pinned each UG is also pulled towards its own reference Wᵀ_k P_M, so the "
+                     "UG error is smaller than with UG 1 pinned alone, but it does not vanish. "
+                     "That is not rounding."),
     "paper-case1-fastest": PaperCase(
         (WT1,), claim=_CLAIM1, figures=_FIG[1],
         ran="Not the paper's design: Case 1 with Ω and R by edopt's objective `fastest` (issue "
@@ -189,8 +194,16 @@ _CASES = {
         ran="Case 2: the tiered prices at 400 s and 800 s with Case 1's weights kept (event rule "
             "`fixed`; Ω of eq. (Wt1), R edopt's for Case 1's targets). The paper states that the "
             "weights between clusters (Ω) are those of Case 1 and says nothing of R: keeping R "
-            "as well is edopt's reading. The `case2-redesign` variant redesigns both at each "
-            "price change."),
+            "as well is edopt's first reading; the second (`case2-redesign-R`) keeps Ω and "
+            "redesigns R for each period's targets. The `case2-redesign` variant redesigns both "
+            "at each price change."),
+    "paper-case2-redesign-R": PaperCase(
+        (WT1, WT1, WT1), claim=_CLAIM2, figures=_FIG[2], refuted_note=_KEEP_OMEGA2,
+        ran="Case 2, edopt's second reading: the tiered prices at 400 s and 800 s with Case 1's Ω "
+            "of eq. (Wt1) kept, as the paper states (“the communication weights between clusters "
+            "are the same as in Case 1”), and R redesigned by the Lemma for each period's UG "
+            "targets Wᵀ P_M* (event rule `keep-omega`), since the paper says nothing of R. The "
+            "first reading, R kept as well, is `case2`."),
     "paper-case2-redesign": PaperCase(
         (WT1, None, None), claim=_CLAIM2, figures=_FIG[2],
         ran="Not the paper's setting: Case 2's prices with Ω and R redesigned by the Lemma at "
@@ -200,9 +213,21 @@ _CASES = {
         ran="Case 3 'based on Case 1': every bus load ×1.2 at 400 s and ×0.9 of the original "
             "from 800 s (the paper gives no sizes: edopt's choice), Case 1's Ω and R kept "
             "(rule `fixed`). The paper says only “based on Case 1”: keeping Ω and R is edopt's "
-            "reading. The failure below is on the UG allocation only, which R decides: with Case "
+            "first reading; the second (`case3-redesign-R`) keeps Ω and redesigns R. The "
+            "failure below is on the UG allocation only, which R decides: with Case "
             "1's Ω the MCs and P_M are right (`case3-redesign` redesigns both and passes). A load "
             "step reaches the estimator by edopt's local injection."),
+    "paper-case3-redesign-R": PaperCase(
+        (WT1, WT1, WT1), claim=_CLAIM3, figures=_FIG[3],
+        ran="Case 3, edopt's second reading of “based on Case 1”: the load steps of `case3` with "
+            "Case 1's Ω kept and R redesigned by the Lemma for each step's UG targets Wᵀ P_M* "
+            "(event rule `keep-omega`). The prices do not change, so the kept Ω is the one a "
+            "redesign gives: whether Case 3 passes depends on R alone (the first reading, R kept "
+            "as well, is `case3`)."),
+    "paper-case3-pin-all": PaperCase(
+        (WT1, WT1, WT1), claim=_CLAIM3, figures=_FIG[3], refuted_note=_FIXED3,
+        ran="Case 3, edopt's first reading (Case 1's Ω and R kept, rule `fixed`), with every UG "
+            "pinned (ℋ = I) instead of edopt's default (ℋ pins UG 1 only, `case3`). " + _H_NOTE),
     "paper-case3-redesign": PaperCase(
         (WT1, None, None), claim=_CLAIM3, figures=_FIG[3],
         ran="Not the paper's setting: Case 3's load steps with Ω and R redesigned at each step "
@@ -261,186 +286,3 @@ def perron_ratio(R, G) -> np.ndarray:
     ev, V = np.linalg.eig(np.asarray(G, float) * np.asarray(R, float))
     x = np.abs(V[:, int(np.argmax(ev.real))].real)
     return 10 * x / x.sum()
-
-
-# -------------------------------------------------------------------- errata
-def errata(verifications: dict, check_text=None, benchmarks=None) -> list[tuple[str, str]]:
-    """The paper's typos and proof gaps, each with its evidence: ``[(title, text)]``.
-
-    ``verifications`` maps problem names to the :class:`~edopt.verify.Verification` of
-    the shipped problems in the index; the numbers come from them (an item whose evidence
-    is not among them is given without its number).  Empty unless ``paper-case1`` is there
-    (the index of the paper's cases).  ``check_text(check)`` writes a check's value with
-    its unit (the report's precision rule; default: 2 significant digits and the unit).
-    The measured times of the complexity item are read from ``benchmarks`` (default
-    :data:`BENCHMARKS`, the committed run; see :func:`complexity_numbers`).
-    """
-    if "paper-case1" not in verifications:
-        return []
-    v1 = verifications["paper-case1"]
-    vf11 = max((s.check("VF11") for s in v1.segments), key=lambda c: c.value)
-    drift = check_text(vf11) if check_text else f"{vf11.value:.1e} kW"
-    s1 = v1.plan.segments[0]
-    c1 = s1.cert_omega
-    out = []
-    v4 = verifications.get("paper-case4")
-    wt2 = ""
-    if v4 is not None:
-        seg = v4.plan.segments[1]
-        W2rho = np.asarray(seg.target_prices)
-        dev = np.abs(seg.omega.weights.toarray() - WT2)
-        i, j = np.unravel_index(int(np.argmax(dev)), dev.shape)
-        names = v4.problem.subgrid_names
-        wt2 = (f" The period's own target is W₂ρ = [{', '.join(f'{x:.4g}' for x in W2rho)}], "
-               "exactly the vector the paper prints.")
-        wt2_dev = (f"edopt's Lemma design for W₂ρ differs from the printed Ω of eq. (Wt2) by up "
-                   f"to {dev.max():.2e} ({names[i]} ← {names[j]}: {seg.omega.weights.toarray()[i, j]:.5f} "
-                   f"vs the printed {WT2[i, j]:.4f}), more than the 5e-5 its 4 decimals allow")
-        v4p = verifications.get("paper-case4-printed")
-        if v4p is not None and v4p.rounding is not None:
-            sp_ = v4p.plan.segments[1]
-            b = v4p.rounding[1]
-            wt2_dev += (f"; run as printed, its certificate residual against W₂ρ is "
-                        f"{sp_.cert_omega.residual:.2e}, above the {b.omega_residual:.2e} that "
-                        "rounding can explain")
-        out.append(("Eq. (Wt2) is not the Lemma's Ω for W₂ρ", wt2_dev + ". The single-in-edge "
-                    "rows fix ρ(𝒜)·v_i/v_j, and the ρ(𝒜) each printed entry implies spreads "
-                    "beyond rounding: most likely the paper designed it for a target differing "
-                    "from its printed W₂ρ in the 4th significant digit."))
-    out.append(("Case 4's second period labelled “0 < t ≤ 400 s”",
-                "Section V, Case 4 gives Wρ = [0.23, 0.2, 0.55, 0.57, 0.42, 0.47, 0.38, 0.39] "
-                "“(0 < t ≤ 400 s)”, the label of the first period; it is the second period's "
-                "(400 s ≤ t < 800 s) price vector." + wt2 + " (The first period is also written "
-                "“0 < t ≤ 400 s” there and “0 ≤ t < 400 s” everywhere else.)"))
-    out.append(("Wrong figure references in Case 3",
-                "Case 3 says the power deficit is “well estimated as shown in Fig. 12(b)”, "
-                "“allocated to all UGs … as shown in Fig. 12(c)” and balanced “as shown in "
-                "Fig. 12(d)” (\\ref{demandMC}); Fig. 12's caption is “Evolution of MC and output "
-                "power of each DG under load switching” (panels (a), (b) only). These are Fig. 13 "
-                "(\\ref{demandUG}) (b), (c), (d). (The paper's simulation figures are Figs. 8–15 by "
-                "their captions' order: 8–9 Case 1, 10–11 Case 2, 12–13 Case 3, 14–15 Case 4.)"))
-    out.append(("“eigenvalue” for “eigenvector” in the Lemma",
-                "Lemma 5 (\\ref{lemwt}) states “v₁′ is the leading eigenvalue of 𝒜∘Ω associated with ρ(𝒜)”, "
-                "and its proof repeats it; v₁′ is a vector (the definition just before the Lemma "
-                "names the leading eigenvalue and eigenvector separately): it must read "
-                "“leading eigenvector”."))
-    out.append(("The estimator's theorem needs balanced intra-cluster digraphs",
-                "The proof of Theorem 3 (\\ref{TH21}) uses 𝒬ᵀ L χ = 0, i.e. 1ᵀ L_j = 0 for every "
-                "cluster: each intra-cluster digraph must be balanced (in-degree = out-degree). "
-                "Assumption 1 asks only “directed and connected”. Without balance the invariant "
-                "𝒬ᵀ(χ − ΔP) + P_M drifts and P_M converges to a wrong value, so that subgrid does "
-                "not balance (edopt's `validate` reports it and `simulate` warns). The paper's "
-                "complete digraph on 4 agents is balanced, so its cases are unaffected: VF11 "
-                f"(the invariant's drift) is {drift} "
-                "in Case 1."))
-    out.append(("The Remark on when (sle) is determined",
-                "The Remark after Lemma 5 says (sle) is determined iff v₁′ has distinct entries. "
-                "Each unknown ω_ij appears in row i only, so (sle) is determined iff every row has "
-                f"exactly one in-edge (|E| = m), whatever v₁′ is: the paper's 𝒜 gives "
-                f"{c1.unknowns} unknowns for {c1.equations} equations (rank {c1.rank}), "
-                "underdetermined, and the Remark's test on Wρ (which has repeated entries) "
-                "happens to agree here only by coincidence of the two criteria."))
-    ratio = perron_ratio(R_WT1, v1.problem.G.toarray())
-    u = np.asarray(s1.ug_target, float)
-    out.append(("The printed R cannot come from the paper's own data",
-                f"On the ring G the printed R of eq. (Wt1) makes (G∘R)'s Perron vector "
-                f"{' : '.join(f'{x:.4g}' for x in ratio)} = W's last row (SG8: 0.3, 0.5, 0.2), "
-                "with ρ(G∘R) = (0.6·2.5·0.6667)^(1/3) = 1.0000167 (the rounded 0.6667); the Lemma "
-                "needs the UG targets Wᵀ P_M*, here "
-                f"[{', '.join(f'{x:.1f}' for x in u)}] kW (ratio "
-                f"{' : '.join(f'{x:.3g}' for x in 10 * u / u.sum())}). Run as printed "
-                "(`case1-printed`) the UG outputs miss the optimum by "
-                + (f"{verifications['paper-case1-printed'].segments[0].check('VF06').value:.4g} kW"
-                   if "paper-case1-printed" in verifications else "hundreds of kW") + "."))
-    v2 = verifications.get("paper-case2")
-    if v2 is not None:
-        c = max((s.check("VF14") for s in v2.segments), key=lambda c: c.value)
-        out.append(("Containment (Table I) is not a property of the scheme",
-                    "Table I credits the scheme with “containment control” and the Conclusion says "
-                    "each subgrid's price is a convex combination of the UG prices. W_jρ is one by "
-                    "construction, so the optimum satisfies it; the scheme does only when Ω's "
-                    "Perron vector is this segment's Wρ. In Case 2 as the paper states it "
-                    f"(weights kept) VF14 = {c.value:.3g} $/kWh ({c.where}): an MC outside "
-                    "every convex combination of the prices."))
-    out.append(("Section IV's complexity bounds hold, far from tight",
-                _complexity_text(benchmarks, (c1.equations, c1.unknowns))))
-    out.append(("Smaller slips",
-                "Problem 2 mixes its indices (w_ik P_M,j and Σ_i w_ik P_M,j for w_jk P_M,j and "
-                "Σ_j w_jk P_M,j); Theorem 2's proof concludes “(𝒜 − B) is Hurwitz” for (A − B) "
-                "and calls F “positive” for “a nonsingular M-matrix”."))
-    return out
-
-
-# ------------------------------------------------------- committed benchmarks
-def benchmark_row(text: str, group: str, size: int, method: str) -> tuple[float, str]:
-    """``(time [s], notes)`` of one row of a ``edopt bench`` Markdown table.
-
-    Raises
-    ------
-    KeyError
-        No row has this group, size and method (the message names all three).
-    """
-    for line in text.splitlines():
-        cells = line.strip().strip("|").split("|")
-        if len(cells) < 7:
-            continue
-        g, n, m, t = (c.strip() for c in cells[:4])
-        if (g, n, m) == (group, str(size), method):
-            return float(t), "|".join(cells[6:]).strip()
-    raise KeyError(f"benchmarks: no row ({group!r}, size {size}, {method!r})")
-
-
-def complexity_numbers(path=None) -> dict[str, float]:
-    """The numbers the complexity erratum quotes, read from a benchmark report.
-
-    ``path``: an ``edopt bench --out`` Markdown file (default :data:`BENCHMARKS`).  Keys:
-    ``pinv_500``, ``pinv_1000`` [s], ``peak_500``, ``peak_1000`` [MiB] (the paper's
-    route, eq. (Wm)), ``exponent`` (log₂ of their time ratio), ``closed_500``,
-    ``closed_1000`` [s] (the row closed form), ``cert_1e6`` [s] and ``edges_1e6`` (the
-    design with its certificate at m = 10⁶), ``krylov_90003`` [s] (exact propagation of
-    90 003 states over the horizon).  Raises :class:`FileNotFoundError` without the file
-    and :class:`KeyError` naming a missing row.
-    """
-    text = Path(path or BENCHMARKS).read_text()
-    w = "weights: min-norm Ω"
-    row = lambda g, n, m: benchmark_row(text, g, n, m)  # noqa: E731
-    out = {}
-    for n in (500, 1000):
-        out[f"pinv_{n}"], notes = row(w, n, "paper pinv (eq. Wm, dense)")
-        out[f"peak_{n}"] = float(re.search(r"peak ([0-9.]+) MiB", notes).group(1))
-        out[f"closed_{n}"] = row(w, n, "edopt closed form (sparse)")[0]
-    out["exponent"] = math.log2(out["pinv_1000"] / out["pinv_500"])
-    out["cert_1e6"] = row("weights: min-norm design + certificate", 1000000, "edopt")[0]
-    notes = row("weights: ρ(𝒜) (power iteration, CW bracket)", 1000000, "edopt")[1]
-    out["edges_1e6"] = int(re.search(r"\|E\| = ([0-9]+)", notes).group(1))
-    out["krylov_90003"] = row("simulation over the horizon", 90003,
-                              "edopt exact propagation (krylov)")[0]
-    return out
-
-
-def _complexity_text(path, shape) -> str:
-    """Erratum: Section IV's O(n_m²), O(m³) and O(n_m³) are upper bounds; measured.
-
-    ``shape``: M̂'s (rows, columns) = (m, |E|) for the paper's 𝒜 (from its certificate).
-    """
-    head = ("Section IV puts building (sle) at O(n_m²), solving it by eq. (Wm) at O(m³) and the "
-            "dynamics at O(n_m³). These are upper bounds, and nothing measured contradicts them; "
-            "they are far from tight. M̂ (M = v₁′ᵀ ⊗ I_m with the columns of the non-edges "
-            "deleted) is m × |E|, {} × {} for the paper's 𝒜.".format(*shape))
-    try:
-        b = complexity_numbers(path)
-    except FileNotFoundError:
-        return head + " (The measured times are in reports/benchmarks.md, not found here.)"
-    m = 1000
-    return head + (
-        f" Built literally (edopt.design.lemma), the route first forms the dense Kronecker M, "
-        f"m × m² (8m³ bytes: {8 * m ** 3 / 2 ** 20:.0f} MiB at m = {m}), then deletes columns; "
-        f"with the pseudo-inverse of M̂ it is measured (reports/benchmarks.md, committed full run) "
-        f"at {b['pinv_500']:.3g} s and {b['peak_500']:.0f} MiB peak for m = 500, {b['pinv_1000']:.3g} s "
-        f"and {b['peak_1000']:.0f} MiB for m = 1000 (×{b['pinv_1000'] / b['pinv_500']:.3g} for ×2: "
-        f"a growth exponent of {b['exponent']:.2g}, consistent with the paper's O(m³) at these "
-        "sizes). (sle) separates by rows, so the same minimum-norm Ω is a closed form in "
-        f"O(|E|): {b['closed_500'] * 1e3:.3g} ms at m = 500, {b['closed_1000'] * 1e3:.3g} ms at "
-        f"m = 1000, {b['cert_1e6']:.3g} s with its certificate at m = 10⁶ ({b['edges_1e6']} "
-        "edges). A step of the linear loop costs O(nnz), within the O(n_m³) bound: edopt's exact "
-        f"(Krylov) propagation takes 90 003 states over 1200 s in {b['krylov_90003']:.3g} s.")
