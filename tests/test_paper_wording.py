@@ -105,18 +105,20 @@ def test_case4_printed_mc_error_is_within_its_rounding_bound():
 def test_sensitivity_finding_quotes_the_committed_sweep():
     rep = (ROOT / "reports" / "sensitivity" / "report.md").read_text()
     finding = CLAIMS.split("Not a claim of the paper but edopt's finding")[1].split("\n\n")[0]
+    finding = " ".join(finding.split())  # the README wraps its lines anywhere
     assert '"failures do not depend' not in CLAIMS  # not listed as a claim of the paper
+    n = int(re.search(r"^\| case2 \| failed \| [^|]+\| (\d+) \|", rep, re.M).group(1))
     for case in ("case2", "case3"):
-        assert re.search(rf"^\| {case} \| failed \| [^|]+\| 33 \| 0 \| 33 \|", rep, re.M)
-    assert "0/33 pass" in finding
+        assert re.search(rf"^\| {case} \| failed \| [^|]+\| {n} \| 0 \| {n} \|", rep, re.M)
+    assert f"0/{n} pass" in finding and f"{n} scenarios per case" in finding
     pinned = re.search(r"^\| case2 \| VF01 median \| ([0-9.]+) \(0/\d+ pass\) \| ([0-9.]+) \(0/\d+ pass\) "
                        r"\| ([0-9.]+) \(0/\d+ pass\) \|", rep.split("## Axis `pinned`")[1], re.M)
-    assert f"medians {pinned[1]} / {pinned[2]} / {pinned[3]} $/kWh for SG1 /\nSG1+SG5 / SG5" in finding
+    assert f"medians {pinned[1]} / {pinned[2]} / {pinned[3]} $/kWh for SG1 / SG1+SG5 / SG5" in finding
     spread = rep.split("## How far the errors move")[1]
-    for case, text in (("case2", "192–911 kW"), ("case3", "86.5–652 kW")):
-        lo, hi = re.search(rf"^\| {case} \| VF06 \[kW\] \| [^|]+\| ([0-9.]+) \| [^|]+\| ([0-9.]+) \|",
+    for case in ("case2", "case3"):
+        lo, hi = re.search(rf"^\| {case} \| VF06 \[kW\] \| [^|]+\| ([0-9.e+]+) \| [^|]+\| ([0-9.e+]+) \|",
                            spread, re.M).groups()
-        assert text == f"{lo}–{hi} kW" and text in finding
+        assert f"{lo}–{hi} kW" in finding, case
     pm = json.loads((ROOT / "reports" / "limits" / "case2-limited" / "verification.json").read_text())
     vf03 = next(c["value"] for c in pm["segments"][1]["checks"] if c["code"] == "VF03")
     assert f"{vf03:.3g} kW with 0–120 kW limits" in finding
