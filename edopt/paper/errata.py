@@ -43,14 +43,14 @@ def _failed(ver) -> list[str]:
     return sorted({c.code for sv in ver.segments for c in sv.checks if not c.passed and not c.ignored})
 
 
-def _worst(ver, code: str = "VF06"):
-    """The check ``code`` of the segment where its value is largest."""
-    return max((sv.check(code) for sv in ver.segments), key=lambda c: c.value)
+def _worst(ver, vf: str):
+    """The check ``vf`` (a VF code) of the segment where its value is largest."""
+    return max((sv.check(vf) for sv in ver.segments), key=lambda c: c.value)
 
 
 def _worst_ug(ver) -> float:
     """The largest UG output error to the optimum (VF06) over the segments [kW]."""
-    return _worst(ver).value
+    return _worst(ver, "VF06").value
 
 
 def readings(verifications: dict, check_text=None) -> list[list[str]]:
@@ -65,7 +65,7 @@ def readings(verifications: dict, check_text=None) -> list[list[str]]:
         if v is not None:
             rows.append([case, reading, f"`{name.removeprefix('paper-')}`",
                          "PASSED" if v.passed else "**FAILED**", ", ".join(_failed(v)) or "-",
-                         text(_worst(v, "VF01")), text(_worst(v))])
+                         text(_worst(v, "VF01")), text(_worst(v, "VF06"))])
     return rows
 
 
