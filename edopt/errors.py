@@ -75,6 +75,18 @@ ISSUE_CODES: dict[str, str] = {
     "link.not_down": "link_up of a link that is not down",
     "link.both": "an event that takes a link down and brings it up at once",
     "time.range": "a time outside [0, horizon]",
+    # plug and play: subgrid_leave / subgrid_join events (edopt.model.plug)
+    "plug.form": "a subgrid_leave/subgrid_join that is not a name, a table or a list of them",
+    "plug.unknown": "a subgrid_leave/subgrid_join naming an unknown subgrid",
+    "plug.not_active": "a subgrid_leave of a subgrid that is not in the scheme",
+    "plug.already_active": "a subgrid_join of a subgrid that is already in the scheme",
+    "plug.both": "a subgrid that leaves and joins at one event",
+    "plug.empty": "no subgrid left in the scheme",
+    "plug.no_pinned": "a leave that removes the only pinned subgrid (B = 0)",
+    "plug.disconnected": "a leave or join after which 𝒜 among the subgrids in the scheme is "
+                         "not strongly connected",
+    "plug.join": "a subgrid_join table without its W row, its links or its DGs",
+    "plug.handover": "an unknown hand-over rule",
     # the [weights] table and explicit matrices
     "weights.objective": "an unknown design objective",
     "weights.f": "an lp cost vector missing or of the wrong size",

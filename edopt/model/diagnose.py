@@ -121,6 +121,9 @@ def diagnose_links(p, seg: Segment) -> list[Diagnostic]:
             (G, p.ug_names, "ug_edges", "G", "UG")):
         if adj is (p.A if sym == "𝒜" else p.G):
             continue
+        if sym == "𝒜" and seg.partial:  # among the subgrids in the scheme (edopt.model.plug)
+            idx = np.flatnonzero(seg.active)
+            adj, names = adj[idx][:, idx].tocsr(), [names[j] for j in idx]
         orphan = np.flatnonzero(np.diff(adj.indptr) == 0)
         found = []  # Issue records; their field is the graph in force
         if len(orphan):
@@ -150,7 +153,7 @@ def diagnose_omega(p, seg: Segment, where: str, when: str) -> list[Diagnostic]:
         return [Diagnostic("error", where + "subgrid", f"Ω: the Lemma needs at least 2 "
                            f"subgrids (one agent has ρ(𝒜) = 0); {fix}", "design.size")]
     v = seg.target_prices
-    bad = np.flatnonzero(~(v > 0))
+    bad = np.flatnonzero(~(v > 0) & (True if seg.active is None else seg.active))  # in the scheme
     if not len(bad):
         return []
     j = int(bad[0])

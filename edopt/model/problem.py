@@ -109,6 +109,7 @@ class Problem:
     pm_max: np.ndarray | None = None
     ug_min: np.ndarray | None = None  # (μ,) limits on each UG's output P_UG,k [kW]
     ug_max: np.ndarray | None = None
+    absent: np.ndarray | None = None  # (m,) bool: subgrids out of the scheme until a join
 
     def __post_init__(self):
         for f_, dt in (("dg_subgrid", np.int64), ("alpha", float), ("beta", float),
@@ -125,6 +126,8 @@ class Problem:
         for f_ in ("intra_edges", "flex_edges", "ug_edges"):
             edges = np.asarray(getattr(self, f_), np.int64).reshape(-1, 2)
             object.__setattr__(self, f_, readonly(edges, np.int64))
+        if self.absent is not None:
+            object.__setattr__(self, "absent", readonly(self.absent, bool))
         issues = self.check()
         if issues:
             raise ProblemError(issues)
@@ -293,7 +296,8 @@ class Problem:
         if P_M is None:
             P_M = self.subgrid_sum(self.load - self.output(lam))
         P_M = np.asarray(P_M, float)
-        P_UG = self.W.T @ P_M if P_UG is None else np.asarray(P_UG, float)
+        W0 = self.W if self.absent is None else self.W * ~self.absent[:, None]
+        P_UG = W0.T @ P_M if P_UG is None else np.asarray(P_UG, float)
         return InitialState(readonly(lam), readonly(chi), readonly(P_M), readonly(P_UG))
 
     @property

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from .plugread import join_blocks, join_extras, plug_names
 from .problem import Problem, WeightSpec
 from .rules import duplicate_names
 from .schema import NUM, TOPOLOGIES, Issues, numbers, table
@@ -74,12 +75,23 @@ def parse_problem(raw: dict[str, Any], source: str | None = None) -> Problem:
     top = table(raw, "", "", issues)
     prob = table(top["problem"] or {}, "problem", "problem", issues)
     ug = _parse_utility_grids(top["utility_grid"] or [], issues)
-    sg = _parse_subgrids(top["subgrid"] or [], issues)
+    file_subgrids = list(top["subgrid"] or [])
+    joins = join_blocks(top["event"] or [], issues)
+    sg = _parse_subgrids(file_subgrids + [b for b, _ in joins], issues)
     m, mu = len(sg.names), len(ug.names)
-    vpp = _parse_vpp(top["vpp"] or {}, sg.index, ug.index, m, mu, issues)
+    vpp = _parse_vpp(top["vpp"] or {}, sg.index, ug.index, len(file_subgrids), mu, issues)
     flex_edges, ug_edges = _parse_communication(top["communication"] or {}, sg.index,
                                                 ug.index, issues)
-    spec = _parse_weights(top["weights"], m, mu, len(flex_edges), issues)
+    absent = None
+    n_file_edges = len(flex_edges)
+    if joins:
+        W_add, pin_add, links = join_extras(joins, sg.index, mu, issues)
+        if vpp["W"] is not None:
+            vpp["W"] = np.vstack([vpp["W"], W_add])
+        vpp["pinned"] = vpp["pinned"] | pin_add
+        flex_edges = np.vstack([flex_edges.reshape(-1, 2), links]).astype(np.int64)
+        absent = np.arange(m) >= len(file_subgrids)
+    spec = _parse_weights(top["weights"], m, mu, n_file_edges, issues)
     load = np.array(sg.cols["load"], float)
     events = _parse_events(top["event"] or [], load, sg.dg_index, m, mu, issues,
                            sg.index, ug.index)
@@ -100,7 +112,8 @@ def parse_problem(raw: dict[str, Any], source: str | None = None) -> Problem:
             pinned=vpp["pinned"], ug_edges=ug_edges, ug_pinned=vpp["ug_pinned"],
             K1=float(prob["K1"]), K2=float(prob["K2"]), horizon=float(prob["horizon"]),
             weights=spec, events=tuple(events), pm_min=np.array(sg.pm_min, float),
-            pm_max=np.array(sg.pm_max, float), ug_min=ug.p_min, ug_max=ug.p_max)
+            pm_max=np.array(sg.pm_max, float), ug_min=ug.p_min, ug_max=ug.p_max,
+            absent=absent)
     except ProblemError as exc:
         raise ProblemError(exc.records, source) from None
     return _parse_initial(problem, init, issues, source)
@@ -295,7 +308,10 @@ def _parse_events(raw: list, load: np.ndarray, dg_index, m, mu, issues: Issues,
             omega=arr("omega", (m, m)), R=arr("R", (mu, mu)),
             link_down=_parse_links(e["link_down"], f"{where}.link_down", sg_index, ug_index,
                                    issues),
-            link_up=_parse_links(e["link_up"], f"{where}.link_up", sg_index, ug_index, issues)))
+            link_up=_parse_links(e["link_up"], f"{where}.link_up", sg_index, ug_index, issues),
+            leave=plug_names(e["subgrid_leave"], f"{where}.subgrid_leave", sg_index, issues),
+            join=plug_names(e["subgrid_join"], f"{where}.subgrid_join", sg_index, issues),
+            handover=e["handover"] if isinstance(e["handover"], str) else "conserve"))
     return events
 
 

@@ -13,6 +13,7 @@ import numpy as np
 from scipy.sparse.csgraph import connected_components
 
 from .graphs import adjacency, cut_off, listed, strong_connectivity
+from .plug import check_membership
 from .timeline import LINK_GRAPHS, WEIGHT_RULES
 from ..errors import Issue
 
@@ -451,7 +452,8 @@ def check_magnitudes(p) -> list[Issue]:
 #: The rules in the order they run; the rules after :func:`check_shapes` run only when
 #: every array has its expected shape (they index the arrays by the names).
 RULES = (check_names, check_shapes, check_dgs, check_subgrids, check_utility_grids,
-         check_vpp, check_graphs, check_gains, check_magnitudes, check_events, check_weights)
+         check_vpp, check_graphs, check_gains, check_magnitudes, check_events, check_weights,
+         check_membership)
 
 
 def check(p) -> list[Issue]:

@@ -65,8 +65,15 @@ SCHEMA: dict[str, dict[str, Key]] = {
               "W": Key("list", False, None), "load_scale": Key("num", False, None),
               "loads": Key("table", False, None), "weights": Key("str", True, None),
               "omega": Key("list", False, None), "R": Key("list", False, None),
-              "link_down": Key("any", False, None), "link_up": Key("any", False, None)},
+              "link_down": Key("any", False, None), "link_up": Key("any", False, None),
+              "subgrid_leave": Key("any", False, None), "subgrid_join": Key("any", False, None),
+              "handover": Key("str", False, "conserve")},
 }
+#: A ``subgrid_join`` table: a ``[[subgrid]]`` block plus its row of W, whether the VPP
+#: pins it, and its links of 𝒜 (``links``: the block's own ``edges`` already means its
+#: intra-cluster digraph).
+SCHEMA["subgrid_join"] = {**SCHEMA["subgrid"], "W": Key("list", True, None),
+                          "pinned": Key("any", False, False), "links": Key("list", True, None)}
 #: The named intra-cluster topologies (``subgrid.topology``).
 TOPOLOGIES = ("complete", "ring", "star")
 # which infinite value each numeric kind admits (TOML writes them inf and -inf)

@@ -19,13 +19,18 @@ from ..errors import Issue, ProblemError
 
 __all__ = ["Event", "Segment", "WEIGHT_RULES", "LINK_GRAPHS", "readonly", "segments",
            "edges_in_force", "segment_adjacencies", "adjacency_in_force", "segment_at",
-           "ug_target"]
+           "ug_target", "HANDOVER_RULES", "present_at_start"]
 
 #: How communication weights follow an event.
 WEIGHT_RULES = ("fixed", "redesign", "explicit", "renormalize", "local")
 #: The two graphs a link event may name: 𝒜 (``flexible_edges``, subgrid names) and G
 #: (``ug_edges``, UG names).
 LINK_GRAPHS = ("flexible", "ug")
+#: How the estimator's states follow a subgrid joining (``[[event]] handover``; see
+#: :mod:`edopt.design.plug`): ``conserve`` sets the joiner's P_M,j so that its term of the
+#: invariant 𝒬ᵀ(χ − ΔP) + P_M is 0 (Theorem TH21's condition); ``naive`` restarts its
+#: estimator from zero (P_M,j = 0, χ = 0), no correction.
+HANDOVER_RULES = ("conserve", "naive")
 
 
 def readonly(a, dtype=float) -> np.ndarray:
@@ -63,6 +68,9 @@ class Event:
     R: np.ndarray | None = None
     link_down: tuple[tuple[str, int, int], ...] = ()
     link_up: tuple[tuple[str, int, int], ...] = ()
+    leave: tuple[int, ...] = ()  # subgrid indices leaving at ``time`` (plug and play)
+    join: tuple[int, ...] = ()  # subgrid indices joining at ``time``
+    handover: str = "conserve"  # one of HANDOVER_RULES
 
 
 @dataclass(frozen=True)
@@ -73,6 +81,13 @@ class Segment:
     pairs: the file's 𝒜 and G without the links that are down); None means the file's
     graphs.  :meth:`Problem.adjacency` gives the adjacencies in force.  ``link_down`` and
     ``link_up`` are the link changes at the segment's start (the event's triples).
+
+    Plug and play (fixed maximal size, inactive subgrids masked): ``active`` (m,) bool is
+    the set of subgrids in the scheme (None: all).  An inactive subgrid's row of ``W`` and
+    its DGs' ``loads`` are 0 in force, every link of 𝒜 that touches it is out of
+    ``flex_edges``, and its states are frozen by the execution models.  ``joined`` and
+    ``left`` are the subgrids that joined or left at the segment's start, ``handover`` the
+    event's hand-over rule.
     """
 
     index: int
@@ -88,6 +103,20 @@ class Segment:
     ug_edges: np.ndarray | None = field(default=None, repr=False)
     link_down: tuple[tuple[str, int, int], ...] = ()
     link_up: tuple[tuple[str, int, int], ...] = ()
+    active: np.ndarray | None = field(default=None, repr=False)
+    joined: tuple[int, ...] = ()
+    left: tuple[int, ...] = ()
+    handover: str = "conserve"
+
+    @property
+    def membership_changed(self) -> bool:
+        """Whether a subgrid joined or left at this segment's start."""
+        return bool(self.joined or self.left)
+
+    @property
+    def partial(self) -> bool:
+        """Whether some subgrid is out of the scheme in this segment."""
+        return self.active is not None
 
     @property
     def links_changed(self) -> bool:
@@ -98,12 +127,29 @@ class Segment:
     def graph_in_force_differs(self) -> bool:
         """Whether some link is down (or was down earlier): the graphs in force are not the
         file's, so a ``redesign`` here must design on them."""
-        return self.flex_edges is not None or self.ug_edges is not None
+        return self.flex_edges is not None or self.ug_edges is not None or self.partial
 
     @property
     def target_prices(self) -> np.ndarray:
         """The subgrids' blended prices W ρ [$/kWh] (eq. (MCc))."""
         return self.W @ self.prices
+
+
+def present_at_start(p) -> np.ndarray:
+    """(m,) bool: the subgrids in the scheme at t = 0 (those not absent until a join)."""
+    absent = getattr(p, "absent", None)
+    return np.ones(p.m, bool) if absent is None else ~np.asarray(absent, bool)
+
+
+def _masked(p, active, loads, W, A):
+    """The data in force with the inactive subgrids masked: (loads, W, flex_edges, active)."""
+    if active.all():
+        return loads, W, A, None
+    dg_on = active[p.dg_subgrid]
+    edges = p.flex_edges if A is None else A
+    keep = active[edges[:, 0]] & active[edges[:, 1]] if len(edges) else np.zeros(0, bool)
+    return (readonly(np.where(dg_on, loads, 0.0)), readonly(W * active[:, None]),
+            readonly(np.asarray(edges)[keep], np.int64), readonly(active, bool))
 
 
 def segments(p) -> tuple[Segment, ...]:
@@ -116,8 +162,16 @@ def segments(p) -> tuple[Segment, ...]:
     down: dict[str, set] = {"flexible": set(), "ug": set()}
     ld: tuple = ()
     lu: tuple = ()
+    active = present_at_start(p)
+    jn: tuple = ()
+    lv: tuple = ()
+    ho = "conserve"
+
+    def seg(k, t1):
+        ls, Ws, As, act = _masked(p, active, loads, W, A)
+        return Segment(k, t0, t1, prices, ls, Ws, rule, omega, R, As, G, ld, lu, act, jn, lv, ho)
     for k, ev in enumerate(p.events):
-        segs.append(Segment(k, t0, ev.time, prices, loads, W, rule, omega, R, A, G, ld, lu))
+        segs.append(seg(k, ev.time))
         prices = prices if ev.prices is None else readonly(ev.prices)
         loads = loads if ev.loads is None else readonly(ev.loads)
         W = W if ev.W is None else readonly(ev.W)
@@ -132,9 +186,12 @@ def segments(p) -> tuple[Segment, ...]:
             A = edges_in_force(p.flex_edges, down["flexible"])
         if any(t[0] == "ug" for t in ld + lu):
             G = edges_in_force(p.ug_edges, down["ug"])
+        jn, lv, ho = tuple(ev.join), tuple(ev.leave), ev.handover
+        active = active.copy()
+        active[list(lv)] = False
+        active[list(jn)] = True
         t0 = ev.time
-    segs.append(Segment(len(p.events), t0, p.horizon, prices, loads, W, rule, omega, R, A, G,
-                        ld, lu))
+    segs.append(seg(len(p.events), p.horizon))
     return tuple(segs)
 
 
