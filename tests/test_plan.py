@@ -67,6 +67,7 @@ def test_nothing_downstream_resolves_or_redesigns(monkeypatch):
     import edopt.optimum.solve as c
     import edopt.design.events as events_mod
     import edopt.design.plan as plan_mod
+    import edopt.design.plug as plug_mod
     import edopt.design.weights as w
 
     p = load_problem(PAPER / "case4.toml")
@@ -77,7 +78,8 @@ def test_nothing_downstream_resolves_or_redesigns(monkeypatch):
     for mod, names in ((c, ("solve_centralized",)), (a, ("analytic_optimum",)),
                        (w, ("design_weights", "design_graph", "certify")),
                        (events_mod, ("design_weights", "design_graph", "given_design", "certify")),
-                       (plan_mod, ("solve_centralized", "certify", "analytic_optimum"))):
+                       (plan_mod, ("certify",)),
+                       (plug_mod, ("solve_centralized", "certify", "analytic_optimum", "design_weights"))):
         for nm in names:
             monkeypatch.setattr(mod, nm, boom)
     tr = simulate(p, pl)

@@ -60,6 +60,7 @@ from ..model.problem import Problem
 from ..model.timeline import WEIGHT_RULES, Segment
 from .certificate import certify
 from .objectives import check_registry
+from .plug import design_partial
 from .rows import edges_of, waterfill
 from .spectra import spectral_radius
 from .weights import GraphDesign, design_graph, design_weights, file_order_to_csr, given_design
@@ -139,6 +140,11 @@ class RuleResult:
 # ------------------------------------------------------------------ the first segment
 def initial(ctx: RuleContext) -> RuleResult:
     """The first segment: the weights given in the file, or designed by the objective."""
+    if ctx.segment.partial:  # a subgrid absent until it joins: design on those in the scheme
+        om, R = design_partial(ctx.problem, ctx.segment, objective=ctx.objective,
+                               eig_check=ctx.eig_check, ug_target=ctx.ug_target)
+        why = f"the initial weights ({ctx.objective}) on the subgrids in the scheme"
+        return RuleResult(om, R, (Decision("omega", "designed", why), Decision("R", "designed", why)))
     d = design_weights(ctx.problem, t=0.0, objective=ctx.objective, eig_check=ctx.eig_check,
                        ug_target=ctx.ug_target)
     decisions = tuple(Decision(g, "given" if gd.method == "given" else "designed",
@@ -232,7 +238,7 @@ def _resolve_rows(e: _LinkChange):
 
 
 def _follow_links(rule: str, rows_rule: Callable, adj_before, adj, prev: GraphDesign, mem, v,
-                  pinned, K, eig_check, names, graph: str):
+                  pinned, K, eig_check, names, graph: str, rows=None):
     """The weights on the graph in force after a link event, by ``rule`` (module doc).
 
     Returns (GraphDesign, Decision, warnings).  Only the receivers whose in-edges changed
@@ -240,7 +246,7 @@ def _follow_links(rule: str, rows_rule: Callable, adj_before, adj, prev: GraphDe
     """
     v = np.asarray(v, float)
     base = sp.csr_array(adj.multiply(mem))  # fixed: every edge in force keeps its weight
-    rows = _changed_rows(adj_before, adj)
+    rows = _changed_rows(adj_before, adj) if rows is None else np.asarray(rows, np.int64)
     if not len(rows):
         return prev, Decision(graph, "kept", f"event rule `{rule}`: no link of this graph "
                               "changed"), []
@@ -262,15 +268,18 @@ def _on_links(ctx: RuleContext, rule: str, rows_rule: Callable) -> RuleResult:
     """``fixed``, ``renormalize`` or ``local``: without a link change the weights are kept;
     after one, each graph's changed receivers act by ``rows_rule``."""
     p, seg = ctx.problem, ctx.segment
-    if not seg.links_changed:
+    if not (seg.links_changed or seg.membership_changed):
         why = "event rule `fixed`" if rule == "fixed" else \
             f"event rule `{rule}`: no link changed, so no row to re-solve"
         return RuleResult(ctx.omega, ctx.R, (Decision("omega", "kept", why), Decision("R", "kept", why)))
     om, d_om, w_om = _follow_links(rule, rows_rule, ctx.A_prev, ctx.A, ctx.omega, ctx.mem_omega,
                                    seg.target_prices, p.pinned, p.K1, ctx.eig_check,
                                    p.subgrid_names, "omega")
+    # a subgrid joining or leaving moves every UG target Wᵀ P_M*: each UG agent re-solves
+    # its own row of R for the VPP's new targets (with `local`; `fixed` keeps R)
+    ug_rows = np.arange(p.mu) if seg.membership_changed and rule == "local" else None
     R, d_R, w_R = _follow_links(rule, rows_rule, ctx.G_prev, ctx.G, ctx.R, ctx.mem_R, ctx.ug_target,
-                                p.ug_pinned, p.K2, True, p.ug_names, "R")
+                                p.ug_pinned, p.K2, True, p.ug_names, "R", rows=ug_rows)
     return RuleResult(om, R, (d_om, d_R), tuple(ctx.stamp(w) for w in w_om + w_R))
 
 
@@ -299,6 +308,12 @@ def redesign(ctx: RuleContext) -> RuleResult:
     """``redesign``: Ω and R designed anew for the segment's targets (on the graphs in force
     after a link event); R is kept when a UG target is not positive."""
     p, seg, ug_target = ctx.problem, ctx.segment, ctx.ug_target
+    if seg.partial and _first_bad_ug(ug_target) is None:
+        # a subgrid out of the scheme: central redesign on the active subgrids' graph in force
+        om, R = design_partial(p, seg, objective=ctx.objective, eig_check=ctx.eig_check,
+                               ug_target=ug_target)
+        why = "event rule `redesign` on the subgrids in the scheme (graph in force)"
+        return RuleResult(om, R, (Decision("omega", "designed", why), Decision("R", "designed", why)))
     if seg.links_changed or seg.graph_in_force_differs:
         # on the graphs in force: after a link failure, a later redesign too
         return _redesign_on(ctx)

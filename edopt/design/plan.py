@@ -23,15 +23,14 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.sparse as sp
 
-from ..optimum.analytic import analytic_optimum
 from ..optimum.result import DispatchResult
-from ..optimum.solve import solve_centralized
 from ..optimum.solvers import DEFAULT_SOLVER  # the ground truth's default solver (re-exported)
 from ..errors import DesignError
 from ..model.problem import Problem, Segment
 from ..model.scales import invariant_drift_tolerance
 from .certificate import Certificate, certify
 from .events import Decision, RuleContext, remember, rule_for
+from .plug import Handover, certify_active, handover_of, reachable, segment_optimum
 from .weights import GraphDesign
 
 __all__ = ["Plan", "SegmentPlan", "Decision", "plan", "with_ground_truth", "conditioning_warning",
@@ -75,6 +74,7 @@ class SegmentPlan:
     cert_R: Certificate = field(repr=False)
     decisions: tuple[Decision, ...] = ()
     warnings: tuple[str, ...] = ()
+    handover: Handover | None = None  # the estimator correction at a join/leave (design.plug)
 
     @property
     def index(self) -> int:
@@ -128,7 +128,8 @@ class SegmentPlan:
                 {"status": self.optimum.status, "solver": self.optimum.solver,
                  "objective": self.optimum.objective, "kkt_worst": self.optimum.kkt.worst},
                 "decisions": [d.to_dict() for d in self.decisions],
-                "warnings": list(self.warnings), "unreachable": self.unreachable}
+                "warnings": list(self.warnings), "unreachable": self.unreachable,
+                **({"handover": self.handover.to_dict()} if self.handover else {})}
 
 
 @dataclass(frozen=True, eq=False)
@@ -246,7 +247,7 @@ def plan(problem: Problem, *, objective: str | None = None, solver: str | None =
     A_prev, G_prev = p.A, p.G
     mem_om = mem_R = None  # each edge's last weight while up (set by the first segment)
     for seg in p.segments:
-        reach = analytic_optimum(p, t=seg.t_start, ignore_coupled=True)
+        reach = reachable(p, seg)
         A_seg, G_seg = p.adjacency(seg)
         seg_warn: list[str] = []
         if seg.links_changed:
@@ -274,11 +275,14 @@ def _segment_plan(ctx: RuleContext, out, reach: DispatchResult, solver: str | No
     the graphs in force, and the ground truth solved by ``solver`` (None: not solved)."""
     p, seg = ctx.problem, ctx.segment
     om, R = out.omega, out.R
-    cert_om = certify(ctx.A, om.weights, seg.target_prices, om.rho, p.pinned, K=p.K1,
-                      eig_check=ctx.eig_check)
+    cert_om = certify_active(seg, ctx.A, om.weights, seg.target_prices, om.rho, p.pinned,
+                             K=p.K1, eig_check=ctx.eig_check)
     cert_R = certify(ctx.G, R.weights, ctx.ug_target, R.rho, p.ug_pinned, K=p.K2)
-    opt = solve_centralized(p, t=seg.t_start, solver=solver) if solver is not None else None
-    return SegmentPlan(seg, opt, reach, om, R, cert_om, cert_R, out.decisions, warnings)
+    if seg.partial:  # the design's own certificate: on the subgrids in the scheme too
+        om = replace(om, certificate=cert_om)
+    opt = segment_optimum(p, seg, solver) if solver is not None else None
+    return SegmentPlan(seg, opt, reach, om, R, cert_om, cert_R, out.decisions, warnings,
+                       handover_of(seg))
 
 
 def with_ground_truth(pl: Plan, *, solver: str | None = None) -> Plan:
@@ -286,6 +290,6 @@ def with_ground_truth(pl: Plan, *, solver: str | None = None) -> Plan:
     centralized optimum solved by ``solver`` (default :data:`DEFAULT_SOLVER`)."""
     solver = solver or DEFAULT_SOLVER
     p = pl.problem
-    segs = tuple(replace(s, optimum=solve_centralized(p, t=s.segment.t_start, solver=solver))
+    segs = tuple(replace(s, optimum=segment_optimum(p, s.segment, solver))
                  for s in pl.segments)
     return replace(pl, segments=segs, solver=solver.upper())

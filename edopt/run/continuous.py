@@ -28,7 +28,8 @@ import numpy as np
 from ..errors import OptionError
 from ..model.problem import Problem
 from ..util.progress import report as report_progress
-from .loop import closed_loop, in_power_coordinates, invariant, power_coordinates, split_state
+from .loop import (closed_loop, in_power_coordinates, invariant, power_coordinates, split_state,
+                   step_membership)
 from .propagate import propagate, resolve_method
 from .trajectory import LIMIT_TOL, SegmentRun, Trajectory
 
@@ -154,13 +155,8 @@ def simulate(problem: Problem, plan, *, times=(), dt: float | None = None,
     report_progress(progress, 0, nseg, "simulate: segments")
     for sp_ in plan.segments:
         seg = sp_.segment
-        if seg.index > 0:
-            prev = p.segments[seg.index - 1]
-            if seg.loads is not prev.loads:  # load step: local injection (module docstring)
-                dd = seg.loads - prev.loads
-                x = x.copy()
-                x[p.n:2 * p.n] += np.where(p.is_flexible, 0.0, dd)
-                x[2 * p.n:2 * p.n + p.m] += p.subgrid_sum(np.where(p.is_flexible, dd, 0.0))
+        if seg.index > 0:  # load step: local injection (module docstring); join: hand-over
+            x = step_membership(p, p.segments[seg.index - 1], seg, sp_.handover, x)
         M, g = closed_loop(p, seg, sp_.omega, sp_.R)
         grid = _grid(seg.t_start, seg.t_end, dt, times)
         Mp, gp = in_power_coordinates(M, g, scale, shift)
@@ -173,6 +169,8 @@ def simulate(problem: Problem, plan, *, times=(), dt: float | None = None,
         X = Xp / scale[:, None] + shift[:, None]
         lam, chi, PM, _ = split_state(p, X)
         inv = invariant(p, lam, chi, PM, seg.loads[:, None])
+        if seg.partial:  # the subgrids in the scheme only
+            inv = inv[np.asarray(seg.active, bool)]
         drift = float(np.max(np.abs(inv - inv[:, :1]), initial=0.0))
         cols_t.append(grid)
         cols_x.append(X)

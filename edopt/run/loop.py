@@ -35,7 +35,8 @@ from ..model.problem import Problem, Segment
 if TYPE_CHECKING:  # annotations only: the dynamics take any object with .weights, .rho
     from ..design.weights import GraphDesign
 
-__all__ = ["closed_loop", "invariant", "mode_matrices", "power_coordinates", "in_power_coordinates", "split_state"]
+__all__ = ["closed_loop", "frozen_mask", "step_membership", "invariant",
+           "mode_matrices", "power_coordinates", "in_power_coordinates", "split_state"]
 
 
 def power_coordinates(p: Problem) -> tuple[np.ndarray, np.ndarray]:
@@ -125,7 +126,38 @@ def closed_loop(problem: Problem, seg: Segment, omega: GraphDesign, R: GraphDesi
         [sp.csr_array((mu, n)), Z, UG_PM, UG],
     ], format="csr")
     g = np.concatenate([g_lam, -(fol @ Nd) @ g_lam, -(p.Q.T @ flx @ Nd) @ g_lam, np.zeros(mu)])
+    if seg.partial:  # a subgrid out of the scheme: its states are frozen (edopt.design.plug)
+        keep = frozen_mask(p, seg)
+        M = (sp.diags_array((~keep).astype(float)) @ M).tocsr()
+        g = np.where(keep, 0.0, g)
     return M, g
+
+
+def frozen_mask(p: Problem, seg: Segment) -> np.ndarray:
+    """(N,) bool: the states frozen in ``seg``, λ, χ and P_M of the subgrids out of the
+    scheme (all False when every subgrid is in)."""
+    if not seg.partial:
+        return np.zeros(2 * p.n + p.m + p.mu, bool)
+    off_dg = ~np.asarray(seg.active, bool)[p.dg_subgrid]
+    return np.concatenate([off_dg, off_dg, ~np.asarray(seg.active, bool), np.zeros(p.mu, bool)])
+
+
+def step_membership(p: Problem, prev: Segment, seg: Segment, handover, x) -> np.ndarray:
+    """The state at an event from the state ``x`` just before it: the load steps of the
+    subgrids in the scheme on both sides by edopt's local injection (a follower adds Δd_i to
+    χ_i, the flexible agent its Δd_f to P_M,j; :mod:`edopt.run.continuous`), then the plan's
+    hand-over at a join (:class:`edopt.design.plug.Handover`; None: no join or leave)."""
+    x = np.array(x, float, copy=True)
+    if seg.loads is not prev.loads:
+        dd = seg.loads - prev.loads
+        on = np.ones(p.m, bool)
+        for s in (prev, seg):
+            if s.active is not None:
+                on &= np.asarray(s.active, bool)
+        dd = np.where(on[p.dg_subgrid], dd, 0.0)
+        x[p.n:2 * p.n] += np.where(p.is_flexible, 0.0, dd)
+        x[2 * p.n:2 * p.n + p.m] += p.subgrid_sum(np.where(p.is_flexible, dd, 0.0))
+    return x if handover is None else handover.apply(p, x, seg.loads)
 
 
 def invariant(problem: Problem, lam, chi, P_M, loads) -> np.ndarray:

@@ -25,7 +25,9 @@ VF09    omega_certificate      ‖(𝒜∘Ω)v − ρv‖∞/‖ρv‖∞ for th
                                or the loop is not Hurwitz
 VF10    R_certificate          the same for R, G, ℋ and v = Wᵀ P_M*
 VF11    invariant_drift        max over the segment of |𝒬ᵀ(χ − ΔP) + P_M − its start| [kW];
-                               tolerance max(1e-6 kW, 1e-10·max_j |D_j|)
+                               tolerance max(1e-6 kW, 1e-10·max_j |D_j|); at a subgrid
+                               join or leave also its jump across the event
+                               (:mod:`edopt.verify.plug`)
 VF12    ground_truth_kkt       the centralized solve's worst KKT residual over its scale
 VF13    coupled_limits         max violation of the P_M and UG-output limits [kW] (0 when
                                the problem has none)
@@ -49,6 +51,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from ..model.scales import invariant_drift_tolerance
+from .plug import handover_jump
 from ..errors import OptionError
 
 __all__ = ["CheckSpec", "CHECKS", "DEFAULT_TOLERANCES", "SETTLING_BAND", "SegmentContext",
@@ -109,12 +112,28 @@ class SegmentContext:
         return self.segment.t_end - self.segment.t_start
 
     def state(self):
-        """(λ, χ, P_M, P_UG, P) at the segment's end (P the clipped outputs)."""
+        """(λ, χ, P_M, P_UG, P) at the segment's end (P the clipped outputs).
+
+        A subgrid out of the scheme in this segment (:mod:`edopt.design.plug`) is frozen
+        and judged by no check: its entries are the optimum's (λ = γ, χ = 0, P_M, P), so
+        every error there is 0."""
         p = self.problem
         n, m = p.n, p.m
         x = self.run.state_end
-        lam = x[:n]
-        return lam, x[n:2 * n], x[2 * n:2 * n + m], x[2 * n + m:], p.output(lam)
+        lam, chi, PM, P = x[:n], x[n:2 * n], x[2 * n:2 * n + m], p.output(x[:n])
+        if self.segment.partial and self.optimum is not None:
+            on_dg, on = self.on_dg, np.asarray(self.segment.active, bool)
+            opt = self.optimum
+            lam = np.where(on_dg, lam, opt.gamma[p.dg_subgrid])
+            chi, P = np.where(on_dg, chi, 0.0), np.where(on_dg, P, opt.P)
+            PM = np.where(on, PM, opt.P_M)
+        return lam, chi, PM, x[2 * n + m:], P
+
+    @property
+    def on_dg(self) -> np.ndarray:
+        """(n,) bool: the DGs of the subgrids in the scheme in this segment."""
+        act = self.segment.active
+        return np.ones(self.problem.n, bool) if act is None else np.asarray(act, bool)[self.problem.dg_subgrid]
 
 
 #: The one tie rule of every ``where`` (and of the worst check, :meth:`Verification.worst`,
@@ -208,7 +227,14 @@ def _settling(ctx, tol):
 
     def rel(X, ref):
         return np.max(np.abs(X[:, cols] - ref[:, None]), axis=0) / max(np.max(np.abs(ref)), 1e-12)
-    err = np.maximum(np.maximum(rel(tr.lam, g), rel(tr.P_M, opt.P_M)), rel(tr.P_UG, opt.P_UG))
+    lam, PM = tr.lam, tr.P_M
+    if ctx.segment.partial:  # the subgrids in the scheme only
+        on = np.asarray(ctx.segment.active, bool)
+        lam, g, PM = lam[ctx.on_dg], g[ctx.on_dg], PM[on]
+        opt_PM = opt.P_M[on]
+    else:
+        opt_PM = opt.P_M
+    err = np.maximum(np.maximum(rel(lam, g), rel(PM, opt_PM)), rel(tr.P_UG, opt.P_UG))
     outside = np.flatnonzero(err > SETTLING_BAND)
     if len(outside) == 0:
         value = 0.0
@@ -249,7 +275,13 @@ def _drift_tolerance(ctx) -> float:
 @register("VF11", "invariant_drift", "kW", "drift of the estimator invariant 𝒬ᵀ(χ − ΔP) + P_M",
           tolerance=_drift_tolerance)
 def _drift(ctx, tol):
+    """The drift within the segment; at a join or leave also the jump across the event
+    (:func:`edopt.verify.plug.handover_jump`: the conserved quantity of the new set)."""
     v = float(ctx.run.invariant_drift)
+    if ctx.segment.membership_changed:
+        jump, where = handover_jump(ctx)
+        if jump > v:
+            return jump, _le(jump, tol), where
     return v, _le(v, tol), ""
 
 
@@ -289,7 +321,7 @@ def _containment(ctx, tol):
     rho = np.asarray(ctx.segment.prices, float)
     lo, hi = float(rho.min()), float(rho.max())
     above, below = lam - hi, lo - lam
-    exc = np.maximum(np.maximum(above, below), 0.0)
+    exc = np.where(ctx.on_dg, np.maximum(np.maximum(above, below), 0.0), 0.0)
     if exc.size == 0 or not np.any(exc > 0):
         return 0.0, True, ""
     i = argmax_first(exc, atol=noise_floor(tol) or 0.0)
