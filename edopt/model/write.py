@@ -87,7 +87,10 @@ def problem_to_toml(problem: Problem) -> str:
     for k, nm in enumerate(p.ug_names):
         out += ["[[utility_grid]]", f"name = {_toml_str(nm)}", f"price = {_toml_num(p.prices[k])}"]
         out += _limits("p_min", "p_max", p.ug_min[k], p.ug_max[k]) + [""]
+    absent = np.zeros(p.m, bool) if p.absent is None else np.asarray(p.absent, bool)
     for j, sname in enumerate(p.subgrid_names):
+        if absent[j]:
+            continue  # written as its first event's subgrid_join table
         members = np.flatnonzero(p.dg_subgrid == j)
         e = p.intra_edges[np.isin(p.intra_edges[:, 0], members)]
         out += ["[[subgrid]]", f"name = {_toml_str(sname)}",
@@ -99,10 +102,12 @@ def problem_to_toml(problem: Problem) -> str:
                     f"alpha = {_toml_num(p.alpha[i])}", f"beta = {_toml_num(p.beta[i])}"]
             out += _limits("p_min", "p_max", p.p_min[i], p.p_max[i])
             out += [f"load = {_toml_num(p.load[i])}", ""]
-    out += ["[vpp]", f"W = {_toml_mat(p.W)}",
-            f"pinned = {_toml_names(np.array(p.subgrid_names)[p.pinned])}",
+    fe = np.asarray(p.flex_edges).reshape(-1, 2)
+    file_edges = fe[~absent[fe[:, 0]] & ~absent[fe[:, 1]]] if len(fe) else fe
+    out += ["[vpp]", f"W = {_toml_mat(p.W[~absent])}",
+            f"pinned = {_toml_names(np.array(p.subgrid_names)[p.pinned & ~absent])}",
             f"ug_pinned = {_toml_names(np.array(p.ug_names)[p.ug_pinned])}", "",
-            "[communication]", f"flexible_edges = {_toml_pairs(p.flex_edges, p.subgrid_names)}",
+            "[communication]", f"flexible_edges = {_toml_pairs(file_edges, p.subgrid_names)}",
             f"ug_edges = {_toml_pairs(p.ug_edges, p.ug_names)}", ""]
     w = p.weights
     out += ["[weights]", f"objective = {_toml_str(w.objective)}"]
@@ -118,6 +123,7 @@ def problem_to_toml(problem: Problem) -> str:
         out += ["[initial]", f"lambda = {_toml_vec(ini.lam)}", f"chi = {_toml_vec(ini.chi)}",
                 f"P_M = {_toml_vec(ini.P_M)}", f"P_UG = {_toml_vec(ini.P_UG)}", ""]
     in_force = p.load
+    written: set = set()  # the absent subgrids whose join table is written
     for ev in p.events:
         out += ["[[event]]", f"time = {_toml_num(ev.time)}"]
         if ev.prices is not None:
@@ -132,6 +138,7 @@ def problem_to_toml(problem: Problem) -> str:
         for key, links in (("link_down", ev.link_down), ("link_up", ev.link_up)):
             if links:
                 out.append(f"{key} = " + _toml_links(p, links))
+        out += _membership(p, ev, absent, written)
         out.append(f"weights = {_toml_str(ev.weights)}")
         if ev.weights == "explicit":
             out += [f"{k} = {_toml_mat(M)}" for k, M in (("omega", ev.omega), ("R", ev.R))
@@ -156,6 +163,49 @@ def _toml_links(p: Problem, links) -> str:
              for key, g in (("flexible_edges", "flexible"), ("ug_edges", "ug"))
              if any(t[0] == g for t in links)]
     return "{" + ", ".join(parts) + "}"
+
+
+def _membership(p: Problem, ev, absent, written: set) -> list[str]:
+    """An event's ``subgrid_leave``/``subgrid_join``/``handover`` lines; a subgrid absent at
+    t = 0 is written as a ``subgrid_join`` table at its first join (edopt.model.plugread)."""
+    out = []
+    if ev.leave:
+        out.append(f"subgrid_leave = {_toml_names([p.subgrid_names[j] for j in ev.leave])}")
+    if ev.join:
+        items = []
+        for j in ev.join:
+            if absent[j] and j not in written:
+                written.add(j)
+                items.append(_join_table(p, j, absent))
+            else:
+                items.append(_toml_str(p.subgrid_names[j]))
+        out.append("subgrid_join = [" + ", ".join(items) + "]")
+    if ev.handover != "conserve":
+        out.append(f"handover = {_toml_str(ev.handover)}")
+    return out
+
+
+def _join_table(p: Problem, j: int, absent) -> str:
+    """The inline ``subgrid_join`` table of an absent subgrid: its block, W row, pinning
+    and links (each link of 𝒜 goes with the later-joining of its two ends)."""
+    members = np.flatnonzero(p.dg_subgrid == j)
+    e = p.intra_edges[np.isin(p.intra_edges[:, 0], members)]
+    fe = np.asarray(p.flex_edges).reshape(-1, 2)
+    mine = fe[np.max(np.where(absent[fe], fe, -1), axis=1) == j] if len(fe) else fe
+    dgs = []
+    for i in members:
+        parts = [f"name = {_toml_str(p.dg_names[i])}", f"alpha = {_toml_num(p.alpha[i])}",
+                 f"beta = {_toml_num(p.beta[i])}"]
+        parts += _limits("p_min", "p_max", p.p_min[i], p.p_max[i])
+        parts.append(f"load = {_toml_num(p.load[i])}")
+        dgs.append("{ " + ", ".join(parts) + " }")
+    parts = [f"name = {_toml_str(p.subgrid_names[j])}",
+             f"flexible = {_toml_str(p.dg_names[p.flexible[j]])}"]
+    parts += _limits("pm_min", "pm_max", p.pm_min[j], p.pm_max[j])
+    parts += [f"edges = {_toml_pairs(e, p.dg_names)}", f"W = {_toml_vec(p.W[j])}",
+              f"pinned = {'true' if p.pinned[j] else 'false'}",
+              f"links = {_toml_pairs(mine, p.subgrid_names)}", "dg = [" + ", ".join(dgs) + "]"]
+    return "{ " + ", ".join(parts) + " }"
 
 
 def _limits(lo_f, hi_f, lo, hi) -> list[str]:

@@ -134,6 +134,22 @@ class SegmentStep:
         self.ug_data = K2 * wr[ch.ug["extra"]] / R.rho if len(ue) else np.zeros(0)
         rows = np.repeat(np.arange(p.mu), np.diff(ch.ref["indptr"]))
         self.ref_data = K2 * seg.W[ch.ref["indices"], rows]
+        if seg.partial:
+            self._freeze(p, ch, np.asarray(seg.active, bool))
+
+    def _freeze(self, p: Problem, ch: Channels, active: np.ndarray) -> None:
+        """A subgrid out of the scheme (:mod:`edopt.design.plug`): its agents' rows step by
+        the identity (no own term, no message, no tariff), so λ, χ and P_M stay frozen."""
+        off = ~active[p.dg_subgrid]
+        self.lam_loc[off] = 0.0
+        self.g_lam[off] = 0.0
+        self.chi_loc[off] = 0.0
+        self.pm_loc[~active] = 0.0
+        lam_rows = np.repeat(np.arange(p.n), np.diff(ch.lam["indptr"]))
+        self.lam_data = np.where(off[lam_rows], 0.0, self.lam_data)
+        chi_off = np.concatenate([off, ~active])
+        chi_rows = np.repeat(np.arange(p.n + p.m), np.diff(ch.chi["indptr"]))
+        self.chi_data = np.where(chi_off[chi_rows], 0.0, self.chi_data)
 
     def folded(self, h: float) -> FoldedStep:
         """The coefficients of one forward-Euler step of period h [s] (h folded in)."""

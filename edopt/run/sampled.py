@@ -88,7 +88,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .loop import closed_loop
+from .loop import closed_loop, step_membership
 from ..model.problem import Problem
 from .continuous import run_inputs
 from .kernel import (Channels, SegmentStep, by_channel, channel_matrix, check_options,
@@ -261,15 +261,18 @@ class _SampledRun:
             s += p.subgrid_sum(self.ch.out_deg * self.bufs[1][(k - j) % self.L])
         return self.h * p.K2 * (s - self.hist0)
 
-    def inject_loads(self, seg):
-        """A load step at the segment's first step: injected locally (simulate.py)."""
+    def inject_loads(self, seg, handover=None):
+        """A load step at the segment's first step: injected locally (simulate.py); then
+        the plan's hand-over at a subgrid join (:func:`edopt.run.loop.step_membership`)."""
         p, cur = self.p, self.k % self.L
         if seg.index > 0:
             prev = p.segments[seg.index - 1]
-            if seg.loads is not prev.loads:
-                dd = seg.loads - prev.loads
-                self.bufs[1][cur] += np.where(~p.is_flexible, dd, 0.0)
-                self.bufs[2][cur] += p.subgrid_sum(np.where(p.is_flexible, dd, 0.0))
+            if seg.loads is not prev.loads or handover is not None:
+                x = step_membership(p, prev, seg, handover,
+                                    np.concatenate([b[cur] for b in self.bufs]))
+                n, m = p.n, p.m
+                for b, part in zip(self.bufs, (x[:n], x[n:2 * n], x[2 * n:2 * n + m], x[2 * n + m:])):
+                    b[cur] = part
 
     def matrices(self, F):
         """The segment's message matrices (λ, χ, UG, relay); lossy: one column per channel."""
@@ -311,6 +314,8 @@ class _SampledRun:
             Ph = (lam - p.beta) * self.inv2a
             self.sat_any |= (Ph > p.p_max + LIMIT_TOL) | (Ph < p.p_min - LIMIT_TOL)
             inv = p.subgrid_sum(chi - (loads - P)) + pm + self.inflight(k)
+            if self.active is not None:  # the subgrids in the scheme only
+                inv = inv * self.active
             if self.inv_start is None:
                 self.inv_start = inv
             self.drift = max(self.drift, float(np.max(np.abs(inv - self.inv_start), initial=0.0)))
@@ -347,7 +352,8 @@ class _SampledRun:
         inv2a, binv, limited = self.inv2a, p.beta * self.inv2a, p.has_dg_limits
         folf = (~p.is_flexible).astype(float)
         dP, dP_fol, pm_fix = np.empty(n), np.empty(n), np.empty(p.m)
-        self.inject_loads(sp_.segment)
+        self.inject_loads(sp_.segment, sp_.handover)
+        self.active = None if not sp_.segment.partial else np.asarray(sp_.segment.active, float)
         F = SegmentStep(p, self.ch, sp_).folded(h)
         Mlam, Mchi, Mug, Mref = self.matrices(F)
         h_lam_loc, h_g = F.lam_self, F.g
