@@ -147,6 +147,8 @@ def test_report_files(tmp_path, verifications):
 LIMITS_EXPECTED = {"case1-pmax60": True, "case1-pmin30": True, "case1-coupled": False,
                    "case1-limited": True, "case2-limited": False, "case3-limited": False,
                    "case4-limited": True}
+PLUG_EXPECTED = {f"case1-{k}-{r}": r != "naive" for k in ("sg8", "sg9")  # issue 28
+                 for r in ("redesign", "local", "naive")}
 
 
 _IMAGE = re.compile(r"data:image/[a-z+]+;base64,[A-Za-z0-9+/=]+")
@@ -222,7 +224,8 @@ def test_freshness_rule_known_answers(tmp_path):
     assert_same_artefact(a, b, a.relative_to(tmp_path))
 
 
-@pytest.mark.parametrize("folder, expected", [("paper", EXPECTED), ("limits", LIMITS_EXPECTED)])
+@pytest.mark.parametrize("folder, expected", [("paper", EXPECTED), ("limits", LIMITS_EXPECTED),
+                                              ("plug", PLUG_EXPECTED)])
 def test_committed_reports_regenerate(tmp_path, monkeypatch, folder, expected):
     """reports/X is what `edopt report problems/X --out reports/X` writes (run from the
     repository root, as the README says, since the index names the files by the paths

@@ -239,16 +239,27 @@ def _choices(p, case) -> list[str]:
     return choices
 
 
+def _event_text(p, e) -> str:
+    """What an event changes: 'prices, W change, weights redesign'; a plug-and-play event
+    'SG8 leaves (hand-over conserve), weights local'."""
+    data = ", ".join(x for x in (("prices" if e.prices is not None else ""),
+                                 ("loads" if e.loads is not None else ""),
+                                 ("W" if e.W is not None else "")) if x)
+    if not (e.leave or e.join):
+        return data + f" change, weights {e.weights}"
+    plug = ", ".join([f"{p.subgrid_names[j]} leaves" for j in e.leave]
+                     + [f"{p.subgrid_names[j]} joins" for j in e.join])
+    return (f"{plug} (hand-over {e.handover}), " + (f"{data} change, " if data else "")
+            + f"weights {e.weights}")
+
+
 def _ran_blocks(ver: Verification, case) -> list:
     """What edopt ran: the problem, the notes, edopt's choices, the simulation, warnings."""
     p, tr = ver.problem, ver.trajectory
     B = [Heading("What edopt ran", 2)]
     if case is not None and case.ran:
         B.append(Para(case.ran))
-    ev = "; ".join(f"t = {e.time:g} s: " + ", ".join(
-        x for x in (("prices" if e.prices is not None else ""), ("loads" if e.loads is not None else ""),
-                    ("W" if e.W is not None else "")) if x) + f" change, weights {e.weights}"
-        for e in p.events) or "none"
+    ev = "; ".join(f"t = {e.time:g} s: " + _event_text(p, e) for e in p.events) or "none"
     B.append(Para(f"{p.description or p.name}. {p.n} DGs in {p.m} subgrids, {p.mu} utility grids; "
                   f"{len(p.flex_edges)} inter-cluster edges, pinned subgrid(s): "
                   f"{', '.join(np.array(p.subgrid_names)[p.pinned][:10])}; UG edges {len(p.ug_edges)}, "
