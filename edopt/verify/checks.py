@@ -321,7 +321,9 @@ def _containment(ctx, tol):
     rho = np.asarray(ctx.segment.prices, float)
     lo, hi = float(rho.min()), float(rho.max())
     above, below = lam - hi, lo - lam
-    exc = np.where(ctx.on_dg, np.maximum(np.maximum(above, below), 0.0), 0.0)
+    exc = np.maximum(np.maximum(above, below), 0.0)
+    if ctx.segment.partial:  # the subgrids in the scheme only
+        exc = np.where(np.asarray(ctx.segment.active, bool)[p.dg_subgrid], exc, 0.0)
     if exc.size == 0 or not np.any(exc > 0):
         return 0.0, True, ""
     i = argmax_first(exc, atol=noise_floor(tol) or 0.0)
