@@ -80,6 +80,8 @@ ISSUE_CODES: dict[str, str] = {
     "weights.f": "an lp cost vector missing or of the wrong size",
     "weights.lo": "a lower weight bound < 0 (or = 0 with 'fastest')",
     "weights.hi": "an upper weight bound below the lower one",
+    "weights.sample": "a design sampling step that is not > 0, or missing for an objective that needs it",
+    "weights.delay": "a design delay that is not a whole number of steps >= 0",
     "matrix.shape": "an explicit omega or R of the wrong shape",
     "matrix.entries": "an explicit omega or R with negative or non-finite entries",
     # the weight design (Problem.diagnose, edopt.design)

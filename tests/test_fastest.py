@@ -179,7 +179,8 @@ def test_compare_shows_fastest_with_its_bound_and_the_fastest_settling(capsys):
     p = load_problem(PAPER / "case1.toml")
     assert main(["weights", str(PAPER / "case1.toml"), "--compare", "--json"]) == 0
     rows = {d["objective"]: d for d in json.loads(capsys.readouterr().out)}
-    assert set(rows) == set(REGISTRY) - {"lp"}  # case1 has no cost vector f
+    # case1 has no cost vector f (lp), no [weights] sample (robust-delay, fastest-sampled)
+    assert set(rows) == set(REGISTRY) - {"lp", "robust-delay", "fastest-sampled"}
     rate = {k: d["certificate"]["rate"] for k, d in rows.items()}
     for k, d in rows.items():  # each row's rate against dense LAPACK on its own Ω
         np.testing.assert_allclose(rate[k], _dense_rate(p.A.toarray(), np.array(d["omega"]),

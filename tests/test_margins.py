@@ -120,7 +120,7 @@ def test_frequency_sweep_decides_what_the_scan_cannot():
     h = 0.75
     assert ring.certificate(h) > 1 and frequency_sweep(ring, h) < 1
     assert spectral_radius_delayed(ring, h, 60) < 1
-    from edopt.verify.margins import _delay_margin
+    from edopt.design.sampling import delay_margin as _delay_margin
     assert _delay_margin(ring, h, 10)[0] == math.inf
     h = 0.84
     assert frequency_sweep(ring, h) > 1

@@ -85,22 +85,40 @@ def verification(p, args, progress=None):
                           tolerances=tol, ignore=args.ignore, progress=progress)
 
 
-def settling(p, obj, args):
-    """VF08 of the closed loop with Ω and R by ``obj`` and --lo/--hi, in the segment at --at
-    (None when the design or the simulation fails: the table row is then a finding)."""
+def settling(p, obj, args) -> dict:
+    """The closed loop with Ω and R by ``obj`` and --lo/--hi/--sample/--delay, in the
+    segment at --at: ``settling`` (VF08 [s]), ``max_step`` (the whole loop's largest stable
+    step [s], edopt.verify.margins) and, with --sample h, ``delay_margin`` [steps] and
+    ``radius`` (ρ of the iteration at h and --delay); each None when the design or the
+    simulation fails (the table row is then a finding)."""
     from dataclasses import replace
 
+    from ..design.sampling import spectral_radius_delayed
     from ..errors import EdoptError
     from ..pipeline import verify_problem
     from ..util.console import solver_output_off
+    from ..verify.margins import loop_blocks, margins
 
     w = p.weights
+    h, d = getattr(args, "sample", None), getattr(args, "delay", None)
     q = replace(p, weights=replace(w, lo=w.lo if args.lo is None else args.lo,
-                                   hi=w.hi if args.hi is None else args.hi))
+                                   hi=w.hi if args.hi is None else args.hi,
+                                   sample=w.sample if h is None else h,
+                                   delay=w.delay if d is None else d))
+    out = {"settling": None, "max_step": None, "delay_margin": None, "radius": None}
     try:
         with solver_output_off():
             ver = verify_problem(q, objective=obj)
     except EdoptError:
-        return None
+        return out
     seg = next((s for s in reversed(ver.segments) if s.t_start <= args.at), ver.segments[0])
-    return float(seg.check("VF08").value)
+    out["settling"] = float(seg.check("VF08").value)
+    h = q.weights.sample
+    mg = margins(q, ver.plan, sample=h, at=args.at).segments[0]
+    out["max_step"] = float(mg.max_step)
+    if h is not None:
+        out["delay_margin"] = mg.delay_margin_steps
+        sp_ = ver.plan.segments[seg.index]
+        out["radius"] = max(spectral_radius_delayed(b, float(h), int(q.weights.delay or 0))
+                            for b in loop_blocks(q, sp_.omega, sp_.R))
+    return out

@@ -176,6 +176,13 @@ def add_weights(w) -> None:
     w.add_argument("--hi", type=float, default=None,
                    help="upper bound on every edge weight (default: the file's, else none)")
     w.add_argument("--at", type=float, default=0.0, metavar="T", help="data in force at T [s]")
+    w.add_argument("--sample", type=float, default=None, metavar="H",
+                   help="sampling step h [s] the network-aware objectives (robust-delay, "
+                   "fastest-sampled) design for; with --compare also each design's delay "
+                   "margin and ρ at h (default: the file's [weights] sample, else none)")
+    w.add_argument("--delay", type=int, default=None, metavar="D",
+                   help="link delay d [steps] fastest-sampled designs for and --compare's ρ "
+                   "is at (default: the file's [weights] delay, else 0)")
     w.add_argument("--method", choices=("closed-form", "cvxpy"), default="closed-form",
                    help="closed form (fast path) or the same LP/QP in cvxpy")
     add_solver(w, LazyText(lambda: f"cvxpy solver with --method cvxpy (default: "
@@ -207,16 +214,27 @@ def _compare(args, p, rows, settle) -> int:
     from ..model.io import dumps
 
     if args.json:
-        print(dumps([d.to_dict() | {"settling": settle[obj]} for obj, d in rows]))
+        print(dumps([d.to_dict() | settle[obj] for obj, d in rows]))
         return 0
+    h = args.sample if args.sample is not None else p.weights.sample
+    dl = int((args.delay if args.delay is not None else p.weights.delay) or 0)
     head = ["objective", "total", "largest", "smallest", "edges", "residual", "Hurwitz",
-            "rate", "rate bound", "settling [s]", "time [ms]", "certificate"]
+            "rate", "rate bound", "settling [s]", "max step [s]"]
+    if h is not None:
+        head += [f"delay margin @ h = {h:g} s", f"ρ @ (h, d = {dl})"]
+    head += ["time [ms]", "certificate"]
     body = []
     for obj, d in rows:
-        c = d.omega.certificate
+        c, s = d.omega.certificate, settle[obj]
+        dm = s["delay_margin"]
+        extra = [] if h is None else [
+            "?" if dm is None else ("∞" if dm == float("inf") else
+                                    ("unstable" if dm < 0 else f"{dm:g}")),
+            fmt(s["radius"], ".6f")]
         body.append([obj, f"{c.total_weight:.4f}", f"{c.max_weight:.4f}", f"{c.min_weight:.4f}",
                      f"{c.edges_used}/{c.edges}", f"{c.residual:.1e}", str(c.hurwitz),
-                     fmt(c.rate, ".4f"), fmt(c.rate_bound, ".4f"), fmt(settle[obj], ".1f"),
+                     fmt(c.rate, ".4f"), fmt(c.rate_bound, ".4f"), fmt(s["settling"], ".1f"),
+                     fmt(s["max_step"], ".4f"), *extra,
                      f"{d.omega.solve_time * 1e3:.3f}", "ok" if c.ok else "FAILS"])
     notes = [n for _, d in rows for n in d.omega.notes]
     say(args, f"{p.name}: Ω between subgrids ({p.m} agents, {len(p.flex_edges)} edges), "
@@ -224,7 +242,9 @@ def _compare(args, p, rows, settle) -> int:
         "rate: K1·(−abscissa) of (𝒜∘Ω)/ρ − I − B [1/s]; rate bound: no design within "
         "these bounds is faster (fastest only); settling: VF08 of the closed loop "
         "(R by the same objective) simulated over the segment in force at --at, "
-        "into a 1 % band [s]", *notes)
+        "into a 1 % band [s]; max step, delay margin, ρ: the whole sampled loop's "
+        "(edopt margins; every block, the ones inside subgrids too, which no Ω or R "
+        "changes)", *notes)
     if args.csv:
         say(args, f"wrote {args.csv}")
     return 0
@@ -253,7 +273,11 @@ def _graph_lines(label, g, names) -> list[str]:
 
 
 def run_weights(args) -> int:
+    from ..design.robust import ROBUST_MAX
     from ..design.weights import OBJECTIVES, REGISTRY, design_weights
+    from ..model.rules import LO_OBJECTIVES, SAMPLED_OBJECTIVES
+
+    ROBUST = [o for o in LO_OBJECTIVES if o != "fastest"]
     from ..model.io import dumps, load_problem
     from ..report.export import check_out_file, write_weights_csv
     from ..util.console import solver_output_off
@@ -261,9 +285,14 @@ def run_weights(args) -> int:
     if args.csv:
         check_out_file(args.csv)
     p = load_problem(args.file)
-    opts = dict(t=args.at, lo=args.lo, hi=args.hi, method=args.method, solver=args.solver)
+    opts = dict(t=args.at, lo=args.lo, hi=args.hi, method=args.method, solver=args.solver,
+                sample=args.sample, delay=args.delay)
+    sampled = (args.sample if args.sample is not None else p.weights.sample) is not None
     if args.compare:
-        objs = [o for o in REGISTRY if not (o == "lp" and p.weights.f is None)]  # lp needs f
+        # lp needs f; the network-aware objectives need m <= ROBUST_MAX, two of them a step h
+        objs = [o for o in REGISTRY if not (o == "lp" and p.weights.f is None)
+                and not (o in ROBUST and p.m > ROBUST_MAX)
+                and not (o in SAMPLED_OBJECTIVES and not sampled)]
     else:
         objs = [args.objective or p.weights.objective]
     if args.method == "cvxpy":

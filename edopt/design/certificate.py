@@ -97,6 +97,15 @@ class Certificate:
     optimality_gap: float | None = None
     iterations: int | None = None
     optimal: bool | None = None
+    # the network-aware objectives only (see :mod:`edopt.design.robust`): the value the
+    # design achieves (step margin [s], delay margin [steps] or 1 − ρ), its bound over every
+    # feasible design and the gap, the (h, d) designed for and ρ of the iteration there
+    design_value: float | None = None
+    design_bound: float | None = None
+    design_gap: float | None = None
+    design_sample: float | None = None
+    design_delay: int | None = None
+    design_radius: float | None = None
 
     @property
     def ok(self) -> bool:

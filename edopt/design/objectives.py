@@ -108,6 +108,14 @@ def _cf_fastest(rp):
     return fastest(rp)
 
 
+def _cf_robust(name):
+    def cf(rp):
+        from . import robust
+        return getattr(robust, name)(rp)
+    cf.__name__ = f"_cf_{name}"
+    return cf
+
+
 def _cp_min_norm(w, rp):
     import cvxpy as cp
     return cp.Minimize(cp.sum_squares(w)), []
@@ -158,6 +166,16 @@ REGISTRY: dict[str, Objective] = {o.name: o for o in (
               "max rate K·(−abscissa) of (𝒜∘Ω)/ρ − I − B: selective greedy with a "
               "Collatz–Wielandt optimality bound (needs lo > 0)", _cf_fastest, None,
               needs_lo=True),
+    Objective("robust-step", "spectral",
+              "max the largest stable sampling step of the block (row pattern search; "
+              "trace bound; needs lo > 0)", _cf_robust("robust_step"), None, needs_lo=True),
+    Objective("robust-delay", "spectral",
+              "at step h (weights.sample): max the delay margin [steps], then 1 − ρ (row "
+              "pattern search; needs lo > 0)", _cf_robust("robust_delay"), None, needs_lo=True),
+    Objective("fastest-sampled", "spectral",
+              "at step h and delay d (weights.sample, weights.delay): min ρ of the delayed "
+              "iteration (row pattern search; trace and Collatz–Wielandt bounds; needs lo > 0)",
+              _cf_robust("fastest_sampled"), None, needs_lo=True),
 )}
 #: The convex objectives (those with a cvxpy form), name -> "LP" or "QP", as before.
 OBJECTIVES: dict[str, str] = {n: o.kind for n, o in REGISTRY.items() if o.cvxpy_form is not None}

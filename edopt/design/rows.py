@@ -50,6 +50,9 @@ class RowProblem:
         The pinned set (B's diagonal), for objectives about the dynamics.
     K : float
         The gain (𝒦₁ or 𝒦₂) that scales the rate.
+    sample, delay : float or None, int
+        The sampling step h [s] and link delay d [steps] the network-aware objectives
+        design for (:mod:`edopt.design.robust`); None and 0 for the others.
     v_cols, c : (|E|,), (m,)
         v at each edge's sender and the right-hand sides ρ v (derived).
     """
@@ -65,6 +68,8 @@ class RowProblem:
     w0: np.ndarray | None = None
     pinned: np.ndarray | None = None
     K: float = 1.0
+    sample: float | None = None
+    delay: int = 0
 
     def __post_init__(self):
         # gathered once: every kernel reads them, and at 3·10^6 edges a gather costs ~10 ms

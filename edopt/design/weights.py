@@ -144,7 +144,8 @@ def design_graph(A, v, *, rho: float | None = None, objective: str = "min-norm",
                  lo: float | None = None, hi: float | None = None, f=None, prior=None,
                  method: str = "closed-form", solver: str | None = None, names=None,
                  pinned=None, K: float = 1.0, what: str = "omega",
-                 eig_check: bool = True) -> GraphDesign:
+                 eig_check: bool = True, sample: float | None = None,
+                 delay: int = 0) -> GraphDesign:
     """Design weights on one graph (𝒜 for Ω, or G for R) for target v.
 
     Parameters
@@ -161,6 +162,8 @@ def design_graph(A, v, *, rho: float | None = None, objective: str = "min-norm",
     solver : cvxpy solver for ``method="cvxpy"`` (default :data:`DEFAULT_SOLVER`).
     pinned : (m,) bool pinned set for the certificate (default: agent 0).
     K : the gain for the rate (and the ``fastest`` objective).
+    sample, delay : the sampling step h [s] and delay d [steps] that ``robust-delay`` and
+        ``fastest-sampled`` design for (:mod:`edopt.design.robust`).
 
     Notes
     -----
@@ -190,7 +193,8 @@ def design_graph(A, v, *, rho: float | None = None, objective: str = "min-norm",
     _row_bounds(rows, m, lo_, hi_, v[cols], rho * v, names, what)
     f, w0 = _costs(entry, objective, f, prior, rows, cols)
     rp = RowProblem(rows, cols, m, v, float(rho), lo_, hi_, f=f, w0=w0, pinned=pinned,
-                    K=float(K))
+                    K=float(K), sample=None if sample is None else float(sample),
+                    delay=int(delay or 0))
     t0 = time.perf_counter()
     w, status, used, info = _solve(entry, rp, method, solver)
     dt = time.perf_counter() - t0
@@ -286,8 +290,8 @@ def _certificate(rp: RowProblem, w, info, eig_check: bool) -> Certificate:
     if info is not None:
         extra = info.certificate_fields()
         if cert.hurwitz is False:
-            extra.pop("rate")  # structurally not Hurwitz: the exact rate is 0
-        elif cert.abscissa is None:
+            extra.pop("rate", None)  # structurally not Hurwitz: the exact rate is 0
+        elif cert.abscissa is None and "rate" in extra:
             extra["abscissa"] = -extra["rate"] / rp.K
         cert = replace(cert, **extra)
     return cert
@@ -364,7 +368,8 @@ class WeightDesign:
 def design_weights(problem: Problem, *, t: float = 0.0, objective: str | None = None,
                    lo: float | None = None, hi: float | None = None, f=None, prior=None,
                    method: str = "closed-form", solver: str | None = None,
-                   ug_target=None, eig_check: bool = True) -> WeightDesign:
+                   ug_target=None, eig_check: bool = True, sample: float | None = None,
+                   delay: int | None = None) -> WeightDesign:
     """Design Ω (target Wρ on 𝒜, pinned B, gain K1) and R (target Wᵀ P_M* on G, pinned ℋ,
     gain K2) for the data in force at t.
 
@@ -373,7 +378,8 @@ def design_weights(problem: Problem, *, t: float = 0.0, objective: str | None = 
     ``flexible_edges`` entry in the file's order, as ``[weights] f``; it is mapped to 𝒜's
     CSR edge order here (:func:`design_graph` takes CSR order).  Options left as None come
     from the problem's ``[weights]`` table.  Explicit ``omega``/``R`` in the problem (or the segment's event)
-    are certified, not designed.
+    are certified, not designed.  ``sample``/``delay`` (default: ``[weights] sample``/``delay``)
+    are the (h, d) the network-aware objectives design for (:mod:`edopt.design.robust`).
     """
     from ..optimum.analytic import analytic_optimum
 
@@ -383,6 +389,8 @@ def design_weights(problem: Problem, *, t: float = 0.0, objective: str | None = 
     lo = spec.lo if lo is None else lo
     hi = spec.hi if hi is None else hi
     f = spec.f if f is None else f
+    sample = spec.sample if sample is None else sample
+    delay = int((spec.delay if delay is None else delay) or 0)
     if f is not None:
         f = file_order_to_csr(problem, f)
     v = seg.target_prices
@@ -399,10 +407,10 @@ def design_weights(problem: Problem, *, t: float = 0.0, objective: str | None = 
     explicit_R = seg.R if seg.R is not None else (spec.R if seg.index == 0 else None)
     om = _given_or_designed(problem.A, v, explicit_om, objective, lo, hi, f, prior, method,
                             solver, problem.subgrid_names, problem.pinned, problem.K1, "omega",
-                            eig_check)
+                            eig_check, sample, delay)
     R = _given_or_designed(problem.G, ug_target, explicit_R, objective if objective != "lp" else "min-norm",
                            lo, hi, None, None, method, solver, problem.ug_names,
-                           problem.ug_pinned, problem.K2, "R", True)
+                           problem.ug_pinned, problem.K2, "R", True, sample, delay)
     return WeightDesign(t, om, R, problem)
 
 
@@ -434,9 +442,9 @@ def given_design(A, W, v, rho: float, pinned, *, K: float = 1.0,
 
 
 def _given_or_designed(A, v, given, objective, lo, hi, f, prior, method, solver, names, pinned,
-                       K, what, eig_check) -> GraphDesign:
+                       K, what, eig_check, sample=None, delay=0) -> GraphDesign:
     if given is None:
         return design_graph(A, v, objective=objective, lo=lo, hi=hi, f=f, prior=prior,
                             method=method, solver=solver, names=names, pinned=pinned, K=K,
-                            what=what, eig_check=eig_check)
+                            what=what, eig_check=eig_check, sample=sample, delay=delay)
     return given_design(A, given, v, spectral_radius(A)[0], pinned, K=K, eig_check=eig_check)

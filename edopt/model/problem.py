@@ -51,6 +51,9 @@ class WeightSpec:
         Cost vector of the ``lp`` objective, one entry per edge of 𝒜 in edge order.
     omega, R : ndarray or None
         Explicit matrices (m × m, μ × μ); when given they are used instead of a design.
+    sample, delay : float or None, int or None
+        The sampling step h [s] and link delay d [steps] that the network-aware objectives
+        (``robust-delay``, ``fastest-sampled``: :mod:`edopt.design.robust`) design for.
     """
 
     objective: str = "min-norm"
@@ -59,6 +62,8 @@ class WeightSpec:
     f: np.ndarray | None = None
     omega: np.ndarray | None = None
     R: np.ndarray | None = None
+    sample: float | None = None
+    delay: int | None = None
 
 
 @dataclass(frozen=True)

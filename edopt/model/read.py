@@ -197,7 +197,8 @@ def _parse_weights(raw, m, mu, n_edges, issues: Issues) -> WeightSpec:
     def arr(key, shape):
         return None if wt[key] is None else numbers(wt[key], shape, f"weights.{key}", issues)
     return WeightSpec(objective=wt["objective"], lo=wt["lo"], hi=wt["hi"],
-                      f=arr("f", (n_edges,)), omega=arr("omega", (m, m)), R=arr("R", (mu, mu)))
+                      f=arr("f", (n_edges,)), omega=arr("omega", (m, m)), R=arr("R", (mu, mu)),
+                      sample=wt["sample"], delay=wt["delay"])
 
 
 def _parse_links(val, where: str, sg_index, ug_index, issues: Issues) -> tuple:

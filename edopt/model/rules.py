@@ -35,7 +35,12 @@ EVENT_GAP_REL = 1e-6
 MAGNITUDE_RANGE = (1e-12, 1e12)
 #: Names of the weight-design objectives (edopt.design.weights.REGISTRY holds their forms;
 #: a test keeps the two in step, so the model need not import the design code).
-OBJECTIVE_NAMES = ("min-norm", "lp", "min-total", "min-max", "prior", "max-min", "fastest")
+OBJECTIVE_NAMES = ("min-norm", "lp", "min-total", "min-max", "prior", "max-min", "fastest",
+                   "robust-step", "robust-delay", "fastest-sampled")
+#: The objectives that design for a sampling step h (``[weights] sample``).
+SAMPLED_OBJECTIVES = ("robust-delay", "fastest-sampled")
+#: The objectives that need lo > 0 (every design keeps 𝒜's strongly connected support).
+LO_OBJECTIVES = ("fastest", "robust-step", "robust-delay", "fastest-sampled")
 
 
 def finite(arr, label) -> list[Issue]:
@@ -380,12 +385,23 @@ def check_weights(p) -> list[Issue]:
     if not (np.isfinite(lo) and lo >= 0):
         out.append(Issue("weights.lo", "weights.lo", "weights.lo: must be a finite number >= 0 "
                          f"(the Lemma needs Ω >= 0), found {w.lo!r}"))
-    elif w.objective == "fastest" and w.lo is not None and not lo > 0:
-        out.append(Issue("weights.lo", "weights.lo", "weights.lo: objective 'fastest' needs "
-                         "lo > 0 (a row vertex with ω = 0 can break strong connectivity), "
+    elif w.objective in LO_OBJECTIVES and w.lo is not None and not lo > 0:
+        out.append(Issue("weights.lo", "weights.lo", f"weights.lo: objective {w.objective!r} "
+                         "needs lo > 0 (a row vertex with ω = 0 can break strong connectivity), "
                          f"found {w.lo!r}; omit lo for the default"))
     elif w.hi is not None and not (w.hi >= lo):
         out.append(Issue("weights.hi", "weights.hi", f"weights.hi: {w.hi!r} < lo {lo!r}"))
+    if w.sample is not None and not (isinstance(w.sample, (int, float)) and np.isfinite(w.sample)
+                                     and w.sample > 0):
+        out.append(Issue("weights.sample", "weights.sample", "weights.sample: must be a "
+                         f"sampling step > 0 [s], found {w.sample!r}"))
+    elif w.sample is None and w.objective in SAMPLED_OBJECTIVES:
+        out.append(Issue("weights.sample", "weights.sample", f"weights.sample: objective "
+                         f"{w.objective!r} designs for a sampling step h; give sample = h [s]"))
+    if w.delay is not None and (isinstance(w.delay, bool) or not float(w.delay).is_integer()
+                                or w.delay < 0):
+        out.append(Issue("weights.delay", "weights.delay", "weights.delay: must be a whole "
+                         f"number of steps >= 0, found {w.delay!r}"))
     return out + check_matrices(p, w.omega, w.R, "weights")
 
 

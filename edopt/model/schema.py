@@ -58,6 +58,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
                       "ug_edges": Key("list", True, None)},
     "weights": {"objective": Key("str", False, "min-norm"), "lo": Key("num", False, None),
                 "hi": Key("num", False, None), "f": Key("list", False, None),
+                "sample": Key("num", False, None), "delay": Key("num", False, None),
                 "omega": Key("list", False, None), "R": Key("list", False, None)},
     "initial": {"lambda": Key("list", False, None), "chi": Key("list", False, None),
                 "P_M": Key("list", False, None), "P_UG": Key("list", False, None)},

@@ -106,7 +106,10 @@ def problem_to_toml(problem: Problem) -> str:
             f"ug_edges = {_toml_pairs(p.ug_edges, p.ug_names)}", ""]
     w = p.weights
     out += ["[weights]", f"objective = {_toml_str(w.objective)}"]
-    out += [f"{k} = {_toml_num(v)}" for k, v in (("lo", w.lo), ("hi", w.hi)) if v is not None]
+    out += [f"{k} = {_toml_num(v)}" for k, v in (("lo", w.lo), ("hi", w.hi), ("sample", w.sample))
+            if v is not None]
+    if w.delay is not None:
+        out.append(f"delay = {int(w.delay)}")
     if w.f is not None:
         out.append(f"f = {_toml_vec(w.f)}")
     out += [f"{k} = {_toml_mat(M)}" for k, M in (("omega", w.omega), ("R", w.R)) if M is not None]

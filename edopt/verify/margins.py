@@ -63,61 +63,15 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.linalg import ArpackNoConvergence, eigs
 
+from ..design.sampling import (DENSE_MAX, MAX_DELAY, STABLE_TOL, Block, companion, delay_margin,
+                               frequency_sweep, spectral_radius_delayed, step_margin)
 from ..errors import OptionError
 from ..model.problem import Problem
 
 __all__ = ["Block", "SegmentMargins", "Margins", "loop_blocks", "margins", "companion",
            "spectral_radius_delayed", "frequency_sweep", "stability_map", "full_companion",
            "DENSE_MAX", "MAX_DELAY", "STABLE_TOL"]
-
-#: Largest companion size solved with dense eigenvalues; above it ARPACK.
-DENSE_MAX = 1500
-#: Default largest delay [steps] the margin scan tries.
-MAX_DELAY = 64
-#: ρ < 1 − STABLE_TOL counts as stable (a mode at modulus 1 is not asymptotically stable).
-STABLE_TOL = 1e-12
-
-
-@dataclass(frozen=True, eq=False)
-class Block:
-    """One diagonal block x[k+1] = x[k] + hK(−D∘x[k] + A x[k−d]) (module docstring).
-
-    ``count`` is how many subgrids share it (identical blocks are computed once).
-    """
-
-    name: str
-    K: float
-    D: np.ndarray
-    A: sp.csr_array
-    count: int = 1
-
-    @property
-    def size(self) -> int:
-        return len(self.D)
-
-    def modes(self) -> np.ndarray:
-        """Eigenvalues of K(A − diag D) (the undelayed continuous modes)."""
-        Ad = self.A.toarray() if sp.issparse(self.A) else np.asarray(self.A)
-        return np.linalg.eigvals(self.K * (Ad - np.diag(self.D)))
-
-    def gain(self) -> float:
-        """ρ(D⁻¹A): < 1 iff the block is Hurwitz (delay-independent in continuous time)."""
-        return _rho_dense((sp.diags_array(1.0 / self.D) @ self.A).toarray())
-
-    def certificate(self, h: float) -> float:
-        """γ(h) of the module docstring (inf when some hK D_i >= 2)."""
-        a = 1.0 - h * self.K * self.D
-        if np.any(np.abs(a) >= 1):
-            return math.inf
-        return _rho_dense((sp.diags_array(h * self.K / (1 - np.abs(a))) @ self.A).toarray())
-
-
-def _rho_dense(X) -> float:
-    if X.size == 0:
-        return 0.0
-    return float(np.max(np.abs(np.linalg.eigvals(X))))
 
 
 def loop_blocks(problem: Problem, omega, R) -> list[Block]:
@@ -150,76 +104,6 @@ def loop_blocks(problem: Problem, omega, R) -> list[Block]:
     blocks.append(Block("ug", p.K2, 1.0 + p.ug_pinned.astype(float),
                         sp.csr_array(p.G.multiply(R.weights)) / R.rho))
     return blocks
-
-
-def companion(block: Block, h: float, d: int) -> sp.csr_array:
-    """Companion matrix of the block's delayed iteration, size b(d + 1), acting on
-    [x[k], x[k−1], …, x[k−d]]."""
-    b = block.size
-    A0 = sp.diags_array(1.0 - h * block.K * block.D)
-    Ad = h * block.K * block.A
-    if d == 0:
-        return (A0 + Ad).tocsr()
-    top = sp.hstack([A0] + [sp.csr_array((b, b))] * (d - 1) + [Ad])
-    shift = sp.hstack([sp.eye_array(b * d), sp.csr_array((b * d, b))])
-    return sp.vstack([top, shift]).tocsr()
-
-
-def spectral_radius_delayed(block: Block, h: float, d: int) -> float:
-    """ρ of the block's companion matrix at step h and delay d (dense or ARPACK)."""
-    C = companion(block, h, d)
-    if C.shape[0] <= DENSE_MAX:
-        return _rho_dense(C.toarray())
-    try:
-        vals = eigs(C, k=6, which="LM", tol=1e-10, maxiter=20 * C.shape[0],
-                    return_eigenvectors=False)
-    except ArpackNoConvergence as exc:  # pragma: no cover - reported, not hidden
-        vals = exc.eigenvalues
-        if len(vals) == 0:
-            return math.nan
-    return float(np.max(np.abs(vals)))
-
-
-def _delay_margin(block: Block, h: float, max_delay: int):
-    """(margin steps or inf or None, ρ at the margin, ρ one past it, certificate γ,
-    how it was decided: ``certificate``, ``scan`` or ``sweep``)."""
-    gam = block.certificate(h)
-    r0 = spectral_radius_delayed(block, h, 0)
-    if not r0 < 1 - STABLE_TOL:
-        return -1, None, r0, gam, "scan"  # unstable without delay
-    if gam < 1:
-        return math.inf, None, None, gam, "certificate"
-    prev = r0
-    for d in range(1, max_delay + 1):
-        r = spectral_radius_delayed(block, h, d)
-        if not r < 1 - STABLE_TOL:
-            return d - 1, prev, r, gam, "scan"
-        prev = r
-    if block.size <= SWEEP_MAX and frequency_sweep(block, h) < 1 - SWEEP_TOL:
-        return math.inf, None, None, gam, "sweep"
-    return None, prev, None, gam, "scan"
-
-
-#: Largest block for the unit-circle sweep; points of the sweep; its safety margin.
-SWEEP_MAX = 400
-SWEEP_POINTS = 4096
-SWEEP_TOL = 1e-6
-
-
-def frequency_sweep(block: Block, h: float, points: int = SWEEP_POINTS) -> float:
-    """max over θ ∈ [0, π] (a uniform grid) of ρ((e^{iθ}I − A0)^{−1} hKA).
-
-    A root z = e^{iθ} of the delayed iteration needs z^d to be an eigenvalue of that
-    matrix, so a value < 1 means no root reaches the unit circle for any d (scaling hKA
-    by ε ∈ [0, 1] moves the roots continuously from inside): stable for every delay.  A
-    value > 1 means some large delay is unstable.  Grid-based, hence the safety margin
-    :data:`SWEEP_TOL`; used only after the exact scan found every d <= max_delay stable.
-    """
-    a = 1.0 - h * block.K * block.D
-    Ad = h * block.K * (block.A.toarray() if sp.issparse(block.A) else np.asarray(block.A))
-    th = np.linspace(0.0, np.pi, points)
-    F = Ad[None, :, :] / (np.exp(1j * th)[:, None, None] - a[None, :, None])
-    return float(np.max(np.abs(np.linalg.eigvals(F))))
 
 
 @dataclass(frozen=True, eq=False)
@@ -277,13 +161,9 @@ def _segment_margins(p, sp_, h, max_delay) -> SegmentMargins:
     for b in blocks:
         mu = b.modes()
         n_modes += len(mu) * b.count
-        for z in mu:
-            if z.real >= 0:
-                hz = 0.0
-            else:
-                hz = 2 * abs(z.real) / abs(z) ** 2
-            if hz < best[0]:
-                best = (hz, b.name, complex(z))
+        hz, z = step_margin(b, mu)
+        if hz < best[0]:
+            best = (hz, b.name, z)
         if h is not None and len(mu):
             rate = max(rate, float(np.max(np.abs(1 + h * mu))))
     gains = [b.gain() for b in blocks]
@@ -294,7 +174,7 @@ def _segment_margins(p, sp_, h, max_delay) -> SegmentMargins:
                limiting_mode=best[2], positive_step=pos, continuous_gain=cg,
                continuous_delay_margin=math.inf if cg < 1 else 0.0, max_delay=max_delay)
     if h is not None:
-        res = [(b.name,) + _delay_margin(b, h, max_delay) for b in blocks]
+        res = [(b.name,) + delay_margin(b, h, max_delay) for b in blocks]
         finite = [r for r in res if r[1] is not None and r[1] != math.inf]
         unknown = [r for r in res if r[1] is None]
         if finite:  # the block that loses stability first decides
