@@ -171,3 +171,25 @@ def test_weights_compare_lists_the_new_objectives_with_their_margins():
     for name in ("robust-step", "robust-delay", "fastest-sampled"):
         assert name in r.stdout
     assert "max step [s]" in r.stdout and "ρ @ (h, d = 1)" in r.stdout
+
+
+def test_codesign_report_on_case14(tmp_path):
+    """`edopt codesign`: every objective's row, the network-aware ones per (h, d), whole-loop
+    numbers that equal edopt margins on the same design."""
+    import json
+
+    from edopt.cli import main
+    f = IEEE / "case14.toml"
+    assert main(["codesign", str(f), "--steps", "0.4", "--delays", "0,1", "--out",
+                 str(tmp_path), "-q"]) == 0
+    data = json.loads((tmp_path / "codesign.json").read_text())[0]
+    rows = {(r["objective"], r["designed_for"]): r for r in data["rows"]}
+    assert ("fastest-sampled", "h = 0.4 s, d = 1") in rows and ("robust-delay", "h = 0.4 s") in rows
+    p = load_problem(f)
+    q = replace(p, weights=replace(p.weights, objective="robust-step"))
+    mg = margins(q, plan(q, ground_truth=False), sample=0.4).segments[0]
+    r = rows[("robust-step", "")]
+    assert r["max_step"] == pytest.approx(mg.max_step, rel=1e-5)
+    assert r["radius"]["0.4,0"] == pytest.approx(mg.rate, rel=1e-5)
+    assert "ρ @ h = 0.4, d = 1" in (tmp_path / "codesign.md").read_text()
+    assert main(["codesign", str(f), "--steps", "0,1"]) == 2

@@ -21,7 +21,7 @@ from typing import Callable
 
 from .. import __version__
 from ..errors import DesignError, EdoptError, OptionError, ProblemError, SimulationError, SolverError
-from . import design, run, studies, verify
+from . import codesign, design, run, studies, verify
 from .options import EXIT, Parser
 
 __all__ = ["COMMANDS", "Command", "main", "parser"]
@@ -57,6 +57,7 @@ COMMANDS: tuple[Command, ...] = (
     _command("sweep", studies, studies.SWEEP),
     _command("agents", run, run.AGENTS),
     _command("margins", run, run.MARGINS),
+    _command("codesign", codesign, codesign.CODESIGN),
 )
 
 

@@ -45,7 +45,7 @@ accepting the first strict improvement, then try :data:`JOINT_MOVES` moves of ev
 once toward random points (a min over modes is not smooth: where two modes tie, only a
 joint move improves); every iterate stays feasible (a convex combination of two points of
 each P_i); stop when a sweep improves nothing, after :data:`MAX_SWEEPS` sweeps or
-:data:`EVAL_BUDGET` evaluations.  Tests compare it with a brute-force grid over the
+:data:`EVAL_BUDGET` evaluations in all (the descents share it).  Tests compare it with a brute-force grid over the
 polytopes of small graphs.
 
 **Scope.**  Each evaluation is a dense eigenvalue problem of size n (n(d+1) with a
@@ -66,14 +66,14 @@ import scipy.sparse as sp
 
 from ..errors import OptionError
 from .rows import RowProblem, knapsack, row_vertices, waterfill
-from .sampling import Block, delay_margin, spectral_radius_delayed, step_margin
+from .sampling import STABLE_TOL, Block, delay_margin, spectral_radius_delayed, step_margin
 
 __all__ = ["RobustResult", "robust_step", "robust_delay", "fastest_sampled", "ROBUST_MAX",
            "MAX_SWEEPS", "block_of"]
 
 #: Largest number of agents the network-aware objectives take (dense eigenvalues per
 #: evaluation).
-ROBUST_MAX = 400
+ROBUST_MAX = 200
 #: Row sweeps of the pattern search at most.
 MAX_SWEEPS = 60
 #: Largest in-degree whose row vertices are enumerated (2^(d−1)·d of them with hi finite).
@@ -83,12 +83,12 @@ FRACTIONS = tuple(2.0 ** -k for k in range(7))
 #: Relative improvement below which a move is not accepted (rounding of the eigenvalues).
 IMPROVE_RTOL = 1e-10
 #: Random starting points (besides min-norm, uniform, fastest), descents from the best
-#: starts, joint moves per sweep, evaluations per descent at most, and the fixed seed
+#: starts, joint moves per sweep, evaluations in all at most, and the fixed seed
 #: (the search is deterministic).
 RANDOM_STARTS = 12
 DESCENTS = 3
 JOINT_MOVES = 8
-EVAL_BUDGET = 20_000
+EVAL_BUDGET = 4_000
 SEARCH_SEED = 0
 #: Largest delay the robust-delay scan tries.
 DELAY_SCAN_MAX = 64
@@ -134,6 +134,41 @@ def block_of(rp: RowProblem, w: np.ndarray) -> Block:
     b = np.zeros(rp.m) if rp.pinned is None else np.asarray(rp.pinned, float)
     N = sp.csr_array((w / rp.rho, (rp.rows, rp.cols)), shape=(rp.m, rp.m))
     return Block("design", rp.K, 1.0 + b, N)
+
+
+class _Dense:
+    """The search's fast path: the block K(N − diag D) as a dense array, filled in place
+    (a sparse matrix per evaluation costs more than the eigenvalues at these sizes); the
+    same numbers as :class:`~edopt.design.sampling.Block`, whose functions give the
+    design's final, reported values."""
+
+    def __init__(self, rp: RowProblem):
+        b = np.zeros(rp.m) if rp.pinned is None else np.asarray(rp.pinned, float)
+        self.rp, self.D = rp, 1.0 + b
+        self.N = np.zeros((rp.m, rp.m))
+
+    def fill(self, w) -> np.ndarray:
+        self.N[self.rp.rows, self.rp.cols] = w / self.rp.rho
+        return self.N
+
+    def step(self, w) -> float:
+        mu = np.linalg.eigvals(self.rp.K * (self.fill(w) - np.diag(self.D)))
+        if np.any(mu.real >= 0):
+            return 0.0
+        return float(np.min(2 * np.abs(mu.real) / np.abs(mu) ** 2))
+
+    def radius(self, w, h: float, d: int) -> float:
+        m, K = self.rp.m, self.rp.K
+        A0 = np.diag(1.0 - h * K * self.D)
+        Ad = h * K * self.fill(w)
+        if d == 0:
+            C = A0 + Ad
+        else:
+            C = np.zeros((m * (d + 1), m * (d + 1)))
+            C[:m, :m] = A0
+            C[:m, m * d:] = Ad
+            C[m:, :m * d] = np.eye(m * d)
+        return float(np.max(np.abs(np.linalg.eigvals(C))))
 
 
 def _check(rp: RowProblem, name: str, needs_sample: bool) -> tuple[float | None, int]:
@@ -240,7 +275,8 @@ def _search(rp: RowProblem, score, name: str):
     best = None
     sweeps = 0
     for s0, label, w0 in scored[:DESCENTS]:
-        w, s, ev, sw = _descend(w0.copy(), s0, score, verts, indptr, rng, EVAL_BUDGET)
+        w, s, ev, sw = _descend(w0.copy(), s0, score, verts, indptr, rng,
+                                max(EVAL_BUDGET - evals, 0))
         evals, sweeps = evals + ev, sweeps + sw
         if best is None or s > best[1]:
             best = (w, s, label)
@@ -252,11 +288,14 @@ def robust_step(rp: RowProblem) -> RobustResult:
     """Maximise the largest stable undelayed step of the block (module docstring)."""
     _check(rp, "robust-step", needs_sample=False)
 
+    fast = _Dense(rp)
+
     def score(w):
-        return step_margin(block_of(rp, w))[0]
+        return fast.step(w)
 
     w, s, start, s0, ev, sw = _search(rp, score, "robust-step")
     b = block_of(rp, w)
+    s = step_margin(b)[0]  # the reported value: the margins' own arithmetic
     bound = 2.0 * rp.m / (rp.K * float(np.sum(b.D)))
     return RobustResult(w, "robust-step", float(s), bound, bound - float(s), None, None, 0,
                         start, float(s0), ev, sw, rp.lo, rp.hi)
@@ -266,7 +305,12 @@ def robust_delay(rp: RowProblem) -> RobustResult:
     """At step h, maximise the delay margin; ties: the smallest ρ at the margin."""
     h, _ = _check(rp, "robust-delay", needs_sample=True)
 
+    fast = _Dense(rp)
+
     def score(w):
+        # the scan of delay_margin on the dense path: d = 0, 1, … until ρ >= 1
+        if fast.radius(w, h, 0) >= 1 - STABLE_TOL:
+            return -1.0
         b = block_of(rp, w)
         steps, r_at, _, _, _ = delay_margin(b, h, DELAY_SCAN_MAX)
         if steps is None:  # every d <= scan stable, the sweep undecided: count the scan
@@ -290,8 +334,10 @@ def fastest_sampled(rp: RowProblem) -> RobustResult:
     """At (h, d), minimise ρ of the delayed iteration (maximise 1 − ρ)."""
     h, d = _check(rp, "fastest-sampled", needs_sample=True)
 
+    fast = _Dense(rp)
+
     def score(w):
-        return 1.0 - spectral_radius_delayed(block_of(rp, w), h, d)
+        return 1.0 - fast.radius(w, h, d)
 
     w, s, start, s0, ev, sw = _search(rp, score, "fastest-sampled")
     b = block_of(rp, w)

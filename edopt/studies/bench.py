@@ -32,11 +32,12 @@ _PROBLEMS = Path(__file__).resolve().parents[2] / "problems"
 SIZES = {
     "quick": {"pinv": [8, 100], "design": [10_000], "objectives": [200],
               "centralized": [32, 1000], "simulate": [20], "paper": False,
-              "fastest": [1000], "fastest_slsqp": [20]},
+              "fastest": [1000], "fastest_slsqp": [20], "robust": [20]},
     "full": {"pinv": [8, 100, 500, 1000], "design": [10_000, 100_000, 1_000_000],
              "objectives": [1000, 10_000], "centralized": [32, 1000, 10_000, 100_000],
              "simulate": [1000, 10_000], "paper": True,
-             "fastest": [100_000], "fastest_slsqp": [50]},  # 10^6: > 14 min, see README
+             "fastest": [100_000], "fastest_slsqp": [50],  # 10^6: > 14 min, see README
+             "robust": [20, 100, 200]},
 }
 #: A route whose single (warm-up) run takes longer than this is timed once, and said so
 #: (runs = 1 in the table): it keeps the full run near 8 minutes on 2 cores.
@@ -329,6 +330,32 @@ def _bench_simulate(sizes, repeat, rows, log):
             log(r)
 
 
+def _bench_robust(sizes, repeat, rows, log):
+    """The network-aware objectives' design time (edopt.design.robust) against the closed-form
+    min-norm design on the same graph: a dense eigenvalue problem per evaluation, so they
+    stop at ROBUST_MAX agents (10^3 and above: not offered)."""
+    from ..design.weights import design_graph
+
+    for m in sizes.get("robust", [20]):
+        A = _graph(m)
+        v = np.random.default_rng(m).uniform(0.1, 1.0, m)
+        pinned = np.zeros(m, bool)
+        pinned[0] = True
+        tb, nb, _ = _time(lambda: design_graph(A, v, pinned=pinned, eig_check=False), repeat)
+        rows.append(Row("weights: network-aware objectives", m, "min-norm closed form", tb, nb,
+                        note="baseline"))
+        log(rows[-1])
+        for obj, kw in (("robust-step", {}), ("fastest-sampled", {"sample": 0.4, "delay": 1})):
+            t, n, d = _time(lambda: design_graph(A, v, objective=obj, pinned=pinned, **kw),
+                            min(repeat, 3))
+            c = d.certificate
+            acc = f"value {c.design_value:.4g}" + (
+                "" if c.design_bound is None else f", bound {c.design_bound:.4g}")
+            rows.append(Row("weights: network-aware objectives", m, f"edopt {obj}", t, n, acc,
+                            tb / t))
+            log(rows[-1])
+
+
 def run_bench(*, quick: bool = False, repeat: int = 5, sizes: dict | None = None, log=print) -> list[Row]:
     """Run every benchmark group; returns the rows (also passed to ``log`` as they come)."""
     sz = sizes or SIZES["quick" if quick else "full"]
@@ -342,6 +369,7 @@ def run_bench(*, quick: bool = False, repeat: int = 5, sizes: dict | None = None
     for fn in (_bench_weights, _bench_objectives, _bench_fastest, _bench_centralized, _bench_simulate):
         fn(sz, repeat, rows, show)
     _bench_saturated(sz, repeat, rows, show)
+    _bench_robust(sz, repeat, rows, show)
     return rows
 
 
