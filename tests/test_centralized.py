@@ -17,7 +17,7 @@ WRHO = [0.195, 0.195, 0.585, 0.585, 0.78, 0.78, 0.39, 0.39]
 def test_case1_hand_solution():
     """γ = Wρ; P_i = (γ − β_i)/2α_i by hand for SG1 (γ = 0.195)."""
     p = load_problem(PAPER / "case1.toml")
-    r = solve_centralized(p)
+    r = solve_centralized(p, solver="CLARABEL")
     assert r.status == "optimal" and r.solver == "CLARABEL"
     np.testing.assert_allclose(r.gamma, WRHO, atol=1e-9)
     np.testing.assert_allclose(r.P[:4], [14.375, 12.5, 5.0, 11.875], atol=1e-6)
@@ -67,7 +67,7 @@ def test_shipped_problems_cvxpy_equals_analytic(path, solver):
 def test_random_problems_cvxpy_equals_analytic(m, dgs, mu, seed, limits, pscale):
     p = random_problem(m, dgs=dgs, mu=mu, seed=seed, limits=limits)
     p = replace(p, prices=p.prices * pscale, initial=None)  # drive DGs onto their limits
-    r = solve_centralized(p)
+    r = solve_centralized(p, solver="CLARABEL")
     a = analytic_optimum(p)
     assert r.status == "optimal"
     np.testing.assert_allclose(r.P, a.P, atol=1e-6)
@@ -83,7 +83,7 @@ def test_bound_multipliers_and_clip():
     p = load_problem(PAPER / "case1.toml")
     p = replace(p, p_max=np.full(p.n, 60.0), initial=None)
     a = analytic_optimum(p)
-    r = solve_centralized(p)
+    r = solve_centralized(p, solver="CLARABEL")
     g = a.gamma[p.dg_subgrid]
     np.testing.assert_allclose(a.P, np.clip((g - p.beta) / (2 * p.alpha), 0, 60), atol=0)
     at_max = a.P == 60.0

@@ -140,7 +140,7 @@ def test_perturbed_optimum_is_rejected():
     assert k.complementarity / (k.price_scale * k.power_scale) < 1e-13
     np.testing.assert_allclose(k.projection, 3e-4, rtol=1e-6)
     assert not k.within() and k.worst_name == "projection"
-    r = solve_centralized(p)
+    r = solve_centralized(p, solver="CLARABEL")
     assert r.P[0] == p.p_max[0] and r.kkt.within()
 
 
@@ -235,7 +235,7 @@ def test_a_failing_solver_falls_through_to_the_next_route(monkeypatch):
             return C._Raw("infeasible")  # a false claim on a problem without coupled limits
         return real(problem, t, name, opts, verbose)
     monkeypatch.setattr(C, "_cvxpy_point", crash)
-    r = solve_centralized(p)
+    r = solve_centralized(p, solver="CLARABEL")
     assert (r.status, r.route) == ("optimal", "analytic")
     np.testing.assert_allclose(r.P, a.P, rtol=0, atol=1e-12)
     assert r.warnings[0].startswith("CLARABEL+polish failed: solver crashed")
@@ -290,3 +290,26 @@ def test_a_nan_residual_is_never_within_tolerance():
     k = kkt_residuals(p, 0.0, a.P, P_M, a.gamma, a.mu_lo, a.mu_hi)
     assert not k.within() and np.isnan(k.worst_scaled)
     assert analytic_optimum(p).kkt.within()  # the real optimum still passes
+
+
+def test_the_default_route_asks_no_solver_when_the_closed_form_passes(monkeypatch):
+    """Without coupled limits the default route is the closed form, accepted on edopt's
+    residuals (the route and the attempt say so) and equal to Clarabel's polished point;
+    with coupled limits, or a named solver, the solver's route comes first."""
+    import edopt.optimum.solve as C
+    p = _problem(5)
+    ref = solve_centralized(p, solver="CLARABEL", fallback=False)
+    asked = []
+    real = C._cvxpy_point
+    monkeypatch.setattr(C, "_cvxpy_point", lambda *a: asked.append(a[2]) or real(*a))
+    r = solve_centralized(p)
+    assert (r.status, r.route, r.solver) == ("optimal", "analytic", "analytic") and not asked
+    assert [(a["route"], a["outcome"]) for a in r.attempts] == [("analytic", "accepted")]
+    np.testing.assert_allclose(r.P, ref.P, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(r.gamma, ref.gamma, rtol=0, atol=1e-12)
+    assert r.kkt.within() and r.warnings == ()
+    assert solve_centralized(p, fallback=False).route == "CLARABEL+polish" and asked == ["CLARABEL"]
+    q = Problem(**_hand(), pm_max=np.array([60.0, np.inf]))
+    r = solve_centralized(q)
+    assert (r.status, r.route) == ("optimal", "CLARABEL+polish")
+    np.testing.assert_allclose(r.P, [40.0, 10.0], rtol=0, atol=1e-9)

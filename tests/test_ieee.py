@@ -88,7 +88,7 @@ def test_shipped_ieee_problem_solves(path):
     """cvxpy + Clarabel against the closed form, at tolerances scaled to the system (MW-size
     loads in kW); every UG's target Wᵀ P_M* > 0, as R's design needs."""
     p = load_problem(path)
-    r, a = solve_centralized(p), analytic_optimum(p)
+    r, a = solve_centralized(p, solver="CLARABEL"), analytic_optimum(p)
     assert r.status == "optimal" and r.kkt.worst <= 1e-7
     atol = 1e-10 * np.sum(np.abs(p.load))  # [kW]: 2e-3 kW on case300's 23.5 GW
     np.testing.assert_allclose(r.P, a.P, rtol=0, atol=atol)

@@ -13,6 +13,18 @@ written ``D − 𝒬ᵀP − P_M == 0`` so that cvxpy's dual value is +γ_j (wit
 
 Building the model (:func:`build_model`) is kept apart from solving it
 (:mod:`edopt.optimum.solve`), so tests can inspect it (``is_dcp()``, ``is_qp()``).
+
+The cost is written ``α @ square(P)``: cvxpy hands the QP solver P's n variables and a
+diagonal quadratic form (at 10^5 DGs 125 k variables, 225 k rows, 325 k nonzeros for
+Clarabel), where ``sum_squares(multiply(√α, P))`` adds n auxiliary variables and n rows
+(225 k / 325 k / 525 k) for the same optimum.
+
+The data enter as constants, not as cvxpy parameters: cvxpy 1.9's DPP path for a QP
+extracts the objective's coefficients as a dense (variables × parameters) array
+(``coeff_extractor``, "TODO keep sparse"), so a model with the loads and prices as
+parameters takes seconds to compile at 10^4 DGs (a tenth of a second canonicalised with
+constants) and does not fit in memory at 10^5, while a re-solve saves only milliseconds at
+the paper's size.  A segment is re-canonicalised instead.
 """
 from __future__ import annotations
 
@@ -51,8 +63,7 @@ def build_model(problem: Problem, *, t: float = 0.0) -> CentralizedModel:
     P_M = cp.Variable(m, name="P_M")
     c = seg.W @ seg.prices
     D = problem.subgrid_sum(seg.loads)
-    cost = (cp.sum_squares(cp.multiply(np.sqrt(problem.alpha), P)) + problem.beta @ P
-            + c @ P_M)
+    cost = problem.alpha @ cp.square(P) + problem.beta @ P + c @ P_M
     balance = D - problem.Q.T @ P - P_M == 0
     cons = [balance]
     lo_idx = np.flatnonzero(np.isfinite(problem.p_min))

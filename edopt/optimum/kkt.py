@@ -111,12 +111,14 @@ def _nan_max(values) -> float:
     return float("nan") if np.isnan(v).any() else float(v.max())
 
 
-def residual_scales(problem: Problem, seg: Segment, P, P_M, gamma) -> tuple[float, float]:
+def residual_scales(problem: Problem, seg: Segment, P, P_M, gamma, *, lam=None, D=None,
+                    c=None) -> tuple[float, float]:
     """``price_scale`` [$/kWh] and ``power_scale`` [kW] of a point (see :class:`KKT`); NaN
-    for a point with NaN entries."""
-    c = seg.W @ seg.prices
-    lam = 2 * problem.alpha * P + problem.beta
-    D = problem.subgrid_sum(seg.loads)
+    for a point with NaN entries.  ``lam``, ``D``, ``c`` (λ of P, the subgrid loads, Wρ)
+    when the caller has them already."""
+    c = seg.W @ seg.prices if c is None else c
+    lam = 2 * problem.alpha * P + problem.beta if lam is None else lam
+    D = problem.subgrid_sum(seg.loads) if D is None else D
     ps = max(1.0, *(float(np.max(np.abs(x), initial=0)) for x in (gamma, lam, c)))
     ws = max(1.0, float(np.max(np.abs(D) + problem.subgrid_sum(np.abs(P)), initial=0)),
              float(np.max(np.abs(P_M), initial=0)),
@@ -133,53 +135,71 @@ def _sensitivity(problem: Problem, W) -> tuple[np.ndarray, np.ndarray]:
     return kap, (W**2).T @ kap
 
 
+def _complementarity(mult, s) -> float:
+    """max |multiplier · slack|; an absent limit (slack inf) carries no multiplier: 0 where
+    the multiplier is 0, inf where it is not (never inf·0)."""
+    with np.errstate(invalid="ignore"):
+        fin = np.isfinite(s)
+        if fin.all():  # every limit present (the common case for DG limits): no masking
+            return float(np.max(np.abs(mult * s), initial=0))
+        prod = np.where(fin, mult * s, np.where(mult == 0, 0.0, np.inf))
+    return float(np.max(np.abs(prod), initial=0))
+
+
+def _max(x) -> float:
+    return float(np.max(x, initial=0))
+
+
 def kkt_residuals(problem: Problem, t: float, P, P_M, gamma, mu_lo, mu_hi, nu=None) -> KKT:
     """KKT residuals of a candidate primal-dual point (absolute, see :class:`KKT`).
 
     ``nu`` holds the coupled-limit multipliers (``pm_min``, ``pm_max`` (m,), ``ug_min``,
     ``ug_max`` (μ,)), entering P_M's stationarity c_j − γ_j − ν_lo,j + ν_hi,j
     + Σ_k w_jk (η_hi,k − η_lo,k) = 0.
+
+    Each residual is one pass or a few over the DGs (no concatenated copies; a DG's
+    violation max(p_min − P, P − p_max, 0) is the sum of the two one-sided violations, as
+    p_min <= p_max), so the check costs a few times the closed form it certifies.
     """
     p = problem
     seg = p.segment_at(t)
     P, P_M, gamma = (np.asarray(x, float) for x in (P, P_M, gamma))
+    mu_lo, mu_hi = np.asarray(mu_lo, float), np.asarray(mu_hi, float)
     nu = nu or {}
     zm, zu = np.zeros(p.m), np.zeros(p.mu)
     n_lo, n_hi = nu.get("pm_min", zm), nu.get("pm_max", zm)
     e_lo, e_hi = nu.get("ug_min", zu), nu.get("ug_max", zu)
-    c = seg.W @ seg.prices - n_lo + n_hi + seg.W @ (e_hi - e_lo)
+    c0 = seg.W @ seg.prices
+    c = c0 - n_lo + n_hi + seg.W @ (e_hi - e_lo)
     D = p.subgrid_sum(seg.loads)
     lam = 2 * p.alpha * P + p.beta
     g = gamma[p.dg_subgrid]
-    stat = max(float(np.max(np.abs(lam - g - mu_lo + mu_hi), initial=0)),
-               float(np.max(np.abs(c - gamma), initial=0)))
-    bal = float(np.max(np.abs(p.subgrid_sum(P) + P_M - D), initial=0))
+    stat = max(_max(np.abs(lam - g - mu_lo + mu_hi)), _max(np.abs(c - gamma)))
+    bal = _max(np.abs(p.subgrid_sum(P) + P_M - D))
     PUG = seg.W.T @ P_M
-    viol = np.concatenate([np.maximum(p.p_min - P, 0) + np.maximum(P - p.p_max, 0),
-                           np.maximum(p.pm_min - P_M, 0) + np.maximum(P_M - p.pm_max, 0),
-                           np.maximum(p.ug_min - PUG, 0) + np.maximum(PUG - p.ug_max, 0)])
-    bounds = float(np.max(viol, initial=0))
-    dual = float(np.max(np.maximum(-np.concatenate([mu_lo, mu_hi, n_lo, n_hi, e_lo, e_hi]), 0),
-                        initial=0))
-
-    def slack(x, lim, sign):
-        with np.errstate(invalid="ignore"):
-            return np.where(np.isfinite(lim), sign * (x - lim), np.inf)
-    kap_m, kap_u = _sensitivity(p, seg.W)
-    pairs = [(mu_lo, slack(P, p.p_min, 1), None), (mu_hi, slack(P, p.p_max, -1), None),
-             (n_lo, slack(P_M, p.pm_min, 1), kap_m), (n_hi, slack(P_M, p.pm_max, -1), kap_m),
-             (e_lo, slack(PUG, p.ug_min, 1), kap_u), (e_hi, slack(PUG, p.ug_max, -1), kap_u)]
-    comp, natural = 0.0, 0.0
+    bounds = _nan_max([_max(p.p_min - P), _max(P - p.p_max),
+                       _max(np.maximum(p.pm_min - P_M, 0) + np.maximum(P_M - p.pm_max, 0)),
+                       _max(np.maximum(p.ug_min - PUG, 0) + np.maximum(PUG - p.ug_max, 0))])
+    mults = (mu_lo, mu_hi, n_lo, n_hi, e_lo, e_hi)
+    lows = [float(np.min(x, initial=0)) for x in mults]
+    dual = float("nan") if any(np.isnan(lows)) else max(0.0, -min(lows))
+    with np.errstate(invalid="ignore"):  # an absent limit: slack +inf (x finite)
+        s_dg = (P - p.p_min, p.p_max - P)
+        s_pm = (P_M - p.pm_min, p.pm_max - P_M)
+        s_ug = (PUG - p.ug_min, p.ug_max - PUG)
+    comp = 0.0
+    for mult, sl in zip(mults, s_dg + s_pm + s_ug):
+        comp = max(comp, _complementarity(mult, sl))
+    coupled_mults = (n_lo, n_hi, e_lo, e_hi)
+    if any(np.any(x != 0) for x in coupled_mults):
+        kap_m, kap_u = _sensitivity(p, seg.W)
+    else:  # κ·0 = 0 for every (finite) κ: the natural map is min(slack, 0)
+        kap_m, kap_u = 0.0, 0.0
+    natural = 0.0
     with np.errstate(invalid="ignore"):
-        for mult, s, kap in pairs:
-            # an absent limit (slack inf) carries no multiplier: 0, not inf·0
-            prod = np.where(np.isfinite(s), mult * s, np.where(mult == 0, 0.0, np.inf))
-            comp = max(comp, float(np.max(np.abs(prod), initial=0)))
-            if kap is not None:
-                natural = max(natural, float(np.max(np.abs(np.minimum(s, kap * mult)),
-                                                    initial=0)))
+        for mult, sl, kap in zip(coupled_mults, s_pm + s_ug, (kap_m, kap_m, kap_u, kap_u)):
+            natural = max(natural, _max(np.abs(np.minimum(sl, kap * mult))))
     proj = np.abs(P - np.clip((g - p.beta) / (2 * p.alpha), p.p_min, p.p_max))
-    projection = max(float(np.max(proj, initial=0)), natural)
-    ps, ws = residual_scales(p, seg, P, P_M, gamma)
+    projection = max(_max(proj), natural)
+    ps, ws = residual_scales(p, seg, P, P_M, gamma, lam=lam, D=D, c=c0)
     return KKT(stat, bal, bounds, dual, comp, ps, ws, projection)
-

@@ -25,12 +25,14 @@ import numpy as np
 from ..errors import SolverError
 from ..model.problem import Problem, Segment
 from ..util.console import captured_output
+from .analytic import analytic_optimum
 from .build import build_model
 from .feasibility import infeasibility
 from .kkt import KKT, KKT_RTOL, kkt_residuals
 from .polish import polish, start_from_point
 from .result import DispatchResult
-from .solvers import DEFAULT_SOLVER, FALLBACK_SOLVERS, ROUTE_OPTIONS, solver_name
+from .solvers import (DEFAULT_SOLVER, FALLBACK_SOLVERS, ROUTE_OPTIONS, available_solvers,
+                      solver_name)
 
 __all__ = ["solve_centralized"]
 
@@ -167,20 +169,29 @@ def _solver_free_step(p: Problem, t: float, seg: Segment, rtol: float
     return {"route": res.route, "polish_iterations": pol.iterations}, res
 
 
+def _analytic_step(p: Problem, t: float) -> tuple[dict, DispatchResult]:
+    """The closed form (eq. (MCc)) with its KKT residuals, no solver asked."""
+    res = analytic_optimum(p, t=t)
+    return {"route": "analytic"}, res
+
+
 def _routes(p: Problem, t: float, name: str, options: dict | None, verbose: bool,
-            polish_point: bool, fallback: bool, rtol: float) -> list[_Route]:
+            polish_point: bool, fallback: bool, rtol: float, auto: bool) -> list[_Route]:
     """The routes in the order they are tried (see :func:`solve_centralized`)."""
     seg = p.segment_at(t)
+    first = []
+    if auto and fallback and polish_point and not p.has_coupled_limits:
+        first = [_Route(partial(_analytic_step, p, t))]
     names = [name]
     if fallback and polish_point:
-        names += [s for s in FALLBACK_SOLVERS if s not in names and s in cp.installed_solvers()]
+        names += [s for s in FALLBACK_SOLVERS if s not in names and s in available_solvers()]
     out = []
     for k, nm in enumerate(names):
         opts = dict(ROUTE_OPTIONS.get(nm, {}) if (options is None or k > 0) else options)
         out.append(_Route(partial(_solver_step, p, t, seg, nm, opts, verbose, polish_point, rtol)))
-    if fallback and polish_point:
+    if fallback and polish_point and not first:
         out.append(_Route(partial(_solver_free_step, p, t, seg, rtol), detailed=False))
-    return out
+    return first + out
 
 
 # --------------------------------------------------------------------------- accept
@@ -241,7 +252,7 @@ def _unsolved(problem, t, status, solver, build_time, solve_time, message,
 
 
 # --------------------------------------------------------------------------- the entry point
-def solve_centralized(problem: Problem, *, t: float = 0.0, solver: str = DEFAULT_SOLVER,
+def solve_centralized(problem: Problem, *, t: float = 0.0, solver: str | None = None,
                       options: dict | None = None, verbose: bool = False,
                       polish_point: bool = True, fallback: bool = True,
                       rtol: float = KKT_RTOL) -> DispatchResult:
@@ -250,6 +261,11 @@ def solve_centralized(problem: Problem, *, t: float = 0.0, solver: str = DEFAULT
     Routes, in order, until one gives a point whose residuals are all within ``rtol`` of
     the data's scale (:meth:`KKT.within <edopt.optimum.kkt.KKT.within>`):
 
+    0. The default route (``solver`` not named) of a problem without coupled limits:
+       ``analytic``, the closed form (:func:`~edopt.optimum.analytic.analytic_optimum`),
+       accepted on the same residuals as any solver's point, so no solver is asked
+       (``route`` says so).  With coupled limits, or when a solver is named, this step
+       is skipped.
     1. ``SOLVER+polish`` for the requested solver, then for each of
        :data:`FALLBACK_SOLVERS` not yet tried: cvxpy at :data:`ROUTE_OPTIONS`; the active
        set its point implies (the DGs' classification from its γ, the coupled limits from
@@ -268,8 +284,10 @@ def solve_centralized(problem: Problem, *, t: float = 0.0, solver: str = DEFAULT
     problem : Problem
     t : float
         Time [s] whose data (prices, loads, W) is used; events at t are in force.
-    solver : str
-        Any installed cvxpy solver; ``CLARABEL`` (default), ``OSQP``, ``HIGHS``, ...
+    solver : str, optional
+        Any installed cvxpy solver: ``CLARABEL``, ``OSQP``, ``HIGHS``, ...  Named, its
+        route comes first; not named, the default route (step 0, then
+        :data:`~edopt.optimum.solvers.DEFAULT_SOLVER`).
     options : dict, optional
         Solver options, replacing :data:`ROUTE_OPTIONS` for the requested solver.
     verbose : bool
@@ -278,7 +296,8 @@ def solve_centralized(problem: Problem, *, t: float = 0.0, solver: str = DEFAULT
         False: take the requested solver's raw point (no polish, no other route); the
         status is still edopt's, from the residuals.
     fallback : bool
-        False: the requested solver's route only (for cross-checks between routes).
+        False: the requested solver's route only (the default solver's when none is
+        named; for cross-checks between routes).
     rtol : float
         Acceptance tolerance of the residuals, relative to the data's scale.
 
@@ -297,11 +316,12 @@ def solve_centralized(problem: Problem, *, t: float = 0.0, solver: str = DEFAULT
     SolverError
         Every route failed without a point (the message names each route's failure).
     """
-    name = solver_name(solver, "QP")  # the model is a QP: only a QP-capable solver
+    auto = solver is None
+    name = solver_name(DEFAULT_SOLVER if auto else solver, "QP")  # a QP-capable solver
     t0 = time.perf_counter()
     why = infeasibility(problem, t=t)
     if why:
         return _unsolved(problem, t, "infeasible", name, time.perf_counter() - t0, 0.0,
                          "; ".join(why), route="infeasibility certificate")
-    return _accept(_routes(problem, t, name, options, verbose, polish_point, fallback, rtol),
-                   rtol)
+    return _accept(_routes(problem, t, name, options, verbose, polish_point, fallback, rtol,
+                           auto), rtol)

@@ -9,6 +9,8 @@ cvxpy is imported only when a function needs it, so importing the constants is c
 """
 from __future__ import annotations
 
+from functools import cache
+
 from ..errors import OptionError
 
 __all__ = ["DEFAULT_SOLVER", "FALLBACK_SOLVERS", "ROUTE_OPTIONS", "SOLVER_OPTIONS",
@@ -41,11 +43,18 @@ FALLBACK_SOLVERS = (DEFAULT_SOLVER, "OSQP")
 _KIND_NAMES = {"QP": "quadratic programs", "LP": "linear programs"}
 
 
-def available_solvers() -> list[str]:
-    """The cvxpy solvers installed here (upper case names)."""
+@cache
+def _installed() -> tuple[str, ...]:
+    """``cvxpy.installed_solvers()``, asked once per process: each call imports every
+    solver's module to see whether it is there (~15 ms, three times per solve before)."""
     import cvxpy as cp
 
-    return list(cp.installed_solvers())
+    return tuple(cp.installed_solvers())
+
+
+def available_solvers() -> list[str]:
+    """The cvxpy solvers installed here (upper case names)."""
+    return list(_installed())
 
 
 def solvers_for(kind: str) -> list[str]:
@@ -64,7 +73,7 @@ def solvers_for(kind: str) -> list[str]:
     if kind not in _KIND_NAMES:
         raise OptionError(f"problem kind must be one of {', '.join(_KIND_NAMES)}, found {kind!r}")
     out = []
-    for name in cp.installed_solvers():
+    for name in _installed():
         if name in defines.QP_SOLVERS:
             out.append(name)
             continue
@@ -83,12 +92,10 @@ def solvers_for(kind: str) -> list[str]:
 def solver_name(solver: str, kind: str | None = None) -> str:
     """The cvxpy name of ``solver`` (case-insensitive); OptionError naming why it cannot be
     used: not installed, or (with ``kind``) unable to solve that kind of problem."""
-    import cvxpy as cp
-
     name = str(solver).upper()
-    if name not in cp.installed_solvers():
+    if name not in _installed():
         hint = f"; {kind} solvers installed here: {', '.join(solvers_for(kind))}" if kind else \
-            f"; installed: {', '.join(cp.installed_solvers())}"
+            f"; installed: {', '.join(_installed())}"
         raise OptionError(f"--solver: unknown or not installed solver {solver!r}{hint}")
     if kind is not None and name not in solvers_for(kind):
         raise OptionError(f"--solver: solver {name!r} cannot solve {_KIND_NAMES[kind.upper()]}; "
