@@ -170,7 +170,11 @@ def simulate(problem: Problem, plan, *, times=(), dt: float | None = None,
         Xp, nsw = propagate(p, Mp, gp, scale * (x - shift), grid - seg.t_start, method,
                             progress=within)
         switches += nsw
-        X = Xp / scale[:, None] + shift[:, None]
+        # back from power coordinates in place: only the MC rows have scale != 1, shift != 0
+        # (the same operations as Xp / scale + shift, so the same numbers)
+        X = Xp
+        X[:p.n] /= scale[:p.n, None]
+        X[:p.n] += shift[:p.n, None]
         lam, chi, PM, _ = split_state(p, X)
         inv = invariant(p, lam, chi, PM, seg.loads[:, None])
         drift = float(np.max(np.abs(inv - inv[:, :1]), initial=0.0))
@@ -180,9 +184,13 @@ def simulate(problem: Problem, plan, *, times=(), dt: float | None = None,
         runs.append(SegmentRun(sp_, drift, x.copy()))
         report_progress(progress, seg.index + 1, nseg, "simulate: segments")
     T = np.concatenate(cols_t)
-    X = np.concatenate(cols_x, axis=1)
+    X = np.concatenate(cols_x, axis=1) if len(cols_x) > 1 else cols_x[0]
     lam, chi, PM, PUG = split_state(p, X)
-    Ph = (lam - p.beta[:, None]) / (2 * p.alpha[:, None])
-    sat = np.any((Ph > p.p_max[:, None] + LIMIT_TOL) | (Ph < p.p_min[:, None] - LIMIT_TOL), axis=1)
+    if p.has_dg_limits:
+        Ph = (lam - p.beta[:, None]) / (2 * p.alpha[:, None])
+        sat = np.any((Ph > p.p_max[:, None] + LIMIT_TOL) | (Ph < p.p_min[:, None] - LIMIT_TOL),
+                     axis=1)
+    else:  # no limit to reach: every comparison above is False
+        sat = np.zeros(p.n, bool)
     return Trajectory(p, T, lam, chi, PM, PUG, tuple(runs), tuple(plan.warnings),
                       method, time.perf_counter() - t_wall, int(sat.sum()), switches, plan)

@@ -4,8 +4,14 @@ The ``krylov`` route of :mod:`edopt.run.linear` and the clipped loop's switch-fr
 (:mod:`edopt.run.clipped`) both go through :func:`krylov_affine`: one Arnoldi basis of M
 from the motion r0 = Mx0 + g (Saad 1992), x(t) = x0 + t φ₁(tM) r0, with
 
-- Arnoldi by two passes of classical Gram–Schmidt, the dimension doubled through
-  :data:`KRYLOV_DIMS`;
+- Arnoldi by classical Gram–Schmidt (two matrix–vector products with the basis, BLAS-2
+  streams over it, no per-vector loop) with the DGKS reorthogonalisation test: a second
+  pass only when the first removed more than 1 − 1/√2 of the vector's norm (Daniel,
+  Gragg, Kaufman & Stewart 1976, as ARPACK does), which keeps the basis orthogonal to
+  rounding at half the memory traffic of always two passes;
+- the estimate checked at every dimension of :data:`KRYLOV_DIMS` (steps of 8, then of
+  16 to 64), so the basis stops within a few vectors of the dimension it needs (the cost
+  of Arnoldi grows as its square, the output projection as the dimension);
 - the breakdown rule: h_{j+1,j} <= :data:`BREAKDOWN_TOL`·‖M‖∞ is an invariant subspace.
   It is judged against ‖M‖ (h_{j+1,j} = ‖M v_j − …‖ for a unit v_j), never against the
   state's size: from a large, nearly stationary state that declared an invariant subspace
@@ -25,11 +31,22 @@ import math
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
+from scipy.linalg.blas import dgemm
 
-__all__ = ["BREAKDOWN_TOL", "KRYLOV_DIMS", "KRYLOV_TOL", "krylov_affine", "krylov_windows"]
+__all__ = ["BREAKDOWN_TOL", "KRYLOV_DIMS", "KRYLOV_TOL", "REORTH_ETA", "krylov_affine", "krylov_windows"]
 
-#: Krylov dimensions tried before giving up (the caller falls back or subdivides).
-KRYLOV_DIMS = (40, 80, 160, 320)
+#: Krylov dimensions at which the a posteriori estimate is checked, the last one before
+#: giving up (the caller falls back or subdivides).  A check costs one small dense expm of
+#: the Hessenberg matrix per distinct output step, far less than the Arnoldi steps between.
+KRYLOV_DIMS = (16, 24, 32, 40, 48, 56, 64, 72, 80, 96, 112, 128, 160, 192, 256, 320)
+#: DGKS test: reorthogonalise when the first Gram–Schmidt pass leaves less than this
+#: fraction of the vector's norm.
+REORTH_ETA = 1 / math.sqrt(2)
+#: The estimate must be this far below the tolerance (it is an estimate, not a bound;
+#: checked at close dimensions it would otherwise stop right at the tolerance).
+ESTIMATE_MARGIN = 10.0
+#: Fewest output rows projected per GEMM when progress is reported.
+PROJ_ROWS = 32
 #: Relative accuracy asked of the Krylov approximation (a posteriori estimate).
 KRYLOV_TOL = 1e-11
 #: h_{j+1,j} below this times ‖M‖∞: the basis spans an invariant subspace (breakdown).
@@ -38,14 +55,30 @@ BREAKDOWN_TOL = 1e-14
 
 def _arnoldi_step(M, V: np.ndarray, H: np.ndarray, j: int) -> None:
     """Column j of H and row j + 1 of V (unnormalised if h_{j+1,j} = 0): M V[j]
-    orthogonalised against V[:j+1] by two passes of classical Gram–Schmidt."""
+    orthogonalised against V[:j+1] by classical Gram–Schmidt, a second pass when the DGKS
+    test (:data:`REORTH_ETA`) asks for it."""
     w = M @ V[j]
+    Vj = V[:j + 1]
+    before = np.linalg.norm(w)
     for _ in range(2):
-        h = V[:j + 1] @ w
-        w -= h @ V[:j + 1]
+        h = Vj @ w
+        w -= h @ Vj
         H[:j + 1, j] += h
-    H[j + 1, j] = np.linalg.norm(w)
-    V[j + 1] = w / H[j + 1, j] if H[j + 1, j] > 0 else w
+        after = np.linalg.norm(w)
+        if after > REORTH_ETA * before:
+            break
+        before = after
+    H[j + 1, j] = after
+    V[j + 1] = w / after if after > 0 else w
+
+
+def _project(U: np.ndarray, Vj: np.ndarray, x0: np.ndarray, out: np.ndarray) -> None:
+    """out = x0 + U Vj (rows) as one BLAS-3 GEMM accumulating into out (C = UV + C):
+    no temporary of out's size, one pass over it."""
+    out[:] = x0
+    r = dgemm(1.0, Vj.T, U.T, 1.0, out.T, overwrite_c=True)
+    if not np.shares_memory(r, out):  # out not contiguous: BLAS worked on a copy
+        out[:] = r.T
 
 
 def _phi_path(H: np.ndarray, j: int, ts: np.ndarray) -> np.ndarray:
@@ -83,7 +116,8 @@ def krylov_affine(M, g: np.ndarray, x0: np.ndarray, ts: np.ndarray, out: np.ndar
     dims : tuple of int
         Krylov dimensions tried in turn (default :data:`KRYLOV_DIMS`).
     progress : callable, optional
-        ``progress(fraction)`` while the rows are written (every 1 %).
+        ``progress(fraction)`` while the rows are written (every 1 %, or every
+        :data:`PROJ_ROWS` rows when that is more).
 
     Returns
     -------
@@ -105,7 +139,9 @@ def krylov_affine(M, g: np.ndarray, x0: np.ndarray, ts: np.ndarray, out: np.ndar
     H = np.zeros((kmax + 1, kmax))
     V[0] = r0 / beta
     j = 0
-    tol = KRYLOV_TOL * max(1.0, float(np.max(np.abs(x0))))
+    # the estimate is the Krylov ODE's residual, not a bound on the error: accept it
+    # ESTIMATE_MARGIN below the tolerance (the error it misses is then well within)
+    tol = KRYLOV_TOL * max(1.0, float(np.max(np.abs(x0)))) / ESTIMATE_MARGIN
     for k in dims:
         breakdown = False
         while j < k:
@@ -118,11 +154,12 @@ def krylov_affine(M, g: np.ndarray, x0: np.ndarray, ts: np.ndarray, out: np.ndar
         est = beta * H[j, j - 1] * np.maximum.accumulate(np.abs(U[:, -1]))
         if np.all(est <= tol):
             U *= beta
-            step = max(1, math.ceil(len(ts) / 100))  # rows in chunks: progress every 1 %
+            # one GEMM for all rows (each row chunk re-reads the whole basis, so small
+            # chunks make the projection memory bound); with progress, >= PROJ_ROWS rows
+            step = len(ts) if progress is None else max(PROJ_ROWS, math.ceil(len(ts) / 100))
             for c0 in range(0, len(ts), step):
                 c1 = min(c0 + step, len(ts))
-                np.matmul(U[c0:c1], V[:j], out=out[c0:c1])
-                out[c0:c1] += x0
+                _project(U[c0:c1], V[:j], x0, out[c0:c1])
                 if progress is not None:
                     progress(c1 / len(ts))
             return j
