@@ -19,6 +19,7 @@ Used by :mod:`edopt.run.clipped`; imports only :mod:`edopt.errors`.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 import scipy.sparse as sp
@@ -37,6 +38,8 @@ SIGN_TOL = 1e-13
 
 #: Power iterations for the weights of the norm in which the MC law contracts.
 WEIGHT_ITERATIONS = 60
+#: Orders of the Taylor series tested per block (their coefficients computed together).
+TAYLOR_BLOCK = 4
 #: Largest number of DGs whose MC matrix Λ is applied dense in the Taylor recursion.
 DENSE_LAM = 300
 
@@ -60,24 +63,29 @@ def horner(C: np.ndarray, s) -> np.ndarray:
     return out
 
 
-def _dhorner(C: np.ndarray, s) -> np.ndarray:
-    R = C.shape[0] - 1
-    if R == 0:
-        return np.zeros(C.shape[1])
-    out = R * C[R]
-    for r in range(R - 1, 0, -1):
-        out = out * s + r * C[r]
-    return out
+@lru_cache(maxsize=64)
+def _binomials(R: int) -> tuple[np.ndarray, np.ndarray]:
+    """B[i, d] = binom(i + d, i) for i + d <= R, else 0 (exact integers as floats), and
+    the row index min(i + d, R) of the coefficient it multiplies."""
+    B = np.zeros((R + 1, R + 1))
+    for i in range(R + 1):
+        for d in range(R + 1 - i):
+            B[i, d] = math.comb(i + d, i)
+    J = np.minimum(np.arange(R + 1)[:, None] + np.arange(R + 1)[None, :], R)
+    return B, J
 
 
 def shift(C: np.ndarray, s) -> np.ndarray:
-    """Coefficients of q(σ) = p(s + σ) (Taylor shift by repeated synthetic division)."""
-    c = C.copy()
-    R = c.shape[0] - 1
-    for i in range(R):
-        for j in range(R - 1, i - 1, -1):
-            c[j] += s * c[j + 1]
-    return c
+    """Coefficients of q(σ) = p(s + σ): q_i = Σ_d binom(i + d, i) s^d c_{i+d}, one
+    contraction for all i (the synthetic division took R(R + 1)/2 vector operations)."""
+    R = C.shape[0] - 1
+    if R == 0:
+        return C.copy()
+    B, J = _binomials(R)
+    C2 = C.reshape(R + 1, -1)
+    sd = np.broadcast_to(np.asarray(s, float), C.shape[1:]).reshape(1, -1) \
+        ** np.arange(R + 1)[:, None]
+    return np.einsum("id,dk,idk->ik", B, sd, C2[J]).reshape(C.shape)
 
 
 def sign_pieces(C: np.ndarray, lim: np.ndarray, h: float, eta: np.ndarray):
@@ -159,23 +167,35 @@ def _newton_roots(cr: np.ndarray, Lr: np.ndarray, fa: np.ndarray, fb: np.ndarray
                   h: float) -> np.ndarray:
     """The one root in (0, L) of each polynomial Σ_r cr[r, k] s^r, strictly monotone on
     [0, L] with values fa, fb of opposite signs at the ends: safeguarded Newton (a step
-    leaving the bracket is a bisection), to rounding."""
+    leaving the bracket is a bisection), to rounding: until the bracket closes, the step
+    falls below rounding, or |f(x)| is within the rounding of its own evaluation
+    (4 (R + 1) ε Σ|c_r x^r|)."""
     a, b = np.zeros(len(Lr)), Lr.copy()
     fa_, fb_ = fa, fb
     x = a - fa_ * (b - a) / (fb_ - fa_)
+    R = cr.shape[0] - 1
+    pows = np.arange(R + 1)[:, None]
+    dcr = pows[1:] * cr[1:]  # the derivative's coefficients
+    acr = np.abs(cr)
+    done = np.zeros(len(x), bool)
     for _ in range(60):
-        fx = horner(cr, x)
+        # f and f' as sums of c_r x^r: two contractions (Horner took 2R vector operations)
+        X = x[None, :] ** pows
+        fx = np.einsum("rk,rk->k", cr, X)
+        # |f(x)| at the rounding of its own evaluation: x is a root of the computed
+        # polynomial to rounding, further steps only move it by noise
+        noise = 4 * (R + 1) * 2.2e-16 * np.einsum("rk,rk->k", acr, np.abs(X))
         left = np.sign(fx) == np.sign(fa_)
         a = np.where(left, x, a)
         fa_ = np.where(left, fx, fa_)
         b = np.where(left, b, x)
-        dfx = _dhorner(cr, x)
+        dfx = np.einsum("rk,rk->k", dcr, X[:-1]) if R else np.zeros(len(x))
         with np.errstate(divide="ignore", invalid="ignore"):
             xn = x - fx / dfx
         bad = ~((xn > a) & (xn < b)) | ~np.isfinite(xn)
         xn = np.where(bad, 0.5 * (a + b), xn)
         # bracket closed, exact zero, or a Newton step below rounding
-        done = (b - a <= 4e-16 * (h + 1)) | (fx == 0) | \
+        done |= (b - a <= 4e-16 * (h + 1)) | (np.abs(fx) <= noise) | \
             (np.abs(xn - x) <= 1e-15 * (h + 1))
         x = np.where(done, x, xn)
         if done.all():
@@ -249,29 +269,29 @@ class OutputLaw:
         v = Lam @ P0 + self.g_lam
         a = [P0, v]
         w = self.w
-        nrm = [0.0, amax(v)]
-        nrw: dict[int, float] = {}  # the w-norms, computed only where the ∞-bound fails
+        nrm = [0.0, amax(v)]  # ‖a_r‖∞
+        nrw = [0.0, float(np.max(np.abs(v) / w, initial=0.0))]  # ‖a_r‖_w
         mi, mw = max(self.mu_inf, 0.0), max(self.mu_w, 0.0)
-
-        def ok(R, hh):
-            p_ = hh ** (R + 1)
-            if _exp(mi * hh) * nrm[R + 1] * p_ <= tol:
-                return True
-            if R + 1 not in nrw:
-                nrw[R + 1] = float(np.max(np.abs(a[R + 1]) / w, initial=0.0))
-            return _exp(mw * hh) * self.w_max * nrw[R + 1] * p_ <= tol
-
         hh = h
         while True:
             if not hh > 1e-9 * h:
                 raise SolverError("saturate: the Taylor series of the MC dynamics does not "
                                   "converge (non-finite state?)")
-            for R in range(1, R_CAP + 1):
-                while len(a) < R + 2:
+            ei, ew = _exp(mi * hh), _exp(mw * hh) * self.w_max
+            # the smallest order R <= R_CAP whose remainder bound holds, tested a block of
+            # TAYLOR_BLOCK orders at a time (the same bounds as one at a time)
+            for R0 in range(1, R_CAP + 1, TAYLOR_BLOCK):
+                Rs = range(R0, min(R0 + TAYLOR_BLOCK, R_CAP + 1))
+                while len(a) < Rs[-1] + 2:
                     a.append(Lam @ a[-1] / len(a))
-                    nrm.append(amax(a[-1]))
-                if ok(R, hh):
-                    return np.array(a[:R + 1]), hh
+                if len(nrm) < len(a):
+                    new = np.abs(np.array(a[len(nrm):]))
+                    nrm += [float(x) for x in new.max(axis=1, initial=0.0)]
+                    nrw += [float(x) for x in (new / w).max(axis=1, initial=0.0)]
+                for R in Rs:
+                    p_ = hh ** (R + 1)
+                    if ei * nrm[R + 1] * p_ <= tol or ew * nrw[R + 1] * p_ <= tol:
+                        return np.array(a[:R + 1]), hh
             hh /= 2
 
     def quiet(self, P: np.ndarray, v: np.ndarray, T_rem: float) -> bool:
