@@ -239,30 +239,79 @@ def _bench_fastest(sizes, repeat, rows, log):
         log(rows[-1])
 
 
+def _plain_cvxpy(p, solver="CLARABEL"):
+    """Baseline for the ground truth, written without edopt's model: the centralized problem
+    of the data at t = 0 posed directly in cvxpy (diagonal quadratic cost, the balance,
+    the DG limits, any coupled limits) and solved at the solver's default settings, no
+    polish.  Returns P."""
+    import cvxpy as cp
+
+    seg = p.segments[0]
+    P, PM = cp.Variable(p.n), cp.Variable(p.m)
+    c = seg.W @ seg.prices
+    D = np.bincount(p.dg_subgrid, weights=seg.loads, minlength=p.m)
+    Q = sp.csr_array((np.ones(p.n), (p.dg_subgrid, np.arange(p.n))), shape=(p.m, p.n))
+    cons = [Q @ P + PM == D]
+    for lim, expr, lo in ((p.p_min, P, True), (p.p_max, P, False), (p.pm_min, PM, True),
+                          (p.pm_max, PM, False)):
+        k = np.flatnonzero(np.isfinite(lim))
+        if len(k):
+            cons.append(expr[k] >= lim[k] if lo else expr[k] <= lim[k])
+    for lim, lo in ((p.ug_min, True), (p.ug_max, False)):
+        k = np.flatnonzero(np.isfinite(lim))
+        if len(k):
+            cons.append(seg.W.T[k] @ PM >= lim[k] if lo else seg.W.T[k] @ PM <= lim[k])
+    cp.Problem(cp.Minimize(p.alpha @ cp.square(P) + p.beta @ P + c @ PM), cons).solve(solver=solver)
+    return np.asarray(P.value, float)
+
+
+def _numpy_closed_form(p):
+    """Baseline for the analytic optimum: eq. (MCc) in bare numpy, no residuals."""
+    seg = p.segments[0]
+    g = (seg.W @ seg.prices)[p.dg_subgrid]
+    P = np.clip((g - p.beta) / (2 * p.alpha), p.p_min, p.p_max)
+    P_M = np.bincount(p.dg_subgrid, weights=seg.loads - P, minlength=p.m)
+    return P, P_M
+
+
 def _bench_centralized(sizes, repeat, rows, log):
+    """The ground truth against plain cvxpy + Clarabel on the same problem (its default
+    route, which accepts the closed form on edopt's residuals when no coupled limit is
+    present, and the route with Clarabel named), and the analytic optimum with its KKT
+    certificate against a bare numpy closed form (issue 30)."""
     from ..optimum.analytic import analytic_optimum
     from ..optimum.solve import solve_centralized
     from ..model.io import load_problem
     from ..model.synth import random_problem
 
     here = _PROBLEMS / "paper" / "case1.toml"
+    group = "centralized ED"
+
+    def add(r):
+        rows.append(r)
+        log(r)
     for n in sizes["centralized"]:
         p = load_problem(here) if n == 32 and here.exists() else random_problem(max(n // 4, 2), seed=7,
                                                                                  limits=True)
         ta, na, a = _time(lambda: analytic_optimum(p), repeat)
-        base = None
+        tb, nb, (Pb, _) = _time(lambda: _numpy_closed_form(p), repeat)
+        tc, nc, Pc = _time(lambda: _plain_cvxpy(p), repeat)
+        add(Row(group, p.n, "plain cvxpy + CLARABEL (default settings)", tc, nc,
+                f"max|P − P*| {float(np.abs(Pc - a.P).max()):.1e} kW", note="baseline"))
+        td, nd, d = _time(lambda: solve_centralized(p), repeat)
+        add(Row(group, p.n, "edopt solve_centralized() default route", td, nd,
+                f"route {d.route}; KKT {d.kkt.worst:.1e}, max|P − P*| "
+                f"{float(np.abs(d.P - a.P).max()):.1e} kW", tc / td))
         for solver in ("CLARABEL", "OSQP"):
             tt, nt, r = _time(lambda: solve_centralized(p, solver=solver), repeat)
-            err = float(np.abs(r.P - a.P).max())
-            rows.append(Row("centralized ED", p.n, f"cvxpy + {solver}", tt, nt,
-                            f"KKT {r.kkt.worst:.1e}, max|P − P*| {err:.1e} kW",
-                            note="baseline", extra={"build": r.build_time, "solve": r.solve_time}))
-            rows[-1].note = f"build {r.build_time:.3g} s + solve {r.solve_time:.3g} s"
-            log(rows[-1])
-            base = tt if base is None else base
-        rows.append(Row("centralized ED", p.n, "edopt analytic (eq. MCc)", ta, na,
-                        f"KKT {a.kkt.worst:.1e}", base / ta))
-        log(rows[-1])
+            add(Row(group, p.n, f"cvxpy + {solver}", tt, nt,
+                    f"edopt {r.route}; KKT {r.kkt.worst:.1e}, max|P − P*| "
+                    f"{float(np.abs(r.P - a.P).max()):.1e} kW; build {r.build_time:.3g} s + "
+                    f"solve {r.solve_time:.3g} s + polish {r.polish_time:.3g} s", tc / tt))
+        add(Row(group, p.n, "bare numpy closed form (eq. MCc, no residuals)", tb, nb,
+                f"max|P − P*| {float(np.abs(Pb - a.P).max()):.1e} kW", note="baseline"))
+        add(Row(group, p.n, "edopt analytic (eq. MCc)", ta, na,
+                f"with its KKT certificate: KKT {a.kkt.worst:.1e}", tb / ta))
 
 
 def _bench_simulate(sizes, repeat, rows, log):
@@ -307,15 +356,16 @@ def _bench_simulate(sizes, repeat, rows, log):
                     f"{label}; with weight design, certificates, invariant (drift "
                     f"{tr.invariant_drift:.1e} kW)" + (f", {tr.switches} saturation switches"
                                                         if sat is not None else ""))
-        for method in ("RK45", "LSODA"):
+        # RK45 at 1e-6 is the ratio's baseline (issue 30); LSODA at 1e-8 beside it
+        for method, tol in (("RK45", 1e-6), ("LSODA", 1e-8)):
             if method == "LSODA" and N > 3000:
                 base = Row("simulation over the horizon", N, "solve_ivp LSODA", float("nan"), 0,
                            "not run: LSODA factorises a dense N × N Jacobian", note="baseline")
             else:
-                tt, nt, Y = _time(lambda: integrate_ivp(Mp, gp, x0, t_eval, method=method, rtol=1e-8,
-                                                        atol=1e-8, saturation=sat), repeat)
+                tt, nt, Y = _time(lambda: integrate_ivp(Mp, gp, x0, t_eval, method=method, rtol=tol,
+                                                        atol=tol, saturation=sat), repeat)
                 err = float(np.abs(Y - X_exact).max())
-                base = Row("simulation over the horizon", N, f"solve_ivp {method} (rtol = atol = 1e-8)"
+                base = Row("simulation over the horizon", N, f"solve_ivp {method} (rtol = atol = {tol:g})"
                            + (", clipped loop" if sat is not None else ""),
                            tt, nt, f"{label}; max error vs exact {err:.1e} kW", note="baseline")
                 if method == "RK45":
@@ -428,7 +478,8 @@ def write_markdown(rows: list[Row], path, *, quick: bool, repeat: int) -> None:
 def _bench_saturated(sizes, repeat, rows, log):
     """Simulation with DG limits (issue 12): edopt's exact clipped-loop propagation
     (:func:`edopt.run.clipped.propagate_clipped`) beside ``solve_ivp`` RK45 on the same
-    clipped loop, same output grid (horizon/240), same run.  Paper Case 1 with its limits
+    clipped loop (rtol = atol = 1e-6, the ratio's baseline of issue 30), same output grid
+    (horizon/240), same run.  Paper Case 1 with its limits
     (p_min = 0, p_max = 120 kW) and with p_max = 60 kW; in full mode also m subgrids × 4 DGs
     of ``random_problem`` with p_max = 30 kW (about 40 % of the DGs at p_max at the optimum,
     every DG at p_min at the start).  Accuracy: RK45's max error against the exact route;
@@ -476,8 +527,8 @@ def _bench_saturated(sizes, repeat, rows, log):
                 rows.append(r)
                 log(r)
             continue
-        tr, nr, Y = _time(lambda: integrate_ivp(Mp, gp, x0, rel, method="RK45", rtol=1e-8,
-                                                atol=1e-8, saturation=p), repeat)
+        tr, nr, Y = _time(lambda: integrate_ivp(Mp, gp, x0, rel, method="RK45", rtol=1e-6,
+                                                atol=1e-6, saturation=p), repeat)
         err = float(np.abs(Y - X).max())
         size = float(np.abs(X).max())
         if N <= 1000:
@@ -485,7 +536,7 @@ def _bench_saturated(sizes, repeat, rows, log):
                               saturation=p)
             acc += f"; max |Δ| vs DOP853 (1e-12) {float(np.abs(Z - X).max()):.1e} kW"
         new = [Row("simulation with DG limits (clipped loop)", N,
-                   "solve_ivp RK45 (rtol = atol = 1e-8)", tr, nr,
+                   "solve_ivp RK45 (rtol = atol = 1e-6)", tr, nr,
                    f"{label}; max error vs exact {err:.1e} kW (states up to {size:.3g} kW)",
                    note="baseline"),
                Row("simulation with DG limits (clipped loop)", N,
