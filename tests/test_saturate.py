@@ -288,3 +288,18 @@ def test_long_steps_with_a_large_log_norm_do_not_overflow():
     _steady_state(p, plan(p), 306, run)  # simulate over 40 time constants, then verify
     assert run.failures == [] and run.runs.get("steady-state") == 1
     assert run.worst["steady-state"] < 1e-3  # VF01/03/06 far inside their tolerances
+
+
+def test_taylor_shift_is_the_recentred_polynomial():
+    """shift(C, s) holds the coefficients of q(σ) = p(s + σ): both evaluated at random σ
+    (degree 0 to 25, scalar and per-column s), to rounding of the coefficients' scale."""
+    from edopt.run.taylor import horner, shift
+    rng = np.random.default_rng(4)
+    for R in (0, 1, 3, 12, 25):
+        C = rng.normal(size=(R + 1, 6)) * (0.6 ** np.arange(R + 1))[:, None]
+        for s in (0.7, rng.uniform(0.0, 1.3, 6)):
+            q = shift(C, s)
+            for sig in rng.uniform(0.0, 0.5, 3):
+                scale = horner(np.abs(C), 1.8)  # >= Σ|c_r||s + σ|^r
+                np.testing.assert_allclose(horner(q, sig), horner(C, s + sig), rtol=0,
+                                           atol=1e-14 * scale.max())
