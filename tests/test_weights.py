@@ -492,7 +492,11 @@ def test_the_default_solver_is_one_constant():
     assert [rel for rel, _ in found] == ["edopt/optimum/solvers.py"], found
     assert solvers.DEFAULT_SOLVER == "CLARABEL"
     assert plan_mod.DEFAULT_SOLVER is wmod.DEFAULT_SOLVER is solvers.DEFAULT_SOLVER
-    assert inspect.signature(solve.solve_centralized).parameters["solver"].default is solvers.DEFAULT_SOLVER
+    # not named, the ground truth takes its default route: the closed form accepted on its
+    # residuals (no coupled limits), else DEFAULT_SOLVER's; fallback=False is that solver's
+    assert inspect.signature(solve.solve_centralized).parameters["solver"].default is None
+    r = solve.solve_centralized(load_problem(PAPER / "case1.toml"), fallback=False)
+    assert r.solver == solvers.DEFAULT_SOLVER and r.route == f"{solvers.DEFAULT_SOLVER}+polish"
 
 
 def test_objective_names_have_one_source():
