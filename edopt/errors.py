@@ -90,7 +90,6 @@ ISSUE_CODES: dict[str, str] = {
                     "strongly connected",
     "design.shape": "an adjacency and a target that do not match",
     "design.bounds": "weight bounds that make a row of eq. (sle) infeasible",
-    "design.solver": "the design solver returned no solution",
     "design.orphan": "after a link event, an agent with no in-edge left",
     "design.strong": "after a link event, a graph in force that is not strongly connected",
     "design.balance": "an intra-cluster digraph that is not balanced (1ᵀL_j ≠ 0)",

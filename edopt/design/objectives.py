@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..model.rules import OBJECTIVE_NAMES
+from .polish import polish_clip, polish_vertex
 from .rows import knapsack, min_norm_edges, waterfill
 
 __all__ = ["Objective", "REGISTRY", "OBJECTIVES", "check_registry"]
@@ -63,6 +64,11 @@ class Objective:
     ``lp`` cost vector is required (and only such an objective reads f: every other one,
     ``min-total`` included, which is f = 1, ignores a file's ``[weights] f``);
     ``needs_lo``: lo > 0 is required (defaulted when not given, and the design states it).
+    ``polish(rp, w, s)`` takes the solver's weights of the cvxpy route to the exact
+    optimum on their active set (:mod:`edopt.design.polish`; a
+    :class:`~edopt.design.polish.PolishedWeights`); None: the solver's point is kept.
+    ``scale(rp)``: the per-edge unit s of the solver's variable x = ω/s in that route
+    (None: :func:`~edopt.design.polish.edge_scale`, unit coefficients in (sle)).
     """
 
     name: str
@@ -72,6 +78,8 @@ class Objective:
     cvxpy_form: Callable | None = None
     needs_f: bool = False
     needs_lo: bool = False
+    polish: Callable | None = None
+    scale: Callable | None = None
 
 
 def _zeros(rp):
@@ -128,32 +136,81 @@ def _cp_min_total(w, rp):
     return cp.Minimize(cp.sum(w)), []  # f = 1, whatever the file's f
 
 
-def _cp_min_max(w, rp):
+def _row_matrix(rp):
+    """(|E|, m) 0/1 matrix: edge e belongs to row rows[e] (one level t_i per row)."""
+    import scipy.sparse as sp
+    return sp.csr_array((np.ones(len(rp.rows)), (np.arange(len(rp.rows)), rp.rows)),
+                        shape=(len(rp.rows), rp.m))
+
+
+def _level_unit(rp):
+    """T_i = c_i / max_{j∈N_i} v_j: within a factor d_i of the uniform row's value."""
+    vmax = np.zeros(rp.m)
+    np.maximum.at(vmax, rp.rows, rp.v_cols)
+    return rp.c / np.where(vmax > 0, vmax, 1.0)
+
+
+def _sc_uniform(rp):
+    return _level_unit(rp)[rp.rows]  # the solver's unit of every edge of row i: T_i
+
+
+def _row_level(rp):
+    """One level per row, t_i = T_i·u_i (:func:`_level_unit`): the solver sees u = O(1)."""
     import cvxpy as cp
-    t = cp.Variable()
-    return cp.Minimize(t), [w <= t]
+    u = cp.Variable(rp.m)
+    return u, _row_matrix(rp) @ cp.multiply(_level_unit(rp), u)
+
+
+def _cp_min_max(w, rp):
+    # per row: min Σ u_i with ω_ij <= t_i.  Each row then takes its own smallest largest
+    # weight, the uniform row (unique), whose largest is the global min max ω: the
+    # tie-break that makes the optimum unique and equal to the closed form's
+    import cvxpy as cp
+    u, t = _row_level(rp)
+    return cp.Minimize(cp.sum(u) / rp.m), [w <= t]
 
 
 def _cp_max_min(w, rp):
     import cvxpy as cp
-    s = cp.Variable()
-    return cp.Maximize(s), [w >= s]
+    u, s = _row_level(rp)  # per row, as min-max: the uniform row, the global max min ω
+    return cp.Maximize(cp.sum(u) / rp.m), [w >= s]
+
+
+def _pl_min_norm(rp, w, s):
+    return polish_clip(rp, w, 0.0, rp.v_cols, s)
+
+
+def _pl_prior(rp, w, s):
+    return polish_clip(rp, w, rp.w0, rp.v_cols, s)
+
+
+def _pl_uniform(rp, w, s):
+    return polish_clip(rp, w, 0.0, 1.0, s)
+
+
+def _pl_lp(rp, w, s):
+    return polish_vertex(rp, w, 1.0 if rp.f is None else rp.f, s)
+
+
+def _pl_min_total(rp, w, s):
+    return polish_vertex(rp, w, 1.0, s)  # f = 1, whatever the file's f
 
 
 #: Every objective, name -> :class:`Objective`.  A new objective is one entry here (and
 #: its tests); :data:`OBJECTIVES`, the CLI's choices and the cvxpy route follow from it.
 REGISTRY: dict[str, Objective] = {o.name: o for o in (
     Objective("min-norm", "QP", "least squares ‖ω‖² (eq. (opti1)); = M̂⁺ρv (eq. (Wm))",
-              _cf_min_norm, _cp_min_norm),
-    Objective("lp", "LP", "min fᵀω, f from the file (eq. (opti))", _cf_lp, _cp_lp, needs_f=True),
+              _cf_min_norm, _cp_min_norm, polish=_pl_min_norm),
+    Objective("lp", "LP", "min fᵀω, f from the file (eq. (opti))", _cf_lp, _cp_lp, needs_f=True,
+              polish=_pl_lp),
     Objective("min-total", "LP", "min Σω (eq. (opti) with f = 1)", _cf_min_total,
-              _cp_min_total),
+              _cp_min_total, polish=_pl_min_total),
     Objective("min-max", "LP", "min max ω (the uniform row attains it)", _cf_uniform,
-              _cp_min_max),
+              _cp_min_max, polish=_pl_uniform, scale=_sc_uniform),
     Objective("prior", "QP", "least change from ω⁰ (default all ones: the unweighted graph)",
-              _cf_prior, _cp_prior),
+              _cf_prior, _cp_prior, polish=_pl_prior),
     Objective("max-min", "LP", "max min ω (the uniform row attains it)", _cf_uniform,
-              _cp_max_min),
+              _cp_max_min, polish=_pl_uniform, scale=_sc_uniform),
     Objective("fastest", "spectral",
               "max rate K·(−abscissa) of (𝒜∘Ω)/ρ − I − B: selective greedy with a "
               "Collatz–Wielandt optimality bound (needs lo > 0)", _cf_fastest, None,

@@ -31,7 +31,8 @@ LP (opti) states no sign constraint, but the Lemma needs ω >= 0):
 τ_i is found by bisection on the monotone row equation, then made exact by solving the
 row equation on the free edges (kernels in :mod:`edopt.design.rows`).  Each convex objective is
 also posed in cvxpy (:data:`DEFAULT_SOLVER` Clarabel; OSQP for the QPs, HiGHS for the LPs)
-with ``method="cvxpy"``.  The objectives live in one registry,
+with ``method="cvxpy"``, scaled and polished to the exact optimum on its active set
+(:mod:`edopt.design.cvxroute`, :mod:`edopt.design.polish`).  The objectives live in one registry,
 :data:`edopt.design.objectives.REGISTRY` (name → kind, closed form, cvxpy form,
 description); :data:`~edopt.design.objectives.OBJECTIVES` is its convex part as name →
 "LP"/"QP".  The certificate is :mod:`edopt.design.certificate`'s.
@@ -192,12 +193,12 @@ def design_graph(A, v, *, rho: float | None = None, objective: str = "min-norm",
     rp = RowProblem(rows, cols, m, v, float(rho), lo_, hi_, f=f, w0=w0, pinned=pinned,
                     K=float(K))
     t0 = time.perf_counter()
-    w, status, used, info = _solve(entry, rp, method, solver)
+    w, status, used, info, solve_notes = _solve(entry, rp, method, solver)
     dt = time.perf_counter() - t0
     Om = sp.csr_array((w, (rows, cols)), shape=(m, m))
     cert = _certificate(rp, w, info, eig_check)
     return GraphDesign(objective, used, Om, v, float(rho), cert, dt, status, lo=lo_, hi=hi_,
-                       notes=notes, info=info)
+                       notes=notes + solve_notes, info=info)
 
 
 def _entry(objective: str, method: str) -> Objective:
@@ -270,13 +271,19 @@ def _costs(entry: Objective, objective: str, f, prior, rows, cols):
 
 
 def _solve(entry: Objective, rp: RowProblem, method: str, solver):
-    """(weights per edge, status, method used, the objective's own result or None)."""
+    """(weights per edge, status, method used, the objective's own result or None, notes).
+
+    ``cvxpy``: the scaled, polished route of :mod:`edopt.design.cvxroute`.
+    """
     if method != "closed-form":
-        return (*_cvxpy_design(entry, rp, solver), None)
+        from .cvxroute import design
+
+        w, status, used, notes = design(entry, rp, solver)
+        return w, status, used, None, notes
     out = entry.closed_form(rp)
     if isinstance(out, np.ndarray):
-        return out, "optimal", "closed-form", None
-    return out.weights, "optimal", "closed-form", out
+        return out, "optimal", "closed-form", None, ()
+    return out.weights, "optimal", "closed-form", out, ()
 
 
 def _certificate(rp: RowProblem, w, info, eig_check: bool) -> Certificate:
@@ -291,47 +298,6 @@ def _certificate(rp: RowProblem, w, info, eig_check: bool) -> Certificate:
             extra["abscissa"] = -extra["rate"] / rp.K
         cert = replace(cert, **extra)
     return cert
-
-
-def _cvxpy_solver(solver: str | None) -> str:
-    import cvxpy as cp
-
-    name = (solver or DEFAULT_SOLVER).upper()
-    if name not in cp.installed_solvers():
-        raise OptionError(f"--solver: unknown or not installed solver {solver!r}; "
-                          f"installed: {', '.join(cp.installed_solvers())}")
-    return name
-
-
-def _cvxpy_design(entry: Objective, rp: RowProblem, solver):
-    """The objective's cvxpy form with (sle) and the bounds (OSQP also takes the LPs)."""
-    import cvxpy as cp
-
-    import warnings
-
-    from ..optimum.solvers import SOLVER_OPTIONS
-    from ..util.console import captured_output
-    from ..errors import SolverError
-
-    name = _cvxpy_solver(solver)
-    w = cp.Variable(len(rp.rows), name="omega")
-    Mhat = sp.csr_array((rp.v_cols, (rp.rows, np.arange(len(rp.rows)))),
-                        shape=(rp.m, len(rp.rows)))
-    obj, extra = entry.cvxpy_form(w, rp)
-    cons = [Mhat @ w == rp.c, w >= rp.lo] + ([w <= rp.hi] if np.isfinite(rp.hi) else [])
-    prob = cp.Problem(obj, cons + extra)
-    try:
-        # the solver's banner stays off stdout; cvxpy's "may be inaccurate" warning is the
-        # returned status (GraphDesign.status), which the certificate then judges
-        with captured_output(), warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message="Solution may be inaccurate", category=UserWarning)
-            prob.solve(solver=name, **SOLVER_OPTIONS.get(name, {}))
-    except cp.error.SolverError as exc:
-        raise SolverError(f"solver {name} failed on objective {entry.name!r}: {exc}") from exc
-    if w.value is None:
-        raise DesignError(f"objective {entry.name!r}: solver {name} returned status {prob.status}",
-                          code="design.solver", field=f"weights.objective {entry.name!r}")
-    return np.asarray(w.value, float), prob.status, name
 
 
 @dataclass(frozen=True, eq=False)
