@@ -8,11 +8,12 @@ eq. (sle) and the bounds in cvxpy, as the closed form's cross-check, in three st
    row i of (sle) becomes Σ_j x_ij = d_i, every coefficient 1, whatever the spread of the
    targets v (the closed form needs no such care; a solver does: unscaled, targets over
    seven decades make Clarabel fail and OSQP call a feasible design infeasible).  The
-   bounds become lo/s <= x <= hi/s and the objective is divided by its value at x = 1,
+   bounds become lo/s <= x <= hi/s (an upper bound the row equation already implies is
+   left out) and the objective is divided by its value at x = 1,
    so the solver sees O(1) numbers.
-2. **Solve** (:func:`solve`) with the solver's own robust settings
-   (:data:`edopt.optimum.solvers.ROUTE_OPTIONS`, as the ground truth): the polish, not
-   the solver's tolerance, makes the answer exact.
+2. **Solve** (:func:`solve`) with the solver's own robust settings (:data:`WEIGHT_OPTIONS`:
+   the ground truth's :data:`edopt.optimum.solvers.ROUTE_OPTIONS`, OSQP's infeasibility
+   detection off): the polish, not the solver's tolerance, makes the answer exact.
 3. **Polish** with the objective's ``polish`` (:mod:`edopt.design.polish`): the active
    set read off the solver's point, the free edges re-solved exactly, the KKT conditions
    checked (and the active set corrected where they fail).  An edge at lo = 0 is then an
@@ -38,10 +39,18 @@ from ..optimum.solvers import DEFAULT_SOLVER, ROUTE_OPTIONS
 from .polish import edge_scale
 from .rows import RowProblem
 
-__all__ = ["ACCEPTED", "build", "cvxpy_solver", "design"]
+__all__ = ["ACCEPTED", "WEIGHT_OPTIONS", "build", "cvxpy_solver", "design"]
 
 #: Solver statuses whose point the polish takes on (it then certifies the point itself).
 ACCEPTED = ("optimal", "optimal_inaccurate")
+#: The route's solver settings: :data:`~edopt.optimum.solvers.ROUTE_OPTIONS`, except that
+#: OSQP's infeasibility detection is off (eps_prim_inf, eps_dual_inf ~ 0): the design's
+#: feasibility is decided exactly before the solve, and on skewed rows OSQP's certificate
+#: test misfires ("infeasible" for a design that exists).
+WEIGHT_OPTIONS: dict[str, dict] = {
+    **ROUTE_OPTIONS,
+    "OSQP": {**ROUTE_OPTIONS.get("OSQP", {}), "eps_prim_inf": 1e-15, "eps_dual_inf": 1e-15},
+}
 
 
 def cvxpy_solver(solver: str | None) -> str:
@@ -71,7 +80,13 @@ def build(entry, rp: RowProblem):
     np.maximum.at(big, rp.rows, coef)
     M = sp.csr_array((coef / big[rp.rows], (rp.rows, np.arange(E))), shape=(rp.m, E))
     cons = [M @ x == rp.c / np.where(big > 0, big, 1.0), x >= rp.lo / s]
-    cons += [x <= rp.hi / s] if np.isfinite(rp.hi) else []
+    # an upper bound no feasible point can reach is left out (the row equation with every
+    # other edge at lo already caps ω_ij at ub_ij): a bound of 1e9 units unsettles Clarabel
+    ub = (rp.c[rp.rows] - rp.lo * (np.bincount(rp.rows, rp.v_cols, minlength=rp.m)[rp.rows]
+                                   - rp.v_cols)) / rp.v_cols
+    cap = np.flatnonzero(rp.hi < ub)
+    if len(cap):
+        cons.append(x[cap] <= rp.hi / s[cap])
     # the objective in units of its value at x = 1 (every edge at its scale)
     # (a form's own variables, such as min-max's row levels, are posed in O(1) units too)
     for v in obj.variables():
@@ -99,7 +114,7 @@ def solve(entry, rp: RowProblem, solver: str | None):
         with captured_output(), warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="Solution may be inaccurate",
                                     category=UserWarning)
-            prob.solve(solver=name, **ROUTE_OPTIONS.get(name, {}))
+            prob.solve(solver=name, **WEIGHT_OPTIONS.get(name, {}))
     except cp.error.SolverError as exc:
         raise SolverError(f"objective {entry.name!r}: solver {name} failed (status "
                           f"solver_error): {exc}") from exc

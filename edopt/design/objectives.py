@@ -154,6 +154,16 @@ def _sc_uniform(rp):
     return _level_unit(rp)[rp.rows]  # the solver's unit of every edge of row i: T_i
 
 
+def _sc_global(rp):
+    """One unit for every edge (a QP's Hessian 2I stays isotropic): the largest uniform-row
+    value max_i c_i/Σ_{N_i} v, or the prior's largest weight if larger."""
+    den = np.bincount(rp.rows, weights=rp.v_cols, minlength=rp.m)
+    g = float(np.max(rp.c / np.where(den > 0, den, np.inf), initial=0.0))
+    if rp.w0 is not None:
+        g = max(g, float(np.max(np.abs(rp.w0), initial=0.0)))
+    return np.full(len(rp.rows), g if g > 0 else 1.0)
+
+
 def _row_level(rp):
     """One level per row, t_i = T_i·u_i (:func:`_level_unit`): the solver sees u = O(1)."""
     import cvxpy as cp
@@ -200,7 +210,7 @@ def _pl_min_total(rp, w, s):
 #: its tests); :data:`OBJECTIVES`, the CLI's choices and the cvxpy route follow from it.
 REGISTRY: dict[str, Objective] = {o.name: o for o in (
     Objective("min-norm", "QP", "least squares ‖ω‖² (eq. (opti1)); = M̂⁺ρv (eq. (Wm))",
-              _cf_min_norm, _cp_min_norm, polish=_pl_min_norm),
+              _cf_min_norm, _cp_min_norm, polish=_pl_min_norm, scale=_sc_global),
     Objective("lp", "LP", "min fᵀω, f from the file (eq. (opti))", _cf_lp, _cp_lp, needs_f=True,
               polish=_pl_lp),
     Objective("min-total", "LP", "min Σω (eq. (opti) with f = 1)", _cf_min_total,
@@ -208,7 +218,7 @@ REGISTRY: dict[str, Objective] = {o.name: o for o in (
     Objective("min-max", "LP", "min max ω (the uniform row attains it)", _cf_uniform,
               _cp_min_max, polish=_pl_uniform, scale=_sc_uniform),
     Objective("prior", "QP", "least change from ω⁰ (default all ones: the unweighted graph)",
-              _cf_prior, _cp_prior, polish=_pl_prior),
+              _cf_prior, _cp_prior, polish=_pl_prior, scale=_sc_global),
     Objective("max-min", "LP", "max min ω (the uniform row attains it)", _cf_uniform,
               _cp_max_min, polish=_pl_uniform, scale=_sc_uniform),
     Objective("fastest", "spectral",

@@ -17,8 +17,9 @@ set off the solver's point (an edge within :data:`ACTIVE_RTOL` of its scale s_ij
 is at the bound; s is the solver's unit, :func:`edge_scale` unless the objective has its
 own), re-solves the equality-constrained problem exactly on the free set
 (τ_i in closed form; the row LP on the free edges by a knapsack), checks the KKT
-conditions, and corrects the active set where they fail (a primal-dual active-set
-iteration, at most :data:`MAX_ITER` rounds; the free set of an LP row only grows).  An
+conditions, and corrects the active set where they fail (a safeguarded Newton iteration
+on τ for a clip row, an active-set iteration whose free set only grows for an LP row; at
+most :data:`MAX_ITER` rounds).  An
 edge the polish puts at a bound holds the bound *exactly*, so an edge at lo = 0 is an
 exact zero: the support rule of :class:`edopt.design.certificate.Certificate` (ω > 0, no
 threshold) then reads the same pattern from both routes.
@@ -32,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .rows import RowProblem, knapsack
+from .rows import RowProblem, clip_root, knapsack
 
 __all__ = ["ACTIVE_RTOL", "MAX_ITER", "PolishedWeights", "edge_scale", "polish_clip",
            "polish_vertex"]
@@ -41,7 +42,7 @@ __all__ = ["ACTIVE_RTOL", "MAX_ITER", "PolishedWeights", "edge_scale", "polish_c
 #: tolerances are ~1e-8 in the scaled variable; a wrong guess is corrected by the KKT check).
 ACTIVE_RTOL = 1e-6
 #: Rounds of the active-set correction before the polish gives up (one or two in practice).
-MAX_ITER = 60
+MAX_ITER = 200
 #: Relative tolerance of the KKT checks on ratios (LP rows) and rounding of τ (clip rows).
 KKT_RTOL = 1e-12
 
@@ -85,48 +86,17 @@ def _result(s, w_solver, w, start, state, it, ok) -> PolishedWeights:
 def polish_clip(rp: RowProblem, w_solver: np.ndarray, a, b, s=None) -> PolishedWeights:
     """Polish to ω = clip(a + τ_i b, lo, hi) per row (b > 0), from the solver's active set.
 
-    Each round: τ_i exact on the free set, (c_i − Σ_fixed v ω − Σ_free v a)/Σ_free v b;
-    the new classification of a + τ b.  A fixed point is the row's exact KKT point.  A row
-    with no free edge frees the edge(s) whose breakpoint is nearest in the direction its
-    residual asks.
+    The first round is the exact re-solve on the solver's free set, τ_i =
+    (c_i − Σ_fixed v ω − Σ_free v a)/Σ_free v b; the rounds after it correct the active
+    set by the safeguarded Newton iteration of :func:`edopt.design.rows.clip_root` (which
+    stops at the first τ whose Newton point keeps its active set: the row's KKT point).
     """
-    rows, m, vc, c, lo, hi = rp.rows, rp.m, rp.v_cols, rp.c, rp.lo, rp.hi
-    a = np.broadcast_to(np.asarray(a, float), vc.shape)
-    b = np.broadcast_to(np.asarray(b, float), vc.shape)
     w_solver = np.asarray(w_solver, float)
     s = edge_scale(rp) if s is None else s
-    state = start = _classify(w_solver, lo, hi, ACTIVE_RTOL * s)
-    hi_val = hi if np.isfinite(hi) else 0.0
-    for it in range(1, MAX_ITER + 1):
-        free = state == 0
-        fixed = np.where(state < 0, lo, hi_val)
-        rest = c - np.bincount(rows, np.where(free, 0.0, vc * fixed), minlength=m)
-        fa = np.bincount(rows, np.where(free, vc * a, 0.0), minlength=m)
-        fb = np.bincount(rows, np.where(free, vc * b, 0.0), minlength=m)
-        has = fb > 0
-        tau = np.where(has, (rest - fa) / np.where(has, fb, 1.0), 0.0)
-        x = a + tau[rows] * b
-        new = np.zeros_like(state)
-        new[x <= lo] = -1
-        if np.isfinite(hi):
-            new[x >= hi] = 1
-        new[~has[rows]] = state[~has[rows]]
-        # a row with every edge at a bound and a residual: free its nearest breakpoint(s)
-        need = ~has & (rest != 0) & (np.bincount(rows, minlength=m) > 0)
-        if np.any(need):
-            up = need[rows] & (rest[rows] > 0) & (state < 0)
-            down = need[rows] & (rest[rows] < 0) & (state > 0)
-            for side, key in ((up, (lo - a) / b), (down, -(hi_val - a) / b)):
-                if np.any(side):
-                    best = np.full(m, np.inf)
-                    np.minimum.at(best, rows[side], key[side])
-                    new[side & (key <= best[rows])] = 0
-        w = np.where(state == 0, x, fixed)
-        if np.array_equal(new, state):
-            ok = not np.any(need)
-            return _result(s, w_solver, w, start, state, it, ok)
-        state = new
-    return _result(s, w_solver, w, start, state, MAX_ITER, False)
+    start = _classify(w_solver, rp.lo, rp.hi, ACTIVE_RTOL * s)
+    w, ok, it, state = clip_root(rp.rows, rp.m, a, b, rp.v_cols, rp.c, rp.lo, rp.hi,
+                                 max_iter=MAX_ITER, state=start)
+    return _result(s, w_solver, w, start, state, it, ok)
 
 
 def polish_vertex(rp: RowProblem, w_solver: np.ndarray, f, s=None) -> PolishedWeights:
@@ -149,7 +119,7 @@ def polish_vertex(rp: RowProblem, w_solver: np.ndarray, f, s=None) -> PolishedWe
     hi_val = hi if np.isfinite(hi) else 0.0
     fixed = np.where(start < 0, lo, hi_val)
     nrow = np.bincount(rows, minlength=m)
-    w = fixed.copy()
+    w, it = fixed.copy(), 0
     for it in range(1, MAX_ITER + 1):
         rest = c - np.bincount(rows, np.where(free, 0.0, vc * fixed), minlength=m)
         idx = np.flatnonzero(free)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["RowProblem", "edges_of", "waterfill", "knapsack", "min_norm_edges", "row_vertices"]
+__all__ = ["RowProblem", "edges_of", "waterfill", "clip_root", "knapsack", "min_norm_edges", "row_vertices"]
 
 
 def edges_of(A) -> tuple[np.ndarray, np.ndarray]:
@@ -76,35 +76,104 @@ class RowProblem:
         return bool(self.lo > 0 or np.isfinite(self.hi))
 
 
-def waterfill(rows, m, a, b, v_cols, c, lo, hi, iters: int = 80) -> np.ndarray:
+def waterfill(rows, m, a, b, v_cols, c, lo, hi, iters: int = 200, state=None) -> np.ndarray:
     """Per row, ω_j = clip(a_j + τ_i b_j, lo, hi) with Σ_j v_j ω_j = c_i (b > 0).
 
-    Bisection on τ_i (the row sum is nondecreasing in τ), then τ_i exact from the free set.
+    The weights of :func:`clip_root`; ``state`` (−1 at lo, 0 free, +1 at hi per edge) is
+    an optional starting active set (the cvxpy route's polish starts from its solver's).
     """
-    def rowsum(tau):
-        return np.bincount(rows, weights=v_cols * np.clip(a + tau[rows] * b, lo, hi), minlength=m)
+    return clip_root(rows, m, a, b, v_cols, c, lo, hi, max_iter=iters, state=state)[0]
 
-    # bracket: at τ where every a + τ b <= lo the sum is at its minimum, >= hi at maximum
-    span = np.max(np.abs(a), initial=0) + max(lo, 0) + (hi if np.isfinite(hi) else 0) + \
-        float(np.max(c, initial=0)) / max(float(np.min(v_cols, initial=1)), 1e-300)
-    bmin = float(np.min(b, initial=1.0))
-    tlo = np.full(m, -span / bmin - 1.0)
-    thi = np.full(m, span / bmin + 1.0)
-    for _ in range(iters):
-        mid = 0.5 * (tlo + thi)
-        big = rowsum(mid) > c
-        thi = np.where(big, mid, thi)
-        tlo = np.where(big, tlo, mid)
-    tau = 0.5 * (tlo + thi)
-    x = a + tau[rows] * b
-    free = (x > lo) & (x < hi)
-    clamped = np.clip(x, lo, hi)
-    fixed_sum = np.bincount(rows, weights=np.where(free, 0.0, v_cols * clamped), minlength=m)
-    free_a = np.bincount(rows, weights=np.where(free, v_cols * a, 0.0), minlength=m)
-    free_b = np.bincount(rows, weights=np.where(free, v_cols * b, 0.0), minlength=m)
-    has = free_b > 0
-    tau = np.where(has, (c - fixed_sum - free_a) / np.where(has, free_b, 1.0), tau)
-    return np.where(free, a + tau[rows] * b, clamped)
+
+def clip_root(rows, m, a, b, v_cols, c, lo, hi, *, max_iter: int = 200, state=None):
+    """(ω, converged, iterations, state): τ_i with g_i(τ) = Σ_j v_j clip(a_j + τ b_j, lo, hi) = c_i.
+
+    g_i is continuous, nondecreasing and piecewise linear in τ, with breakpoints
+    (lo − a_j)/b_j and (hi − a_j)/b_j.  Below the smallest lower breakpoint every edge is
+    at lo (g = lo·Σv <= c, the row is feasible); above the largest upper one (or, without
+    hi, at the all-free τ) g >= c: a bracket.  A safeguarded Newton iteration (Newton on
+    the current piece, a bisection whenever Newton leaves the bracket or finds no free
+    edge, and every fourth step) reaches the root's piece, where Newton is exact; a row is
+    done when the Newton point keeps the active set of the point it came from, or g = c
+    to rounding.  The free edges' weights then get one residual correction
+    ω_F += b·r_i/Σ_F v b, so a single free edge solves its row to rounding even where
+    a_j + τ b_j cancels (a weight far below the prior a).  Vectorised over rows: O(|E|)
+    per round.  A bracket of a few ulps is accepted as the root (a bound tie).
+    """
+    a = np.broadcast_to(np.asarray(a, float), v_cols.shape)
+    b = np.broadcast_to(np.asarray(b, float), v_cols.shape)
+    fin = bool(np.isfinite(hi))
+    has_edge = np.bincount(rows, minlength=m) > 0
+    vb = v_cols * b
+
+    def clipped(tau):
+        x = a + tau[rows] * b
+        return x, np.clip(x, lo, hi)
+
+    def classes(x):
+        st = np.zeros(len(x), np.int8)
+        st[x <= lo] = -1
+        if fin:
+            st[x >= hi] = 1
+        return st
+
+    def newton_from(st):
+        free = st == 0
+        hv = hi if fin else 0.0
+        rest = c - np.bincount(rows, np.where(free, 0.0, v_cols * np.where(st < 0, lo, hv)),
+                               minlength=m)
+        fa = np.bincount(rows, np.where(free, v_cols * a, 0.0), minlength=m)
+        fb = np.bincount(rows, np.where(free, vb, 0.0), minlength=m)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(fb > 0, (rest - fa) / fb, np.nan)
+
+    tL = np.full(m, np.inf)
+    np.minimum.at(tL, rows, (lo - a) / b)
+    if fin:
+        tU = np.full(m, -np.inf)
+        np.maximum.at(tU, rows, (hi - a) / b)
+    else:
+        tU = newton_from(np.zeros(len(rows), np.int8))
+    tL = np.where(has_edge, tL, 0.0)
+    tU = np.where(has_edge, np.maximum(tU, tL), 0.0)
+    tau = newton_from(np.asarray(state, np.int8)) if state is not None else np.full(m, np.nan)
+    tau = np.where(np.isfinite(tau) & (tau >= tL) & (tau <= tU), tau, 0.5 * (tL + tU))
+    done = ~has_edge
+    it = 0
+    for it in range(1, max_iter + 1):
+        x, w = clipped(tau)
+        g = np.bincount(rows, v_cols * w, minlength=m)
+        scale = np.bincount(rows, np.abs(v_cols * w), minlength=m) + np.abs(c)
+        hit = np.abs(g - c) <= 4 * np.finfo(float).eps * scale
+        over = g > c
+        tU = np.where(~done & over, np.minimum(tU, tau), tU)
+        tL = np.where(~done & ~over, np.maximum(tL, tau), tL)
+        st = classes(x)
+        slope = np.bincount(rows, np.where(st == 0, vb, 0.0), minlength=m)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tn = np.where(slope > 0, tau + (c - g) / slope, np.nan)
+        inside = np.isfinite(tn) & (tn >= tL) & (tn <= tU)
+        same = np.ones(m, bool)
+        if np.any(inside):
+            xn = a + np.where(inside, tn, tau)[rows] * b
+            diff = classes(xn) != st
+            same = ~np.bincount(rows, diff.astype(float), minlength=m).astype(bool)
+        tiny = (tU - tL) <= 4 * np.finfo(float).eps * np.maximum(np.abs(tL), np.abs(tU))
+        finish = ~done & (hit | (inside & same) | tiny)
+        tau = np.where(finish & inside & same, tn, tau)
+        done = done | finish
+        if done.all():
+            break
+        bisect = ~inside | (it % 4 == 0)
+        tau = np.where(done, tau, np.where(bisect, 0.5 * (tL + tU), tn))
+    x, w = clipped(tau)
+    st = classes(x)
+    free = st == 0
+    r = c - np.bincount(rows, v_cols * w, minlength=m)
+    fb = np.bincount(rows, np.where(free, vb, 0.0), minlength=m)
+    corr = np.where(fb > 0, r / np.where(fb > 0, fb, 1.0), 0.0)
+    w = np.where(free, np.clip(w + b * corr[rows], lo, hi), w)
+    return w, bool(done.all()), it, st
 
 
 def knapsack(rows, m, f, v_cols, c, lo, hi) -> np.ndarray:
