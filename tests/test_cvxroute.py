@@ -297,3 +297,45 @@ def test_every_objective_with_and_without_f_in_the_file(write, case1_text, objec
         np.testing.assert_allclose(d.omega.weights.toarray(), d0.omega.weights.toarray(),
                                    rtol=1e-12, atol=0)
         assert d.omega.certificate.ok == d0.omega.certificate.ok
+
+
+# ----------------------------------------------------- the family in `edopt selftest`
+def test_selftest_runs_the_skewed_family():
+    from edopt.studies.selftest import campaign
+    res = campaign(6, seed=3)
+    assert res.runs.get("routes:skewed", 0) >= 8
+    assert not [f for f in res.failures if f.kind == "routes:skewed"], res.failures
+    assert res.worst["routes:skewed"] <= 1e-9
+
+
+def test_selftest_family_catches_an_unpolished_route(monkeypatch):
+    """Without the polish (the solver's raw point) the family reports the difference."""
+    from edopt.design import cvxroute as C
+    from edopt.studies.skewed import skewed_routes
+
+    real = C.design
+
+    def raw(entry, rp, solver):
+        w, status, name, s = C.solve(entry, rp, solver)
+        return w * (1 + 1e-6), status, name, ()
+    monkeypatch.setattr(C, "design", raw)
+
+    class Run:
+        def __init__(self):
+            self.failures, self.n, self.worst = [], 0, 0.0
+
+        def count(self, kind):
+            self.n += 1
+
+        def value(self, kind, v):
+            self.worst = max(self.worst, v)
+
+        def fail(self, kind, i, msg):
+            self.failures.append(msg)
+    from edopt.studies.selftest import generate
+    p = generate(np.random.default_rng(np.random.SeedSequence(3).spawn(6)[2]), 2)
+    run = Run()
+    skewed_routes(p, 2, np.random.default_rng(0), run, per_problem=3)
+    assert run.n == 3 and len(run.failures) == 3 and run.worst > 1e-7
+    assert all("weights differ" in m for m in run.failures)
+    monkeypatch.setattr(C, "design", real)

@@ -40,11 +40,19 @@ def _abscissa(S: sp.csr_array) -> float | None:
 class Certificate:
     """Facts about a weight matrix, computed by edopt from the weights themselves.
 
-    ``residual`` is ‖(𝒜∘Ω)v − ρ v‖∞ / ‖ρ v‖∞.  ``irreducible``: the support of 𝒜∘Ω (the
-    edges with ω > 0, exactly: irreducibility is a property of the pattern, so no
-    threshold, however skewed the weights) is strongly connected, so Perron–Frobenius
-    makes ρ a simple eigenvalue with v its unique positive eigenvector (``perron``, when
-    also Ω >= 0 and the residual is small).  ``determined`` compares (sle)'s counts: m
+    ``residual`` is ‖(𝒜∘Ω)v − ρ v‖∞ / ‖ρ v‖∞.  ``irreducible``: the support of 𝒜∘Ω is
+    strongly connected, so Perron–Frobenius makes ρ a simple eigenvalue with v its unique
+    positive eigenvector (``perron``, when also Ω >= 0 and the residual is small).
+
+    **The support rule** (one for every route): an edge is in the support iff ω > 0,
+    exactly, with no threshold (irreducibility is a property of the pattern, however
+    skewed the weights).  A designed weight is zero iff the design put it at the lower
+    bound lo = 0: the closed form sets such weights to 0 exactly (the row kernels of
+    :mod:`edopt.design.rows` clip to the bound), and the cvxpy route's polish
+    (:mod:`edopt.design.polish`) puts every edge of its active set at the bound exactly,
+    so a solver's 1e-15 left on an edge the optimum sets to 0 is 0 again, and a solver's
+    −1e-8 is not a negative weight.  Both routes of one design therefore read the same
+    pattern and give the same verdict.  ``determined`` compares (sle)'s counts: m
     equations, |E| unknowns, rank = number of rows with an edge.
 
     ``abscissa`` is the numerical spectral abscissa of S = (𝒜∘Ω)/ρ − I − B (error

@@ -10,6 +10,8 @@ prices), and checks, per problem:
   with clip) agree, each with edopt's own residuals within their scale;
 - ``objective:<name>``: every weight objective's closed form against its cvxpy form (the
   same optimal value, both solving (sle), both within the bounds);
+- ``routes:skewed``: on the problem's graph with targets over up to eight decades, the
+  closed form and the cvxpy route give one design (:mod:`edopt.studies.skewed`);
 - ``certificate``: irreducibility and reachability against networkx, ρ and the Perron
   vector against a dense eigen-decomposition, Hurwitz against the dense spectral abscissa;
 - ``steady-state``: the simulated scheme's final state against the optimum (VF01–VF07),
@@ -32,6 +34,7 @@ import numpy as np
 
 from ..errors import DesignError, EdoptError
 from ..model.problem import Problem
+from .skewed import skewed_routes
 
 __all__ = ["campaign", "generate", "Campaign", "Failure"]
 
@@ -370,6 +373,8 @@ def campaign(count: int = 100, seed: int = 0, *, progress=None) -> Campaign:
                     run.fail("refusal", i, f"unexpected DesignError: {msg[:200]}")
                 continue
             _objectives(p, pl.segments[0].target_prices, i, rng, run)
+            skewed_routes(p, i, np.random.default_rng(  # its own stream: the others keep theirs
+                np.random.SeedSequence(ss.entropy, spawn_key=(*ss.spawn_key, 26))), run)
             _certificate(p, pl.segments[0].omega, i, run)
             _steady_state(p, pl, i, run)
         except Exception as exc:  # noqa: BLE001 - a crash is a finding, with its place
