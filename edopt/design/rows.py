@@ -136,7 +136,8 @@ def clip_root(rows, m, a, b, v_cols, c, lo, hi, *, max_iter: int = 200, state=No
         tU = newton_from(np.zeros(len(rows), np.int8))
     tL = np.where(has_edge, tL, 0.0)
     tU = np.where(has_edge, np.maximum(tU, tL), 0.0)
-    tau = newton_from(np.asarray(state, np.int8)) if state is not None else np.full(m, np.nan)
+    # the first point: Newton on the given active set (default: every edge free)
+    tau = newton_from(np.zeros(len(rows), np.int8) if state is None else np.asarray(state, np.int8))
     tau = np.where(np.isfinite(tau) & (tau >= tL) & (tau <= tU), tau, 0.5 * (tL + tU))
     done = ~has_edge
     it = 0
