@@ -17,9 +17,9 @@ __all__ = ["DEFAULT_SOLVER", "FALLBACK_SOLVERS", "ROUTE_OPTIONS", "SOLVER_OPTION
 #: The cvxpy solver used when none is named (the ground truth, the plan, the weight design).
 DEFAULT_SOLVER = "CLARABEL"
 
-#: Tight tolerances per solver, used by the weight design's cvxpy route
-#: (:mod:`edopt.design.weights`).  The ground truth does not use them: at these settings Clarabel
-#: returns ``user_limit``, crashes, or calls feasible problems infeasible (issue 11).
+#: Tight tolerances per solver (the weight route used them until issue 26; it now takes
+#: ROUTE_OPTIONS and polishes, :mod:`edopt.design.cvxroute`).  Neither route uses them: at these
+#: settings Clarabel returns ``user_limit``, crashes, or calls feasible problems infeasible (issue 11).
 SOLVER_OPTIONS: dict[str, dict] = {
     "CLARABEL": {"tol_gap_abs": 1e-14, "tol_gap_rel": 1e-14, "tol_feas": 1e-13,
                  "tol_ktratio": 1e-12, "max_iter": 400},
