@@ -400,6 +400,8 @@ def write_report(ver: Verification, out, *, fmt: str = "png") -> Path:
     fmt : {"png", "svg", "pdf"}
         Format of the figure files.  report.html embeds PNG (inline SVG with ``svg``).
 
+    Notes
+    -----
     Each file is written under a temporary name and renamed when complete.
     """
     if fmt not in FORMATS:
