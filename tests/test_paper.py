@@ -201,18 +201,19 @@ def test_limits_folder_holds_the_limited_paper_cases():
         assert paper_case(lim.name) is not None
 
 
-# (case, segment, code, the number as the README's findings table prints it)
-README_NUMBERS = [("case1-printed", 0, "VF01", "4.22e-5"), ("case1-printed", 0, "VF06", "563"),
+# (case, segment, code, the number as the documentation's claims page prints it)
+CLAIMS_NUMBERS = [("case1-printed", 0, "VF01", "4.22e-5"), ("case1-printed", 0, "VF06", "563"),
                   ("case1-printed", 0, "VF10", "0.502"), ("case2", 1, "VF01", "0.459"),
                   ("case2", 1, "VF14", "0.448"), ("case2", 1, "VF03", "257"),
                   ("case2", 1, "VF06", "308"), ("case3", 1, "VF06", "189"),
                   ("case4-printed", 1, "VF09", "1.72e-4"), ("case4-printed", 2, "VF06", "1904")]
 
 
-@pytest.mark.parametrize("case, seg, code, text", README_NUMBERS)
-def test_readme_findings_quote_the_committed_reports(case, seg, code, text):
+@pytest.mark.parametrize("case, seg, code, text", CLAIMS_NUMBERS)
+def test_claims_page_quotes_the_committed_reports(case, seg, code, text):
     data = json.loads((ROOT / "reports" / "paper" / case / "verification.json").read_text())
     value = next(c["value"] for c in data["segments"][seg]["checks"] if c["code"] == code)
     np.testing.assert_allclose(value, float(text), rtol=5e-3, atol=0)
-    table = (ROOT / "README.md").read_text().split("### The paper's claims, verdict by verdict")[1]
+    from edopt.cli.docs import fill
+    table = fill((ROOT / "docs" / "explanation" / "claims.md").read_text())
     assert f"{code} {text}" in table or f"{text} " in table, (case, code, text)

@@ -1,6 +1,8 @@
-"""The paper's verdicts as worded (issue 24): every number the errata and the README's
-claims table quote is held to the committed data it comes from (reports/benchmarks.md,
-reports/paper/, reports/sensitivity/) or to the computation edopt does."""
+"""The paper's verdicts as worded: every number the errata and the documentation's claims
+page quote is held to the committed data it comes from (reports/benchmarks.md,
+reports/paper/, reports/sensitivity/) or to the computation edopt does.  The pages are
+read as the site shows them (their placeholders filled by edopt.cli.docs.fill), and the
+same numbers are also parsed here independently."""
 import json
 import math
 import re
@@ -9,14 +11,15 @@ import numpy as np
 import pytest
 
 from edopt.cli import main
+from edopt.cli.docs import fill
 from edopt.paper import R_WT1, benchmark_row, complexity_numbers
 
 from conftest import PAPER, ROOT
 
 BENCH = (ROOT / "reports" / "benchmarks.md").read_text()
 INDEX = (ROOT / "reports" / "paper" / "index.md").read_text()
-README = (ROOT / "README.md").read_text()
-CLAIMS = README.split("### The paper's claims, verdict by verdict")[1].split("\n## ")[0]
+CLAIMS = fill((ROOT / "docs" / "explanation" / "claims.md").read_text())
+WEIGHTS = fill((ROOT / "docs" / "explanation" / "weights.md").read_text())
 
 
 def _row(group, size, method):
@@ -105,13 +108,14 @@ def test_case4_printed_mc_error_is_within_its_rounding_bound():
 def test_sensitivity_finding_quotes_the_committed_sweep():
     rep = (ROOT / "reports" / "sensitivity" / "report.md").read_text()
     finding = CLAIMS.split("Not a claim of the paper but edopt's finding")[1].split("\n\n")[0]
+    finding = " ".join(finding.split())
     assert '"failures do not depend' not in CLAIMS  # not listed as a claim of the paper
     for case in ("case2", "case3"):
         assert re.search(rf"^\| {case} \| failed \| [^|]+\| 33 \| 0 \| 33 \|", rep, re.M)
     assert "0/33 pass" in finding
     pinned = re.search(r"^\| case2 \| VF01 median \| ([0-9.]+) \(0/\d+ pass\) \| ([0-9.]+) \(0/\d+ pass\) "
                        r"\| ([0-9.]+) \(0/\d+ pass\) \|", rep.split("## Axis `pinned`")[1], re.M)
-    assert f"medians {pinned[1]} / {pinned[2]} / {pinned[3]} $/kWh for SG1 /\nSG1+SG5 / SG5" in finding
+    assert f"medians {pinned[1]} / {pinned[2]} / {pinned[3]} $/kWh for SG1 / SG1+SG5 / SG5" in finding
     spread = rep.split("## How far the errors move")[1]
     for case, text in (("case2", "192–911 kW"), ("case3", "86.5–652 kW")):
         lo, hi = re.search(rf"^\| {case} \| VF06 \[kW\] \| [^|]+\| ([0-9.]+) \| [^|]+\| ([0-9.]+) \|",
@@ -130,11 +134,11 @@ def test_min_total_wording_is_what_its_certificate_shows(capsys):
     norm = json.loads(capsys.readouterr().out)["certificate"]
     assert not c["irreducible"] and c["reachable"] and c["hurwitz"] and c["residual"] == 0
     assert c["edges"] - c["edges_used"] == 4 and c["total_weight"] < norm["total_weight"]
-    text = README.split("- `min-total` (f = 1")[1].split("\n\n")[0]
+    text = " ".join(WEIGHTS.split("- `min-total` (f = 1")[1].split("\n\n")[0].split())
     for s in (f"Σω {c['total_weight']:.4g} against min-norm's {norm['total_weight']:.4g}",
-              f"drops {c['edges'] - c['edges_used']} of the {c['edges']}", "irreducibility, a premise of Theorem 2",
+              f"uses {c['edges_used']} of the {c['edges']} edges", "irreducibility, a premise of Theorem 2",
               f"rate {c['rate']:.4g} 1/s", "residual 0, reachable, Hurwitz"):
-        assert s in text.replace("\n  ", " "), s
+        assert s in text, s
 
 
 @pytest.mark.parametrize("path", sorted(PAPER.glob("*.toml")), ids=lambda p: p.stem)

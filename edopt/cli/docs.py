@@ -25,10 +25,13 @@ page                        source
 A hand-written page quotes a number only through a placeholder ``{{ KIND ARGS }}`` that
 :func:`fill` replaces at build time from committed data (``docs/README.md`` lists the
 kinds): ``check DIR SEG CODE`` (a check's value in ``reports/DIR/verification.json``),
-``bound DIR SEG CODE`` (its rounding bound), ``re FILE :: REGEX [:: FORMAT]`` (the first
-group of a regular expression in a committed file), ``py MODULE.NAME [:: FORMAT]`` (a
-constant of the code).  FORMAT is a format spec, optionally ``*FACTOR`` first
-(``*1e3 .3g``: seconds as milliseconds).
+``bound DIR SEG KEY`` (its rounding bound), ``re FILE :: REGEX`` (the first group of a
+regular expression in a committed file), ``bench GROUP :: SIZE :: METHOD`` (a row of
+``reports/benchmarks.md``: its time, ``speedup`` or ``note REGEX``), ``cli ARGS :: PATH``
+(a field of ``edopt ARGS --json`` on a committed problem file), ``py MODULE.NAME`` (a
+constant of the code; ``MODULE.FUNC()[KEY]`` calls it first).  Each takes a last
+``:: FORMAT``: a format spec, optionally ``*FACTOR`` first (``*1e3 .3g``: seconds as
+milliseconds).
 """
 from __future__ import annotations
 
@@ -38,8 +41,9 @@ import json
 import re
 from pathlib import Path
 
-__all__ = ["ROOT", "PAGES", "pages", "fill", "number", "cli_page", "checks_page", "schema_page",
-           "sweep_page", "errors_page", "exit_codes_page", "benchmarks_page", "md_tables"]
+__all__ = ["ROOT", "PAGES", "GENERATED", "pages", "fill", "number", "subparsers", "option_matrix",
+           "cli_page", "checks_page", "schema_page", "sweep_page", "errors_page", "exit_codes_page",
+           "benchmarks_page", "api_page", "changelog_page", "md_tables"]
 
 #: The repository's top folder (committed data is read relative to it).
 ROOT = Path(__file__).resolve().parents[2]
@@ -54,7 +58,7 @@ def _cell(text) -> str:
 
 
 # --------------------------------------------------------------------------------- CLI
-def _subparsers(p: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+def subparsers(p: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
     for action in p._actions:
         if isinstance(action, argparse._SubParsersAction):
             return dict(action.choices)
@@ -85,7 +89,7 @@ def _default(action) -> str:
 def option_matrix(p=None) -> dict[str, dict[str, bool]]:
     """command -> which of ``--json``, ``-q``, ``--quiet`` its parser takes."""
     from .table import parser
-    subs = _subparsers(p or parser())
+    subs = subparsers(p or parser())
     out = {}
     for name, sub in subs.items():
         flags = {s for a in sub._actions for s in a.option_strings}
@@ -98,7 +102,7 @@ def cli_page(p=None) -> str:
     statuses; then which commands take ``--json`` and ``-q/--quiet``."""
     from .table import COMMANDS, parser
     p = p or parser()
-    subs = _subparsers(p)
+    subs = subparsers(p)
     helps = {c.name: c.help for c in COMMANDS}
     lines = [GENERATED, "# Command line\n",
              "Generated from the argparse parsers of `edopt.cli` (the command table "
@@ -130,7 +134,7 @@ def exit_codes_page(p=None) -> str:
     """The exit statuses: the shared rule, then each command's own wording."""
     from .options import EXIT
     from .table import parser
-    subs = _subparsers(p or parser())
+    subs = subparsers(p or parser())
     lines = [GENERATED, "# Exit codes\n",
              "Generated from each command's help epilog (`edopt.cli`). The shared rule "
              "(`edopt.cli.options.EXIT`):\n",
@@ -162,7 +166,7 @@ def _tolerance_text(spec) -> str:
     if callable(tol):
         doc = (tol.__doc__ or "").strip().splitlines()
         return "per segment" + (f": {doc[0]}" if doc else " (see the value's definition)")
-    return "—" if tol is None else number(float(tol))
+    return "—" if tol is None else _short(f"{float(tol):.3g}")
 
 
 def checks_page(checks=None) -> str:
@@ -358,12 +362,43 @@ def number(x: float, spec: str | None = None) -> str:
             return format(x, spec)
     if abs(x) >= 1000:
         return f"{x:.0f}"
-    s = f"{x:.3g}"
+    if 0 < abs(x) < 1e-3:
+        mant, _, exp = f"{x:.2e}".partition("e")
+        return _short(mant.rstrip("0").rstrip(".") + "e" + exp)
+    return _short(f"{x:.3g}")
+
+
+def _short(s: str) -> str:
+    """``4.22e-05`` as ``4.22e-5`` (the exponent without padding or plus sign)."""
     return re.sub(r"e([+-])0*(\d)", lambda m: "e" + ("-" if m.group(1) == "-" else "") + m.group(2), s)
 
 
 def _verification(root: Path, folder: str) -> dict:
     return json.loads((root / "reports" / folder / "verification.json").read_text())
+
+
+_CLI_CACHE: dict[tuple[str, str], dict] = {}
+
+
+def _cli_json(args: str, root: Path) -> dict:
+    """The JSON document of ``edopt ARGS --json`` run from ``root`` (cached per build)."""
+    import contextlib
+    import io
+    import os
+    import shlex
+
+    from .table import main
+    key = (args, str(root))
+    if key not in _CLI_CACHE:
+        buf, here = io.StringIO(), os.getcwd()
+        try:
+            os.chdir(root)
+            with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(io.StringIO()):
+                main(shlex.split(args) + ["--json"])
+        finally:
+            os.chdir(here)
+        _CLI_CACHE[key] = json.loads(buf.getvalue())
+    return _CLI_CACHE[key]
 
 
 def _resolve(kind: str, args: str, root: Path) -> str:
@@ -373,6 +408,8 @@ def _resolve(kind: str, args: str, root: Path) -> str:
         data = _verification(root, folder)
         if kind == "check":
             c = next(c for c in data["segments"][int(seg)]["checks"] if c["code"] == code)
+            if c.get("bound"):  # below the noise floor: the report writes the floor
+                return "< " + number(float(c["value"]))
             value = c["value"]
         else:
             value = data["rounding_bounds"][int(seg)][code]
@@ -383,12 +420,40 @@ def _resolve(kind: str, args: str, root: Path) -> str:
         if not m:
             raise KeyError(f"{path}: no match for {pattern!r}")
         return number(float(m.group(1).replace(",", "")), spec[0]) if spec else m.group(1)
-    if kind == "py":
+    if kind == "bench":  # GROUP :: SIZE :: METHOD [:: speedup | note REGEX | FORMAT]
+        group, size, method, *rest = parts
+        text = (root / "reports" / "benchmarks.md").read_text()
+        pat = (r"^\| " + re.escape(group) + r" \| " + re.escape(size) + r" \| " + re.escape(method)
+               + r" \| ([^|]*) \| [^|]* \| ([^|]*) \| (.*) \|$")
+        m = re.search(pat, text, re.M)
+        if not m:
+            raise KeyError(f"reports/benchmarks.md: no row {group!r}, {size}, {method!r}")
+        what = rest[0] if rest else ""
+        if what == "speedup":
+            return number(float(m.group(2).rstrip("×")))
+        if what.startswith("note "):
+            n = re.search(what[5:], m.group(3))
+            if not n:
+                raise KeyError(f"reports/benchmarks.md: {what[5:]!r} not in the notes of {group!r}, {size}")
+            return number(float(n.group(1)), rest[1]) if len(rest) > 1 else n.group(1)
+        return number(float(m.group(1)), what or None)
+    if kind == "cli":  # ARGS :: a.b.0.c [:: FORMAT]: a field of `edopt ARGS --json`
+        args, path, *spec = parts
+        value = _cli_json(args, root)
+        for key in path.split("."):
+            value = value[int(key)] if isinstance(value, list) else value[key]
+        return number(float(value), spec[0] if spec else None)
+    if kind == "py":  # MODULE.NAME, or MODULE.FUNC()[KEY]: a constant or a computed figure
         name, *spec = parts
-        mod, _, attr = name.rpartition(".")
+        m = re.fullmatch(r"([\w.]+?)(\(\))?(?:\[['\"]?(\w+)['\"]?\])?", name)
+        mod, _, attr = m.group(1).rpartition(".")
         value = getattr(importlib.import_module(mod), attr)
+        if m.group(2):
+            value = value()
+        if m.group(3):
+            value = value[m.group(3)]
         return number(float(value), spec[0]) if spec else str(value)
-    raise KeyError(f"unknown placeholder kind {kind!r} (check, bound, re, py)")
+    raise KeyError(f"unknown placeholder kind {kind!r} (check, bound, re, bench, cli, py)")
 
 
 def fill(text: str, *, root: Path | None = None, where: str = "") -> str:
