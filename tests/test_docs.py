@@ -175,10 +175,52 @@ def test_errors_page_follows_issue_codes(monkeypatch):
     assert "fake.code" not in docs.errors_page()
 
 
+def test_every_command_takes_json_and_quiet():
+    m = docs.option_matrix()
+    assert all(v["--json"] and v["-q"] and v["--quiet"] for v in m.values()), m
+
+
+def test_validate_json_and_quiet(tmp_path, capsys):
+    from edopt.cli import main
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[problem]\nname = "x"\n')
+    case1 = str(ROOT / "problems" / "paper" / "case1.toml")
+    assert main(["validate", case1, str(bad), str(tmp_path / "nope.toml"), "--json"]) == 2
+    d = json.loads(capsys.readouterr().out)
+    assert (d["valid"], d["invalid"], d["exit_status"]) == (1, 2, 2)
+    assert [f["valid"] for f in d["files"]] == [True, False, False]
+    assert {"code": "schema.missing", "field": "vpp", "message": "vpp: missing required field"} \
+        in d["files"][1]["issues"]
+    assert main(["validate", case1, "-q"]) == 0
+    assert capsys.readouterr().out == "1 file: 1 valid, 0 invalid, 0 warnings\n"
+
+
+def test_selftest_and_sweep_json_and_quiet(tmp_path, capsys):
+    from edopt.cli import main
+    assert main(["selftest", "--count", "1", "--seed", "3", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["passed"] is True and d["count"] == 1 and d["failures"] == []
+    assert main(["selftest", "--count", "1", "--seed", "3", "-q"]) == 0
+    assert capsys.readouterr().out == ""
+    tiny = str(ROOT / "problems" / "sweeps" / "tiny.toml")
+    assert main(["sweep", tiny, "--out", str(tmp_path / "a"), "--executor", "serial", "--limit", "2",
+                 "--json"]) == 0
+    out = capsys.readouterr()
+    assert json.loads(out.out) == json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert main(["sweep", tiny, "--out", str(tmp_path / "b"), "--executor", "serial", "--limit", "2",
+                 "-q"]) == 0
+    out = capsys.readouterr()
+    assert out.out == "" and out.err == ""
+
+
+def test_agents_quiet_is_parsed():
+    from edopt.cli.table import parser
+    a = parser().parse_args(["agents", "f.toml", "--sample", "0.1", "-q", "--json"])
+    assert a.quiet and a.json
+
+
 def test_option_matrix_is_what_the_docs_claim():
     m = docs.option_matrix()
-    assert all(m[c]["--json"] and m[c]["-q"] and m[c]["--quiet"] for c in
-               ("solve", "weights", "simulate", "verify", "report", "bench", "margins"))
     # the docs never claim "every command" for a flag some command lacks
     text = " ".join((DOCS / p).read_text() for p in _pages()) + README
     for flag in ("--json", "--quiet", "-q"):

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from ..errors import OptionError, ProblemError
 from . import common
-from .options import (EXIT, LazyText, add_all, add_common, add_csv, add_objective, add_quiet,
+from .options import (EXIT, LazyText, add_all, add_common, add_csv, add_json, add_objective, add_quiet,
                       add_solver, default_solver, objective_names, qp_solvers)
 from .output import fmt, say, shown, table
 
@@ -32,7 +32,9 @@ WEIGHTS = dict(help="design the communication weights Ω and R",
 # ---------------------------------------------------------------------------- validate
 def add_validate(v) -> None:
     v.add_argument("paths", nargs="+", metavar="PATH", help="problem files or folders of them")
-    add_quiet(v, "print only invalid files, warnings and the summary line", short=False)
+    add_quiet(v, "print only invalid files, warnings and the summary line")
+    add_json(v, "print one JSON document: every file with its verdict, issues (code, field, "
+             "message) and warnings, and the counts")
 
 
 def _summary(p) -> list[str]:
@@ -60,6 +62,8 @@ def run_validate(args) -> int:
     why_text = {"folder": "no problem files (*.toml) found", "missing": "file not found"}
     files = [(given, why_text.get(why)) for given, _, why in common.problem_paths(args.paths)]
     n_bad = n_warn = 0
+    records = []
+    text = print if not args.json else (lambda *a, **k: None)  # --json: the document only
     for f, why in files:
         try:
             if why:
@@ -67,29 +71,39 @@ def run_validate(args) -> int:
             p = load_problem(f)
         except ProblemError as exc:
             n_bad += 1
-            print(f"{f}: INVALID ({len(exc.issues)} issue{'s' if len(exc.issues) != 1 else ''})")
+            records.append({"file": f, "valid": False, "problem": None, "warnings": [],
+                            "issues": [{"code": i.code, "field": i.field, "message": i.message}
+                                       for i in exc.records]})
+            text(f"{f}: INVALID ({len(exc.issues)} issue{'s' if len(exc.issues) != 1 else ''})")
             for msg in exc.issues:
-                print(f"  - {msg.removeprefix(f + ': ')}")
+                text(f"  - {msg.removeprefix(f + ': ')}")
             continue
         diag = p.diagnose()
         errors = [d for d in diag if d.severity == "error"]
         warns = [d for d in diag if d.severity != "error"]
         n_warn += len(warns)
+        records.append({"file": f, "valid": not errors, "problem": p.name,
+                        "issues": [{"code": d.code, "field": d.where, "message": d.message} for d in errors],
+                        "warnings": [{"code": d.code, "field": d.where, "message": d.message} for d in warns]})
         if errors:
             n_bad += 1
-            print(f"{f}: INVALID problem {p.name!r}: the weight design cannot be made "
-                  f"({len(errors)} issue{'s' if len(errors) != 1 else ''})")
+            text(f"{f}: INVALID problem {p.name!r}: the weight design cannot be made "
+                 f"({len(errors)} issue{'s' if len(errors) != 1 else ''})")
             for d in errors:
-                print(f"  - {d}")
+                text(f"  - {d}")
         elif not args.quiet or warns:
-            print(f"{f}: valid problem {p.name!r}")
+            text(f"{f}: valid problem {p.name!r}")
             if not args.quiet:
-                print("\n".join(_summary(p)))
+                text("\n".join(_summary(p)))
         for d in warns:
-            print(f"  warning: {d}")
+            text(f"  warning: {d}")
     n = len(files)
-    print(f"{n} file{'s' if n != 1 else ''}: {n - n_bad} valid, {n_bad} invalid, "
-          f"{n_warn} warning{'s' if n_warn != 1 else ''}")
+    text(f"{n} file{'s' if n != 1 else ''}: {n - n_bad} valid, {n_bad} invalid, "
+         f"{n_warn} warning{'s' if n_warn != 1 else ''}")
+    if args.json:
+        from ..model.io import dumps
+        print(dumps({"files": records, "valid": n - n_bad, "invalid": n_bad, "warnings": n_warn,
+                     "exit_status": 2 if n_bad else 0}))
     return 2 if n_bad else 0
 
 

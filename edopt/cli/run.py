@@ -9,7 +9,7 @@ import sys
 from ..errors import OptionError
 from . import common
 from .options import (EXIT, LazyText, add_all, add_common, add_json, add_objective, add_out_dir,
-                      add_sampled, add_times)
+                      add_quiet, add_sampled, add_times)
 from .output import progress, say, sampled_lines, shown, table
 
 __all__ = ["add_agents", "add_margins", "add_simulate", "run_agents", "run_margins", "run_simulate"]
@@ -190,6 +190,7 @@ def add_agents(a) -> None:
     a.add_argument("--out", default=None, metavar="DIR",
                    help="write trajectory.npz/.csv, final.json and agents.json into DIR (default: none)")
     add_json(a)
+    add_quiet(a, "print nothing but errors (with --json: only the JSON); no worker lines")
 
 
 def _agents_print(p, d, run) -> None:
@@ -227,7 +228,7 @@ def _emit(args, p, run, d) -> int:
         write_atomic(out / "agents.json", dumps(d))
     if args.json:
         print(dumps(d))
-    elif run is not None and run.ok:
+    elif run is not None and run.ok and not args.quiet:
         _agents_print(p, d, run)
     if d.get("status") == "failed":
         print(_fault_message(d["fault"]), file=sys.stderr)
@@ -263,6 +264,8 @@ def _serve(args, p, pl, timeout) -> int:
         print(_fault_message(fault), file=sys.stderr)
         return 1
     if "histories" not in res:
+        if args.quiet:
+            return 0
         print(f"{p.name}: host {args.host!r} ran {len(res['agents'])} agents to the end "
               f"({res['sent']} messages sent, {res['dropped']} dropped) in "
               f"{res['wall_time']:.3f} s; the VPP's host has the results")
@@ -289,7 +292,7 @@ def run_agents(args) -> int:
         return _serve(args, p, pl, timeout)
 
     def started(pids, hosts):
-        for h, pid in pids.items():
+        for h, pid in pids.items() if not args.quiet else ():
             ip, port = hosts[h]
             print(f"edopt agents: worker {h} pid {pid} on {ip}:{port}", file=sys.stderr,
                   flush=True)

@@ -4,7 +4,7 @@ parses, calls the API and prints."""
 from __future__ import annotations
 
 from ..errors import OptionError
-from .options import EXIT, add_common, add_quiet
+from .options import EXIT, add_common, add_json, add_quiet
 from .output import say
 
 __all__ = ["add_bench", "add_selftest", "add_sweep", "run_bench", "run_selftest", "run_sweep"]
@@ -45,7 +45,8 @@ def add_sweep(w) -> None:
                    help="run only the first N scenarios (default: all)")
     w.add_argument("--resume", action="store_true",
                    help="keep the rows of DIR/journal.jsonl and run only the missing ones (default: off)")
-    add_quiet(w, "no progress line on stderr (default: off)", short=False)
+    add_quiet(w, "print nothing but errors: no progress line, no summary (default: off)")
+    add_json(w, "print summary.json on stdout (nothing else)")
 
 
 def run_sweep(args) -> int:
@@ -53,8 +54,14 @@ def run_sweep(args) -> int:
 
     spec = load_spec(args.spec)
     s = sweep(spec, args.out, executor=args.executor, workers=args.workers,
-              scheduler=args.scheduler, limit=args.limit, resume=args.resume, quiet=args.quiet)
+              scheduler=args.scheduler, limit=args.limit, resume=args.resume,
+              quiet=args.quiet or args.json)
     errors = sum(d["error"] for d in s["problems"].values())
+    if args.json:
+        from ..model.io import dumps
+        print(dumps(s))
+    if args.json or args.quiet:
+        return 1 if errors else 0
     for name, d in s["problems"].items():
         print(f"{name}: base {d['base']}; {d['passed']} passed, {d['failed']} failed, "
               f"{d['error']} error(s); {d['flipped']} flip(s)")
@@ -106,6 +113,8 @@ def run_bench(args) -> int:
 def add_selftest(t) -> None:
     t.add_argument("--count", type=int, default=100, help="number of problems (default 100)")
     t.add_argument("--seed", type=int, default=0, help="campaign seed (default 0)")
+    add_json(t, "print one JSON document: passed, count, seed, the failures and the summary")
+    add_quiet(t, "print only the failure lines (no summary)")
 
 
 def run_selftest(args) -> int:
@@ -114,7 +123,13 @@ def run_selftest(args) -> int:
     if args.count < 1:
         raise OptionError(f"--count: must be >= 1, found {args.count}")
     c = campaign(args.count, args.seed)
+    if args.json:
+        from ..model.io import dumps
+        print(dumps({"passed": c.passed, "count": c.count, "seed": c.seed,
+                     "failures": [str(f) for f in c.failures], "summary": c.summary()}))
+        return 0 if c.passed else 1
     for f in c.failures:
         print(f)
-    print(c.summary())
+    if not args.quiet:
+        print(c.summary())
     return 0 if c.passed else 1
