@@ -324,6 +324,19 @@ def test_code_blocks_run(name, text, tmp_path, monkeypatch, capfd):
     assert written <= {"out"}, f"{name}: a block wrote outside out/: {written}"
 
 
+def test_output_fields_page_names_the_codes_columns_and_fields(capsys):
+    from edopt.cli import main
+    from edopt.report.export import DISPATCH_CSV_COLUMNS, WEIGHTS_CSV_COLUMNS
+    page = (DOCS / "reference" / "outputs.md").read_text()
+    for col in DISPATCH_CSV_COLUMNS + WEIGHTS_CSV_COLUMNS:
+        assert f"`{col}`" in page, col
+    case1 = str(ROOT / "problems" / "paper" / "case1.toml")
+    for argv in (["solve", case1], ["weights", case1]):
+        assert main(argv + ["--json"]) == 0
+        for key in json.loads(capsys.readouterr().out):
+            assert f"`{key}`" in page, (argv[0], key)
+
+
 def test_markdown_links_in_hand_written_pages_exist():
     """Relative links of the README point at files of the repository."""
     for target in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", README):
