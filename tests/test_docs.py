@@ -73,6 +73,11 @@ def test_nav_names_every_page_and_every_page_exists():
     assert OTHERS <= on_disk
 
 
+def test_no_issue_numbers_in_user_text():
+    for page in _pages():
+        assert not re.search(r"\bissue \d+", (DOCS / page).read_text(), re.I), page
+
+
 def test_generated_pages_are_not_committed():
     for path in docs.PAGES:
         assert not (DOCS / path).exists(), f"docs/{path} is generated at build time"
@@ -300,12 +305,13 @@ def test_no_run_markers_are_few_and_give_a_reason():
     assert len(skips) <= 18, skips  # installs, CI itself, long runs, other hosts, committed-file rewrites
 
 
-@pytest.mark.parametrize("name, text", _sources(), ids=[n for n, _ in _sources()])
+RUNNABLE = [(n, t) for n, t in _sources() if any(not why for _, _, why in _blocks(t))]
+
+
+@pytest.mark.parametrize("name, text", RUNNABLE, ids=[n for n, _ in RUNNABLE])
 def test_code_blocks_run(name, text, tmp_path, monkeypatch, capfd):
     from edopt.cli import main
     blocks = [(lang, code) for lang, code, why in _blocks(text) if not why]
-    if not blocks:
-        pytest.skip("no runnable block")
     for folder in ("problems", "reports"):
         (tmp_path / folder).symlink_to(ROOT / folder)
     monkeypatch.chdir(tmp_path)
