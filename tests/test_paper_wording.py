@@ -1,6 +1,8 @@
-"""The paper's verdicts as worded (issue 24): every number the errata and the README's
-claims table quote is held to the committed data it comes from (reports/benchmarks.md,
-reports/paper/, reports/sensitivity/) or to the computation edopt does."""
+"""The paper's verdicts as worded: every number the errata and the documentation's claims
+page quote is held to the committed data it comes from (reports/benchmarks.md,
+reports/paper/, reports/sensitivity/) or to the computation edopt does.  The pages are
+read as the site shows them (their placeholders filled by edopt.cli.docs.fill), and the
+same numbers are also parsed here independently."""
 import json
 import math
 import re
@@ -9,14 +11,15 @@ import numpy as np
 import pytest
 
 from edopt.cli import main
+from edopt.cli.docs import fill
 from edopt.paper import R_WT1, benchmark_row, complexity_numbers
 
 from conftest import PAPER, ROOT
 
 BENCH = (ROOT / "reports" / "benchmarks.md").read_text()
 INDEX = (ROOT / "reports" / "paper" / "index.md").read_text()
-README = (ROOT / "README.md").read_text()
-CLAIMS = README.split("### The paper's claims, verdict by verdict")[1].split("\n## ")[0]
+CLAIMS = fill((ROOT / "docs" / "explanation" / "claims.md").read_text())
+WEIGHTS = fill((ROOT / "docs" / "explanation" / "weights.md").read_text())
 
 
 def _row(group, size, method):
@@ -132,11 +135,11 @@ def test_min_total_wording_is_what_its_certificate_shows(capsys):
     norm = json.loads(capsys.readouterr().out)["certificate"]
     assert not c["irreducible"] and c["reachable"] and c["hurwitz"] and c["residual"] == 0
     assert c["edges"] - c["edges_used"] == 4 and c["total_weight"] < norm["total_weight"]
-    text = README.split("- `min-total` (f = 1")[1].split("\n\n")[0]
+    text = " ".join(WEIGHTS.split("- `min-total` (f = 1")[1].split("\n\n")[0].split())
     for s in (f"Σω {c['total_weight']:.4g} against min-norm's {norm['total_weight']:.4g}",
-              f"drops {c['edges'] - c['edges_used']} of the {c['edges']}", "irreducibility, a premise of Theorem 2",
+              f"uses {c['edges_used']} of the {c['edges']} edges", "irreducibility, a premise of Theorem 2",
               f"rate {c['rate']:.4g} 1/s", "residual 0, reachable, Hurwitz"):
-        assert s in text.replace("\n  ", " "), s
+        assert s in text, s
 
 
 @pytest.mark.parametrize("path", sorted(PAPER.glob("*.toml")), ids=lambda p: p.stem)
