@@ -67,7 +67,7 @@ nav:
       - Run the self-test campaign: how-to/selftest.md
       - Faults: how-to/faults.md
       - A day of operation: how-to/day.md
-      - Plug in a new component: how-to/plug.md
+      - Subgrids joining and leaving: how-to/plug.md
   - Reference:
       - Command line: reference/cli.md
       - Check codes: reference/checks.md
@@ -83,6 +83,8 @@ nav:
       - Weight design: explanation/weights.md
       - Perron vectors: explanation/perron.md
       - Weight routes: explanation/weight-routes.md
+      - Weights for the network (co-design): explanation/codesign.md
+      - Packet loss and the estimator: explanation/loss.md
       - Where the paper is silent: explanation/choices.md
       - The paper's claims, verdict by verdict: explanation/claims.md
       - Readings of the paper: explanation/paper-readings.md

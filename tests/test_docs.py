@@ -17,9 +17,7 @@ DOCS = ROOT / "docs"
 README = (ROOT / "README.md").read_text()
 # pages other branches write (the lead merges their content over the placeholders here);
 # they are held to the number rule once they move out of this list
-OTHERS = {"explanation/perron.md", "explanation/weight-routes.md", "how-to/faults.md",
-          "explanation/paper-readings.md", "how-to/day.md", "explanation/performance.md",
-          "how-to/plug.md"}
+OTHERS = {"how-to/day.md"}  # a page whose branch has not landed yet
 NO_RUN = re.compile(r"<!--\s*no-run:\s*(.+?)\s*-->")
 
 

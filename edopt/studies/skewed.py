@@ -29,7 +29,7 @@ def _case(A, rng):
 
     m = A.shape[0]
     v = 10 ** rng.uniform(-5, 3, m)
-    rho = spectral_radius(A)[0]
+    rho = spectral_radius(A).rho
     rows, cols = A.nonzero()
     uni = rho * v / np.bincount(rows, weights=v[cols], minlength=m)
     lo = float(rng.choice([0.0, 0.0, rng.uniform(0.05, 0.9) * uni.min()]))
