@@ -7,7 +7,8 @@ from ..errors import OptionError
 from .options import EXIT, add_common, add_quiet
 from .output import say
 
-__all__ = ["add_bench", "add_selftest", "add_sweep", "run_bench", "run_selftest", "run_sweep"]
+__all__ = ["add_bench", "add_day", "add_selftest", "add_sweep", "run_bench", "run_day", "run_selftest",
+           "run_sweep"]
 
 SWEEP = dict(help="run a scenario sweep (grid or random axes) and report it",
              description="Run every scenario of a sweep spec (problems/sweeps/README.md) through "
@@ -25,6 +26,50 @@ SELFTEST = dict(help="random-problem campaign: every route against an independen
                 "1 on any failure)",
                 epilog=EXIT.format(ok="no failure", fail="a route disagreed with its independent "
                                    "answer (one line per failure)"))
+DAY = dict(help="a day of 15-minute intervals: tracking error and cost of distribution per "
+           "weight rule", description="Run FILE (events = intervals, e.g. problems/profiles/"
+           "paper-day.toml) once per weight rule (fixed, redesign, local, warm) with the exact "
+           "continuous model and compare every interval with its centralized optimum; print the "
+           "cost of distribution per rule, and with --report DIR write the day report "
+           "(docs/how-to/day.md).",
+           epilog="exit status: 0 done; 2 bad input or option.")
+
+
+# ------------------------------------------------------------------------------- day
+def add_day(d) -> None:
+    d.add_argument("file", metavar="FILE", help="problem file (TOML) with the intervals as events")
+    d.add_argument("--report", default=None, metavar="DIR",
+                   help="write report.md, day.json, intervals.csv and the figures into DIR")
+    d.add_argument("--dt", type=float, default=5.0, metavar="S",
+                   help="output step of the exact trajectory [s] (default 5; the cost integral's grid)")
+    d.add_argument("--rules", default="fixed,redesign,local,warm", metavar="LIST",
+                   help="comma-separated weight rules (default fixed,redesign,local,warm)")
+
+
+def run_day(args) -> int:
+    from ..model.read import load_problem
+    from ..report.day import render_day_report
+    from ..studies.day import DAY_RULES, day_study
+
+    rules = tuple(r.strip() for r in args.rules.split(",") if r.strip())
+    bad = [r for r in rules if r not in DAY_RULES]
+    if bad or not rules:
+        raise OptionError(f"--rules: choose among {', '.join(DAY_RULES)}, found {args.rules!r}")
+    if not args.dt > 0:
+        raise OptionError(f"--dt: must be > 0, found {args.dt!r}")
+    st = day_study(load_problem(args.file), rules=rules, dt=args.dt)
+    central = st.runs[0].central_cost.sum()
+    print(f"{st.problem_name}: {len(st.t_start)} intervals; centralized cost {central:.6g} $")
+    for r in st.runs:
+        print(f"{r.rule:<9} cost of distribution {r.cost_gap.sum():.3g} $ "
+              f"({r.cost_gap.sum() / central:.3g} of the centralized), imbalance "
+              f"{r.imbalance_kwh.sum():.3g} kWh, {int(r.settled.sum())} of {len(st.t_start)} "
+              f"intervals settled, {int(r.messages.sum())} design messages; simulation "
+              f"{r.sim_time:.3g} s, plan {r.plan_time:.3g} s")
+    if args.report:
+        render_day_report(st, args.report)
+        print(f"wrote {args.report}/report.md")
+    return 0
 
 
 # ------------------------------------------------------------------------------- sweep

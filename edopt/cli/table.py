@@ -55,6 +55,7 @@ COMMANDS: tuple[Command, ...] = (
     _command("bench", studies, studies.BENCH),
     _command("selftest", studies, studies.SELFTEST),
     _command("sweep", studies, studies.SWEEP),
+    _command("day", studies, studies.DAY),
     _command("agents", run, run.AGENTS),
     _command("margins", run, run.MARGINS),
 )

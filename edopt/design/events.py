@@ -42,6 +42,13 @@ Link failures and repairs (``Event.link_down``/``link_up``; the graph in force i
   other rows are kept (as ``fixed``), so with new prices as well they fail;
 - ``redesign``: central, on the graph in force (its ρ is that graph's).
 
+New targets without a link change (a price or load event, e.g. a day of 15-minute
+intervals, ``edopt day``): ``local`` re-solves, at each receiver whose row of eq. (sle)
+fails on the new targets, its min-norm row with c = ρ (for the min-norm objective without
+bounds this is the central redesign's row, computed locally); ``warm`` is the redesign
+warm-started from the weights in force: the failing rows only, each by the least change
+from its weights (ω = clip(ω⁰ + τ v)).
+
 A receiver with no in-edge left, or a graph in force that is no longer strongly
 connected, has no solution of (sle) with v > 0: with ``redesign`` that is a validation
 error (:meth:`Problem.diagnose`); with the other rules the plan warns, the weights'
@@ -258,10 +265,65 @@ def _follow_links(rule: str, rows_rule: Callable, adj_before, adj, prev: GraphDe
     return gd, Decision(graph, action, reason), warns
 
 
-def _on_links(ctx: RuleContext, rule: str, rows_rule: Callable) -> RuleResult:
-    """``fixed``, ``renormalize`` or ``local``: without a link change the weights are kept;
-    after one, each graph's changed receivers act by ``rows_rule``."""
+def _retarget(prev: GraphDesign, adj, v, pinned, K, eig_check, names, graph: str, warm: bool):
+    """``local``/``warm`` after new targets v on an unchanged graph: each receiver whose row
+    of eq. (sle), Σ_j ω_ij v_j = c v_i with c = ``prev.rho``, fails on the new targets
+    re-solves it from its in-neighbours' targets, by the min-norm row (``local``) or by the
+    least change from its weights in force (``warm``: ω = clip(ω⁰ + τ v), eq. (opti1)'s
+    prior form), within the design's bounds (water-filling).
+
+    Returns (GraphDesign, Decision, warnings); the design of ``prev`` when no row fails."""
+    v = np.asarray(v, float)
+    W = sp.csr_array(sp.csr_array(adj, dtype=float).multiply(prev.weights))
+    r, c = edges_of(sp.csr_array(adj, dtype=float))
+    w0 = np.asarray(W[r, c]).ravel() if len(r) else np.zeros(0)
+    m = adj.shape[0]
+    res = np.abs(np.bincount(r, weights=w0 * v[c], minlength=m) - prev.rho * v)
+    bad = np.flatnonzero(res > 1e-12 * prev.rho * np.abs(v))
+    rule = "warm" if warm else "local"
+    if not len(bad):
+        return prev, Decision(graph, "kept", f"event rule `{rule}`: every row of eq. (sle) holds "
+                              "on the new targets"), []
+    act = np.isin(r, bad)
+    lo = float(prev.lo or 0.0)
+    hi = float(np.inf if prev.hi is None else prev.hi)
+    a = w0[act] if warm else np.zeros(int(act.sum()))
+    w = w0.copy()
+    w[act] = waterfill(r[act], m, a, v[c[act]], v[c[act]], prev.rho * v, lo, hi)
+    Wm = sp.csr_array((w, (r, c)), shape=(m, m))
+    cert = certify(adj, Wm, v, prev.rho, pinned, K=K, eig_check=eig_check)
+    gd = GraphDesign(prev.objective, prev.method, Wm, v, prev.rho, cert, 0.0, lo=prev.lo,
+                     hi=prev.hi, notes=prev.notes + (f"target change: rule {rule}",))
+    how = "least change from its weights in force" if warm else "min-norm row"
+    reason = (f"event rule `{rule}`: {len(bad)} receiver(s) re-solved their row of eq. (sle) on "
+              f"the new targets with c = ρ = {prev.rho:.12g} ({how})")
+    warns = [] if cert.ok else [f"{graph}: rule `{rule}`: the re-solved rows fail their "
+                                "certificate (a row without a solution within the bounds)"]
+    return gd, Decision(graph, "re-solved rows", reason), warns
+
+
+def _on_targets(ctx: RuleContext, warm: bool) -> RuleResult:
+    """``local`` without a link change, or ``warm``: the rows that fail on the new targets
+    (Wρ for Ω, Wᵀ P_M* for R) are re-solved (:func:`_retarget`)."""
     p, seg = ctx.problem, ctx.segment
+    om, d_om, w_om = _retarget(ctx.omega, ctx.A, seg.target_prices, p.pinned, p.K1,
+                               ctx.eig_check, p.subgrid_names, "omega", warm)
+    if _first_bad_ug(ctx.ug_target) is None:
+        R, d_R, w_R = _retarget(ctx.R, ctx.G, ctx.ug_target, p.ug_pinned, p.K2, True,
+                                p.ug_names, "R", warm)
+    else:
+        R, w_R = ctx.R, ["R: a UG target is not positive; R is kept"]
+        d_R = Decision("R", "kept", "a UG target is not positive (no positive row solution)")
+    return RuleResult(om, R, (d_om, d_R), tuple(ctx.stamp(w) for w in w_om + w_R))
+
+
+def _on_links(ctx: RuleContext, rule: str, rows_rule: Callable) -> RuleResult:
+    """``fixed``, ``renormalize`` or ``local``: without a link change the weights are kept
+    (``local``: the rows that fail on new targets are re-solved); after one, each graph's
+    changed receivers act by ``rows_rule``."""
+    p, seg = ctx.problem, ctx.segment
+    if not seg.links_changed and rule == "local" and not seg.graph_in_force_differs:
+        return _on_targets(ctx, warm=False)
     if not seg.links_changed:
         why = "event rule `fixed`" if rule == "fixed" else \
             f"event rule `{rule}`: no link changed, so no row to re-solve"
@@ -287,6 +349,15 @@ def renormalize(ctx: RuleContext) -> RuleResult:
 def local(ctx: RuleContext) -> RuleResult:
     """``local``: changed receivers re-solve their own row of eq. (sle)."""
     return _on_links(ctx, "local", _resolve_rows)
+
+
+def warm(ctx: RuleContext) -> RuleResult:
+    """``warm``: a redesign warm-started from the weights in force: only the rows of eq. (sle)
+    that fail on the new targets are re-solved, each by the least change from its weights
+    (on the file's graphs; after a link event it is ``redesign``)."""
+    if ctx.segment.links_changed or ctx.segment.graph_in_force_differs:
+        return redesign(ctx)
+    return _on_targets(ctx, warm=True)
 
 
 # ------------------------------------------------------------------ redesign
@@ -425,6 +496,7 @@ RULES: dict[str, Callable[[RuleContext], RuleResult]] = {
     "explicit": explicit,
     "renormalize": renormalize,
     "local": local,
+    "warm": warm,
 }
 check_registry(RULES, WEIGHT_RULES, what="weight rule", source="edopt.model.timeline.WEIGHT_RULES")
 

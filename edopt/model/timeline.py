@@ -22,7 +22,7 @@ __all__ = ["Event", "Segment", "WEIGHT_RULES", "LINK_GRAPHS", "readonly", "segme
            "ug_target"]
 
 #: How communication weights follow an event.
-WEIGHT_RULES = ("fixed", "redesign", "explicit", "renormalize", "local")
+WEIGHT_RULES = ("fixed", "redesign", "explicit", "renormalize", "local", "warm")
 #: The two graphs a link event may name: 𝒜 (``flexible_edges``, subgrid names) and G
 #: (``ug_edges``, UG names).
 LINK_GRAPHS = ("flexible", "ug")
@@ -58,7 +58,7 @@ class Event:
     prices: np.ndarray | None = None
     loads: np.ndarray | None = None
     W: np.ndarray | None = None
-    weights: Literal["fixed", "redesign", "explicit", "renormalize", "local"] = "fixed"
+    weights: Literal["fixed", "redesign", "explicit", "renormalize", "local", "warm"] = "fixed"
     omega: np.ndarray | None = None
     R: np.ndarray | None = None
     link_down: tuple[tuple[str, int, int], ...] = ()

@@ -32,7 +32,7 @@ from .loop import closed_loop, in_power_coordinates, invariant, power_coordinate
 from .propagate import propagate, resolve_method
 from .trajectory import LIMIT_TOL, SegmentRun, Trajectory
 
-__all__ = ["simulate", "run_inputs", "MAX_OUTPUT_BYTES", "output_bytes"]
+__all__ = ["simulate", "run_inputs", "inject_loads", "MAX_OUTPUT_BYTES", "output_bytes"]
 
 #: The largest output an execution model may build [bytes] (4 GiB): states × output
 #: columns × 8 bytes, estimated by :func:`output_bytes` before any work; a run above it is
@@ -76,6 +76,22 @@ def _check_output(problem: Problem, times, dt: float) -> None:
                       f"{nbytes / 2**30:.3g} GiB, over the limit of "
                       f"{MAX_OUTPUT_BYTES / 2**30:g} GiB (edopt.run.continuous.MAX_OUTPUT_BYTES); "
                       + hint)
+
+
+def inject_loads(p: Problem, x: np.ndarray, seg) -> np.ndarray:
+    """The state after the load step at ``seg``'s start (edopt's local injection, module
+    docstring): followers add Δd_i to χ_i, flexible agents their Δd_f to P_M,j; ``x`` itself
+    when the loads do not change."""
+    if seg.index == 0:
+        return x
+    prev = p.segments[seg.index - 1]
+    if seg.loads is prev.loads:
+        return x
+    dd = seg.loads - prev.loads
+    x = x.copy()
+    x[p.n:2 * p.n] += np.where(p.is_flexible, 0.0, dd)
+    x[2 * p.n:2 * p.n + p.m] += p.subgrid_sum(np.where(p.is_flexible, dd, 0.0))
+    return x
 
 
 def run_inputs(problem: Problem, plan, *, times, dt, step: float = 0.0):
@@ -154,13 +170,7 @@ def simulate(problem: Problem, plan, *, times=(), dt: float | None = None,
     report_progress(progress, 0, nseg, "simulate: segments")
     for sp_ in plan.segments:
         seg = sp_.segment
-        if seg.index > 0:
-            prev = p.segments[seg.index - 1]
-            if seg.loads is not prev.loads:  # load step: local injection (module docstring)
-                dd = seg.loads - prev.loads
-                x = x.copy()
-                x[p.n:2 * p.n] += np.where(p.is_flexible, 0.0, dd)
-                x[2 * p.n:2 * p.n + p.m] += p.subgrid_sum(np.where(p.is_flexible, dd, 0.0))
+        x = inject_loads(p, x, seg)
         M, g = closed_loop(p, seg, sp_.omega, sp_.R)
         grid = _grid(seg.t_start, seg.t_end, dt, times)
         Mp, gp = in_power_coordinates(M, g, scale, shift)

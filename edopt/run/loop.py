@@ -35,7 +35,8 @@ from ..model.problem import Problem, Segment
 if TYPE_CHECKING:  # annotations only: the dynamics take any object with .weights, .rho
     from ..design.weights import GraphDesign
 
-__all__ = ["closed_loop", "invariant", "mode_matrices", "power_coordinates", "in_power_coordinates", "split_state"]
+__all__ = ["closed_loop", "ug_allocation", "invariant", "mode_matrices", "power_coordinates",
+           "in_power_coordinates", "split_state"]
 
 
 def power_coordinates(p: Problem) -> tuple[np.ndarray, np.ndarray]:
@@ -88,6 +89,13 @@ def split_state(p: Problem, x):
     return x[:n], x[n:2 * n], x[2 * n:2 * n + m], x[2 * n + m:]
 
 
+def ug_allocation(p: Problem, G_seg, R: GraphDesign) -> sp.csr_array:
+    """The UG block K2((G∘R)/ρ(G) − I − ℋ) of eq. (agg) on the UG graph in force ``G_seg``."""
+    GR = sp.csr_array(G_seg.multiply(R.weights)) / R.rho
+    H = sp.diags_array(p.ug_pinned.astype(float))
+    return sp.csr_array(p.K2 * (GR - sp.eye_array(p.mu) - H))
+
+
 def closed_loop(problem: Problem, seg: Segment, omega: GraphDesign, R: GraphDesign,
                 active: np.ndarray | None = None):
     """The affine closed loop ẋ = M x + g of one segment (sparse M, dense g).
@@ -113,9 +121,8 @@ def closed_loop(problem: Problem, seg: Segment, omega: GraphDesign, R: GraphDesi
     flx = sp.diags_array(p.is_flexible.astype(float))
     chi_lam = -(fol @ Nd @ Lam)
     PM_lam = -(p.Q.T @ flx @ Nd @ Lam)
-    GR = sp.csr_array(G_seg.multiply(R.weights)) / R.rho
+    UG = ug_allocation(p, G_seg, R)
     H = sp.diags_array(p.ug_pinned.astype(float))
-    UG = K2 * (GR - sp.eye_array(mu) - H)
     UG_PM = K2 * (H @ sp.csr_array(seg.W.T))
     Z = None
     M = sp.block_array([

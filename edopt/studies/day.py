@@ -1,0 +1,239 @@
+"""A day of operation (issue 27): does the scheme track a moving optimum, and what does the
+lag cost?  ``edopt day FILE`` runs a problem whose events are 15-minute intervals (the files
+of ``problems/profiles/``) once per weight rule of :data:`DAY_RULES` and measures, per
+interval, the distance of the scheme's trajectory from the centralized optimum and the
+**cost of distribution**.
+
+Definitions (``docs/how-to/day.md`` restates them for users):
+
+- the centralized dispatch of interval k is the plan's optimum of that interval's data:
+  the analytic one (equal marginal cost γ_j = W_jρ in every subgrid, eq. (MCc); exact
+  without DG limits), or the cvxpy ground truth when the problem has limits;
+- the distributed dispatch at time t is what the scheme's agents set: DG outputs
+  P_i(t) = clip((λ_i − β_i)/(2α_i), p_min, p_max) and UG purchases P_UG(t), the UG agents'
+  states (eq. (agg)); its cost rate is
+  C(t) = Σ_i (α_i P_i² + β_i P_i) + Σ_k ρ_k P_UG,k(t)  [$/h],
+  the centralized C*_k = Σ_i (α_i P_i*² + β_i P_i*) + ρᵀ Wᵀ P_M* with the same ρ;
+- the cost of distribution of interval k is ∫_k (C(t) − C*_k) dt / 3600 [$]
+  (composite Simpson on the exact trajectory sampled every ``dt`` s).  During transients the
+  distributed dispatch need not balance the loads (Σ P + Σ P_UG ≠ Σ d): that energy,
+  ∫ (Σ P + Σ P_UG − Σ d) dt [kWh], is reported beside the cost (``imbalance_kwh``), not
+  priced into it, so a negative cost of distribution can mean power not bought;
+- tracking errors at the interval's end and integrated over it: MC (max over DGs of
+  |λ_i − γ_j|), P_M and P_UG (max over subgrids/UGs of the distance to the optimum);
+- design messages per event (the scheme's running messages are the same for every rule):
+  ``fixed`` 0; ``redesign`` 2(m + μ) (each agent sends its target to the designer and gets
+  its row back); ``local`` one per in-edge of each receiver that re-solves its row (its
+  in-neighbours' new targets); ``warm`` one per agent whose target changed plus one per
+  re-solved row (the designer hears the changed targets and sends only the changed rows).
+
+It computes every number; :mod:`edopt.report.day` only renders them.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.integrate import simpson
+
+from ..design import plan as planning
+from ..run.continuous import simulate
+from ..run.piecewise import simulate_piecewise
+from ..run.loop import closed_loop
+
+__all__ = ["DAY_RULES", "DayRun", "DayStudy", "day_study", "run_rule", "cost_rate",
+           "interval_columns", "SETTLE_TOL"]
+
+#: The weight rules compared at the intervals (edopt.design.events.RULES).
+DAY_RULES = ("fixed", "redesign", "local", "warm")
+#: An interval has settled when every tracking error at its end is below this fraction of
+#: its scale (MC: max γ; powers: max |P_M*| and max |P_UG*|).
+SETTLE_TOL = 1e-3
+#: Largest state dimension for which the slowest mode is computed (dense eigenvalues).
+EIG_MAX = 1000
+
+
+def cost_rate(p, lam, P_UG, prices) -> np.ndarray:
+    """The distributed dispatch's cost rate C(t) [$/h] of states (n, T) and (μ, T) under
+    ``prices`` (μ,) (module docstring)."""
+    P = p.output(lam)
+    a, b = p.alpha[:, None], p.beta[:, None]
+    return np.sum(a * P**2 + b * P, axis=0) + prices @ P_UG
+
+
+def interval_columns(time_: np.ndarray, t0: float, t1: float) -> slice:
+    """The trajectory columns of the interval [t0, t1]: from the state just after the
+    event at t0 (the later of a repeated t0) to the state just before the event at t1."""
+    i0 = int(np.searchsorted(time_, t0, side="right")) - 1
+    i1 = int(np.searchsorted(time_, t1, side="left"))
+    return slice(i0, i1 + 1)
+
+
+@dataclass(frozen=True, eq=False)
+class DayRun:
+    """One weight rule over the day: per-interval arrays (K,)."""
+
+    rule: str
+    cost_gap: np.ndarray  # ∫ (C − C*) dt [$]
+    central_cost: np.ndarray  # ∫ C* dt [$]
+    imbalance_kwh: np.ndarray
+    mc_end: np.ndarray  # [$/kWh]
+    pm_end: np.ndarray  # [kW]
+    ug_end: np.ndarray  # [kW]
+    mc_int: np.ndarray  # ∫ MC error dt [$/kWh · h]
+    pm_int: np.ndarray  # [kWh]
+    ug_int: np.ndarray  # [kWh]
+    settled: np.ndarray  # bool
+    messages: np.ndarray  # design messages at the interval's start (int)
+    slowest: np.ndarray  # slowest decay rate of the interval's loop [1/s] (nan: not computed)
+    sim_time: float  # [s] wall time of the exact simulation
+    plan_time: float
+    mc_series: np.ndarray = field(repr=False)  # (m, T) flexible agents' MCs
+    gap_series: np.ndarray = field(repr=False)  # (T,) C − C* [$/h]
+
+    def to_dict(self) -> dict:
+        return {"rule": self.rule, "cost_of_distribution_usd": float(self.cost_gap.sum()),
+                "imbalance_kwh": float(self.imbalance_kwh.sum()),
+                "intervals_settled": int(self.settled.sum()),
+                "design_messages": int(self.messages.sum())}
+
+
+@dataclass(frozen=True, eq=False)
+class DayStudy:
+    """Every number of the day report (:func:`day_study`), rendered by
+    :func:`edopt.report.day.render_day_report`."""
+
+    problem_name: str
+    t_start: np.ndarray  # (K,) [s]
+    t_end: np.ndarray
+    kind: tuple  # per interval: "first", "load", "tariff" (prices change too)
+    load_total: np.ndarray  # (K,) Σ d [kW]
+    prices: np.ndarray  # (K, μ) [$/kWh]
+    target_mc: np.ndarray  # (K, m) W_jρ
+    central_rate: np.ndarray  # (K,) C* [$/h]
+    runs: tuple  # DayRun per rule
+    time: np.ndarray = field(repr=False)  # (T,) the output grid (every run's)
+    dt: float = 0.0
+
+    def to_dict(self) -> dict:
+        return {"problem": self.problem_name, "intervals": len(self.t_start), "dt_s": self.dt,
+                "rules": [r.to_dict() for r in self.runs]}
+
+
+def _with_rule(p, rule: str):
+    """The problem with every event's weight rule set to ``rule``."""
+    evs = tuple(dataclasses.replace(ev, weights=rule) for ev in p.events)
+    return dataclasses.replace(p, events=evs)
+
+
+def _messages(p, pl, rule: str) -> np.ndarray:
+    """Design messages at each interval's start (module docstring)."""
+    out = np.zeros(len(pl.segments), np.int64)
+    if rule == "fixed":
+        return out
+    for k in range(1, len(pl.segments)):
+        if rule == "redesign":
+            out[k] = 2 * (p.m + p.mu)
+            continue
+        for new, old in ((pl.segments[k].omega, pl.segments[k - 1].omega),
+                         (pl.segments[k].R, pl.segments[k - 1].R)):
+            d = sp.csr_array(abs(sp.csr_array(new.weights) - sp.csr_array(old.weights)))
+            d.data[d.data <= 1e-12 * max(float(np.max(np.abs(old.weights.data), initial=1)), 1)] = 0
+            d.eliminate_zeros()
+            rows = np.flatnonzero(np.diff(d.indptr) > 0)
+            if rule == "local":
+                out[k] += int(np.diff(sp.csr_array(new.weights).indptr)[rows].sum())
+            else:
+                out[k] += len(rows) + int(np.sum(~np.isclose(new.v, old.v, rtol=1e-12, atol=0)))
+    return out
+
+
+def _slowest(p, sp_) -> float:
+    """The slowest nonzero decay rate −max Re λ(M) of a segment's loop [1/s] (nan above
+    EIG_MAX states).  The loop's marginal modes (the estimator's invariants) are excluded."""
+    N = 2 * p.n + p.m + p.mu
+    if N > EIG_MAX:
+        return float("nan")
+    M, _ = closed_loop(p, sp_.segment, sp_.omega, sp_.R)
+    ev = np.linalg.eigvals(M.toarray()).real
+    ev = ev[ev < -1e-9]
+    return float(-ev.max()) if len(ev) else float("nan")
+
+
+def run_rule(p, rule: str, *, dt: float):
+    """Plan and simulate ``p`` with every event's rule set to ``rule``: (plan, trajectory,
+    plan time, simulation time).  The exact continuous model: the piecewise route
+    (:func:`edopt.run.piecewise.simulate_piecewise`) without DG limits, else ``simulate``."""
+    q = _with_rule(p, rule)
+    t0 = time.perf_counter()
+    pl = planning.plan(q, ground_truth=q.has_dg_limits)
+    t1 = time.perf_counter()
+    tr = simulate(q, pl, dt=dt) if q.has_dg_limits else simulate_piecewise(q, pl, dt=dt)
+    return pl, tr, t1 - t0, time.perf_counter() - t1
+
+
+def _optimum(sp_):
+    return sp_.optimum if sp_.optimum is not None else sp_.reachable
+
+
+def day_study(p, *, rules=DAY_RULES, dt: float = 5.0, progress=None) -> DayStudy:
+    """Every number of the day report: each rule of ``rules`` run on ``p`` (the exact
+    continuous model, output step ``dt`` [s]) against each interval's centralized optimum."""
+    say = progress or (lambda *a: None)
+    segs = p.segments
+    K = len(segs)
+    kind = tuple("first" if s.index == 0 else
+                 ("tariff" if s.prices is not segs[s.index - 1].prices else "load") for s in segs)
+    runs = []
+    T = None
+    central_rate = target = None
+    for r_i, rule in enumerate(rules):
+        say(r_i, len(rules), f"day: rule {rule}")
+        pl, tr, t_plan, t_sim = run_rule(p, rule, dt=dt)
+        q = tr.problem
+        T = tr.time
+        opt = [_optimum(s) for s in pl.segments]
+        P_UG_opt = np.array([s.segment.W.T @ o.P_M for s, o in zip(pl.segments, opt)])
+        central_rate = np.array([float(np.sum(q.alpha * o.P**2 + q.beta * o.P)
+                                       + s.segment.prices @ u)
+                                 for s, o, u in zip(pl.segments, opt, P_UG_opt)])
+        target = np.array([s.segment.target_prices for s in pl.segments])
+        arr = {k: np.zeros(K) for k in ("gap", "cen", "imb", "mce", "pme", "uge", "mci", "pmi",
+                                        "ugi", "slow")}
+        settled = np.zeros(K, bool)
+        gap_series = np.zeros(len(T))
+        for k, s in enumerate(pl.segments):
+            seg = s.segment
+            cols = interval_columns(T, seg.t_start, seg.t_end)
+            t = T[cols]
+            lam, PM, PUG = tr.lam[:, cols], tr.P_M[:, cols], tr.P_UG[:, cols]
+            gap = cost_rate(q, lam, PUG, seg.prices) - central_rate[k]
+            gap_series[cols] = gap
+            hours = t / 3600.0
+            arr["gap"][k] = simpson(gap, x=hours)
+            arr["cen"][k] = central_rate[k] * (seg.t_end - seg.t_start) / 3600.0
+            bal = q.output(lam).sum(axis=0) + PUG.sum(axis=0) - seg.loads.sum()
+            arr["imb"][k] = simpson(bal, x=hours)
+            gam = target[k][q.dg_subgrid]
+            e_mc = np.max(np.abs(lam - gam[:, None]), axis=0)
+            e_pm = np.max(np.abs(PM - opt[k].P_M[:, None]), axis=0)
+            e_ug = np.max(np.abs(PUG - P_UG_opt[k][:, None]), axis=0)
+            arr["mce"][k], arr["pme"][k], arr["uge"][k] = e_mc[-1], e_pm[-1], e_ug[-1]
+            arr["mci"][k] = simpson(e_mc, x=hours)
+            arr["pmi"][k] = simpson(e_pm, x=hours)
+            arr["ugi"][k] = simpson(e_ug, x=hours)
+            settled[k] = (e_mc[-1] <= SETTLE_TOL * np.max(gam)
+                          and e_pm[-1] <= SETTLE_TOL * max(np.max(np.abs(opt[k].P_M)), 1.0)
+                          and e_ug[-1] <= SETTLE_TOL * max(np.max(np.abs(P_UG_opt[k])), 1.0))
+            arr["slow"][k] = _slowest(q, s)
+        runs.append(DayRun(rule, arr["gap"], arr["cen"], arr["imb"], arr["mce"], arr["pme"],
+                           arr["uge"], arr["mci"], arr["pmi"], arr["ugi"], settled,
+                           _messages(q, pl, rule), arr["slow"], t_sim, t_plan,
+                           tr.lam[p.flexible], gap_series))
+    say(len(rules), len(rules), "day: done")
+    return DayStudy(p.name, np.array([s.t_start for s in segs]), np.array([s.t_end for s in segs]),
+                    kind, np.array([s.loads.sum() for s in segs]), np.array([s.prices for s in segs]),
+                    target, central_rate, tuple(runs), T, dt)
