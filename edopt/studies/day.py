@@ -14,8 +14,11 @@ Definitions (``docs/how-to/day.md`` restates them for users):
   states (eq. (agg)); its cost rate is
   C(t) = Σ_i (α_i P_i² + β_i P_i) + Σ_k ρ_k P_UG,k(t)  [$/h],
   the centralized C*_k = Σ_i (α_i P_i*² + β_i P_i*) + ρᵀ Wᵀ P_M* with the same ρ;
-- the cost of distribution of interval k is ∫_k (C(t) − C*_k) dt / 3600 [$]
-  (composite Simpson on the exact trajectory sampled every ``dt`` s).  During transients the
+- the cost of distribution of interval k is ∫_k (C(t) − C*_k) dt / 3600 [$], integrated
+  exactly (the piecewise route's Gramians, :func:`edopt.run.piecewise.simulate_piecewise`
+  with ``cost``; with DG limits by composite Simpson on the trajectory).  The tracking-error
+  integrals use composite Simpson on the exact trajectory sampled every ``dt`` s and, after
+  each event, at the offsets dt·2⁻ʲ, j = 1..REFINE (the fast modes decay within seconds).  During transients the
   distributed dispatch need not balance the loads (Σ P + Σ P_UG ≠ Σ d): that energy,
   ∫ (Σ P + Σ P_UG − Σ d) dt [kWh], is reported beside the cost (``imbalance_kwh``), not
   priced into it, so a negative cost of distribution can mean power not bought;
@@ -45,13 +48,15 @@ from ..run.piecewise import simulate_piecewise
 from ..run.loop import closed_loop
 
 __all__ = ["DAY_RULES", "DayRun", "DayStudy", "day_study", "run_rule", "cost_rate",
-           "interval_columns", "SETTLE_TOL"]
+           "interval_columns", "refined_times", "SETTLE_TOL", "REFINE"]
 
 #: The weight rules compared at the intervals (edopt.design.events.RULES).
 DAY_RULES = ("fixed", "redesign", "local", "warm")
 #: An interval has settled when every tracking error at its end is below this fraction of
 #: its scale (MC: max γ; powers: max |P_M*| and max |P_UG*|).
 SETTLE_TOL = 1e-3
+#: Geometric refinement of the output grid after each event (:func:`refined_times`).
+REFINE = 12
 #: Largest state dimension for which the slowest mode is computed (dense eigenvalues).
 EIG_MAX = 1000
 
@@ -163,6 +168,14 @@ def _slowest(p, sp_) -> float:
     return float(-ev.max()) if len(ev) else float("nan")
 
 
+def refined_times(p, dt: float) -> list[float]:
+    """Extra output times: after each event the offsets dt·2⁻ʲ, j = 1..REFINE, so that the
+    quadrature resolves the fast transient (rates up to 4/s) that a step dt would skip."""
+    off = dt * 0.5 ** np.arange(1, REFINE + 1)
+    return sorted(float(s.t_start + o) for s in p.segments for o in off
+                  if s.t_start + o < s.t_end)
+
+
 def run_rule(p, rule: str, *, dt: float):
     """Plan and simulate ``p`` with every event's rule set to ``rule``: (plan, trajectory,
     plan time, simulation time).  The exact continuous model: the piecewise route
@@ -171,7 +184,9 @@ def run_rule(p, rule: str, *, dt: float):
     t0 = time.perf_counter()
     pl = planning.plan(q, ground_truth=q.has_dg_limits)
     t1 = time.perf_counter()
-    tr = simulate(q, pl, dt=dt) if q.has_dg_limits else simulate_piecewise(q, pl, dt=dt)
+    times = refined_times(q, dt)
+    tr = simulate(q, pl, dt=dt, times=times) if q.has_dg_limits else \
+        simulate_piecewise(q, pl, dt=dt, times=times, cost=True)
     return pl, tr, t1 - t0, time.perf_counter() - t1
 
 
@@ -213,8 +228,9 @@ def day_study(p, *, rules=DAY_RULES, dt: float = 5.0, progress=None) -> DayStudy
             gap = cost_rate(q, lam, PUG, seg.prices) - central_rate[k]
             gap_series[cols] = gap
             hours = t / 3600.0
-            arr["gap"][k] = simpson(gap, x=hours)
             arr["cen"][k] = central_rate[k] * (seg.t_end - seg.t_start) / 3600.0
+            exact = tr.execution.get("cost_integral_usd")
+            arr["gap"][k] = exact[k] - arr["cen"][k] if exact is not None else simpson(gap, x=hours)
             bal = q.output(lam).sum(axis=0) + PUG.sum(axis=0) - seg.loads.sum()
             arr["imb"][k] = simpson(bal, x=hours)
             gam = target[k][q.dg_subgrid]

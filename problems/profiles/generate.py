@@ -71,11 +71,16 @@ def read_profiles(columns, kind: str) -> dict[str, np.ndarray]:
     path = (Path(sb.__file__).parent / "networks" / "1-complete_data-mixed-all-0-sw"
             / f"{kind}Profile.csv")
     want = {c + "_pload" if kind == "Load" else c: c for c in columns}
-    times = pd.read_csv(path, sep=";", usecols=["time"])["time"]
-    start = int(np.flatnonzero(times.str.startswith(DAY + " 00:00"))[0])
+    day, month, year = (int(v) for v in DAY.split("."))
+    # the row of DAY 00:00: 96 a day from 1 January, less the rows a clock change dropped
+    # (found in a window around the estimate, so the 50 MB file is not parsed whole)
+    est = int((np.datetime64(f"{year}-{month:02d}-{day:02d}") - np.datetime64(f"{year}-01-01")).astype(int)) * 96
+    lo = max(est - 96, 0)
+    win = pd.read_csv(path, sep=";", usecols=["time"], skiprows=range(1, lo + 1), nrows=192)["time"]
+    start = lo + int(np.flatnonzero(win.str.startswith(DAY + " 00:00"))[0])
     df = pd.read_csv(path, sep=";", usecols=["time", *want], skiprows=range(1, start + 1),
                      nrows=INTERVALS)
-    if not df["time"].iloc[-1].startswith(DAY + " 23:45"):
+    if not (df["time"].iloc[0].startswith(DAY + " 00:00") and df["time"].iloc[-1].startswith(DAY + " 23:45")):
         raise RuntimeError(f"{path}: the day {DAY} is not 96 rows of 15 min")
     return {short: df[col].to_numpy(float) for col, short in want.items()}
 
