@@ -115,8 +115,10 @@ def _verdicts(st) -> list[str]:
             n_ok = int(r.settled[idx].sum())
             rate = np.nanmin(r.slowest[idx]) if np.any(np.isfinite(r.slowest[idx])) else np.nan
             tau = _g(1.0 / rate) if np.isfinite(rate) and rate > 0 else "not computed"
-            verdict = "settles" if n_ok == len(idx) else ("does not settle" if n_ok == 0 else
-                                                          f"{n_ok} of {len(idx)} settle")
+            fast = np.isfinite(rate) and rate > 0 and 5.0 / rate < np.min(st.t_end[idx] - st.t_start[idx])
+            miss = "settles off target" if fast else "does not settle"
+            verdict = "settles on target" if n_ok == len(idx) else (miss if n_ok == 0 else
+                                                                    f"{n_ok} of {len(idx)} on target")
             lines.append(f"| {r.rule} | {cls} | {len(idx)} | {verdict} | {tau} |")
     return lines
 
@@ -139,8 +141,10 @@ def render_day_report(st, out) -> list[Path]:
         gap = r.cost_gap.sum()
         md.append(f"| {r.rule} | {_g(gap)} | {_g(gap / central)} | {_g(r.imbalance_kwh.sum())} | "
                   f"{int(r.settled.sum())} of {K} | {int(r.messages.sum())} |")
-    md += ["", "Settling tolerance: every tracking error at the interval's end below 1e-3 of its "
-           "scale. Interval classes: `first` (from the file's initial state), `load` (loads "
+    md += ["", "On target: every tracking error at the interval's end below 1e-3 of its "
+           "scale. Off target: the interval is longer than 5 slowest time constants, so the loop "
+           "has settled, but on the point its weights define, not on the interval's optimum. "
+           "Interval classes: `first` (from the file's initial state), `load` (loads "
            "change), `tariff` (prices change too).", "", *_verdicts(st), "",
            "![loads, prices, MCs](fig_day.png)", "", "![cost of distribution](fig_cost.png)", "",
            "Data: `day.json` (totals), `intervals.csv` (per interval and rule), `fig_day.csv`, "

@@ -32,11 +32,12 @@ _PROBLEMS = Path(__file__).resolve().parents[2] / "problems"
 SIZES = {
     "quick": {"pinv": [8, 100], "design": [10_000], "objectives": [200],
               "centralized": [32, 1000], "simulate": [20], "paper": False,
-              "fastest": [1000], "fastest_slsqp": [20]},
+              "fastest": [1000], "fastest_slsqp": [20], "day": ()},
     "full": {"pinv": [8, 100, 500, 1000], "design": [10_000, 100_000, 1_000_000],
              "objectives": [1000, 10_000], "centralized": [32, 1000, 10_000, 100_000],
              "simulate": [1000, 10_000], "paper": True,
-             "fastest": [100_000], "fastest_slsqp": [50]},  # 10^6: > 14 min, see README
+             "fastest": [100_000], "fastest_slsqp": [50],  # 10^6: > 14 min, see README
+             "day": ("paper-day", "synth100-day")},
 }
 #: A route whose single (warm-up) run takes longer than this is timed once, and said so
 #: (runs = 1 in the table): it keeps the full run near 8 minutes on 2 cores.
@@ -342,7 +343,51 @@ def run_bench(*, quick: bool = False, repeat: int = 5, sizes: dict | None = None
     for fn in (_bench_weights, _bench_objectives, _bench_fastest, _bench_centralized, _bench_simulate):
         fn(sz, repeat, rows, show)
     _bench_saturated(sz, repeat, rows, show)
+    _bench_day(sz, repeat, rows, show)
     return rows
+
+
+def _bench_day(sizes, repeat, rows, log):
+    """A day of 96 intervals (problems/profiles/): the piecewise exact route (output every
+    10 s, the plan not timed) beside solve_ivp RK45 on the same piecewise system, segment by
+    segment from the same injected states (rtol = atol = 1e-8)."""
+    from ..design.plan import plan
+    from ..model.io import load_problem
+    from ..run.continuous import inject_loads
+    from ..run.ivp import integrate_ivp
+    from ..run.loop import closed_loop, in_power_coordinates, power_coordinates
+    from ..run.piecewise import simulate_piecewise
+
+    for name in sizes.get("day", ()):
+        f = _PROBLEMS / "profiles" / f"{name}.toml"
+        if not f.exists():
+            continue
+        p = load_problem(f)
+        pl = plan(p, ground_truth=False)
+        N = 2 * p.n + p.m + p.mu
+        te, ne, tr = _time(lambda: simulate_piecewise(p, pl, dt=10.0), repeat)
+        scale, shift = power_coordinates(p)
+        loops = [in_power_coordinates(*closed_loop(p, s.segment, s.omega, s.R), scale, shift)
+                 for s in pl.segments]
+
+        def rk45():
+            x, err = np.concatenate([p.initial.lam, p.initial.chi, p.initial.P_M, p.initial.P_UG]), 0.0
+            for s, (Mp, gp), run in zip(pl.segments, loops, tr.segments):
+                seg = s.segment
+                x = inject_loads(p, x, seg)
+                Y = integrate_ivp(Mp, gp, scale * (x - shift), [0.0, seg.t_end - seg.t_start],
+                                  method="RK45", rtol=1e-8, atol=1e-8)
+                x = Y[:, -1] / scale + shift
+                err = max(err, float(np.abs(x - run.state_end).max()))
+            return err
+        tb, nb, err = _time(rk45, 1)
+        base = Row("a day of 96 intervals", N, "solve_ivp RK45 (rtol = atol = 1e-8)", tb, nb,
+                   f"{name}; max |Δ| at the interval ends vs piecewise {err:.1e} kW", note="baseline")
+        ours = Row("a day of 96 intervals", N, "edopt piecewise exact (dt 10 s)", te, ne,
+                   f"{name}; plan not timed", ratio=tb / te)
+        for r in (base, ours):
+            rows.append(r)
+            log(r)
 
 
 def machine() -> dict:
