@@ -65,8 +65,9 @@ class _Block:
         self.powers: dict = {}
         self.grams: dict = {}
 
-    def gram(self, h: float, Q: np.ndarray, C_z: np.ndarray):
-        """(G(h), C_z φ(h)): G = ∫₀ʰ e^{A_zᵀs} Q e^{A_z s} ds and φ = ∫₀ʰ e^{A_z s} ds, by a
+    def gram(self, h: float, Q: np.ndarray, C_z: np.ndarray, idx: np.ndarray):
+        """(G(h), C_z φ(h)): G = ∫₀ʰ e^{Bᵀs} Q e^{B s} ds on the autonomous (λ, 1) block B of
+        A_z (rows/columns ``idx``; the cost reads only λ) and φ = ∫₀ʰ e^{A_z s} ds, by a
         Taylor series at h/2^k (h/2^k ‖A_z‖₁ <= 1/16) and k doublings,
         G(2h) = G(h) + E(h)ᵀ G(h) E(h), C_zφ(2h) = C_zφ(h) (I + E(h))."""
         key = round(h, 12)
@@ -76,24 +77,27 @@ class _Block:
         if half is not None:
             G, Cp = half
             E = self.expm(h / 2)
-            out = (G + E.T @ G @ E, Cp + Cp @ E)
+            Eb = E[np.ix_(idx, idx)]
+            out = (G + Eb.T @ G @ Eb, Cp + Cp @ E)
         else:
             k = max(0, int(np.ceil(np.log2(max(h * self.norm * 16, 1.0)))))
             h0 = h / 2**k
             A = self.A_z
+            B = A[np.ix_(idx, idx)]
             S, CA = Q.copy(), C_z.copy()
             G, Cp = h0 * S, h0 * CA
             coef = h0
             for j in range(1, 40):
-                S = A.T @ S + S @ A
+                S = B.T @ S + S @ B
                 CA = CA @ A
                 coef *= h0 / (j + 1)
                 G, Cp = G + coef * S, Cp + coef * CA
                 if coef * max(np.abs(S).max(), np.abs(CA).max(), 1e-300) <= 1e-17 * max(np.abs(G).max(), 1e-300):
                     break
-            E = sla.expm(A * h0)
+            E = self.expm(h0)
             for _ in range(k):
-                G, Cp = G + E.T @ G @ E, Cp + Cp @ E
+                Eb = E[np.ix_(idx, idx)]
+                G, Cp = G + Eb.T @ G @ Eb, Cp + Cp @ E
                 E = E @ E
             out = (G, Cp)
         self.grams[key] = out
@@ -232,9 +236,10 @@ def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = N
     cols_t, cols_x, runs = [], [], []
     blocks: dict = {}
     integrals: list[float] = []
-    Qz = np.zeros((ny + 1, ny + 1))  # C = P̂ᵀ diag(α) P̂ + βᵀP̂ (+ ρᵀ P_UG): P̂ = y[:n]
+    lam_idx = np.append(np.arange(p.n), ny)  # (λ, 1): the block the cost reads
+    Qz = np.zeros((p.n + 1, p.n + 1))  # C = P̂ᵀ diag(α) P̂ + βᵀP̂ (+ ρᵀ P_UG): P̂ = y[:n]
     Qz[:p.n, :p.n] = np.diag(p.alpha)
-    Qz[:p.n, ny] = Qz[ny, :p.n] = p.beta / 2
+    Qz[:p.n, p.n] = Qz[p.n, :p.n] = p.beta / 2
     for sp_ in plan.segments:
         seg = sp_.segment
         x = inject_loads(p, x, seg)
@@ -276,11 +281,12 @@ def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = N
                 Z[:, b + 1:b + 1 + nb] = (powers[:nb] @ Z[:, b]).T
             out[ny:, c + 1:k + 1] = _ug_run(u, EU, X @ Z[:, :-1], eig, h)
             if cost:  # exact ∫ C dt over these steps (module docstring)
-                G, Cp = blk.gram(h, Qz, blk.C_z)
+                G, Cp = blk.gram(h, Qz, blk.C_z, lam_idx)
                 Zs = Z[:, :-1]
+                Zl = Zs[lam_idx]
                 Us = np.concatenate([u[:, None], out[ny:, c + 1:k]], axis=1)
                 r = np.linalg.solve(U.T, seg.prices)  # ρᵀU⁻¹
-                acc += float(np.sum(Zs * (G @ Zs)) + r @ ((EU - np.eye(p.mu)) @ Us).sum(axis=1)
+                acc += float(np.sum(Zl * (G @ Zl)) + r @ ((EU - np.eye(p.mu)) @ Us).sum(axis=1)
                              + r @ ((X - Cp) @ Zs).sum(axis=1))
             u = out[ny:, k]
             out[:ny, c + 1:k + 1] = Z[:ny, 1:]

@@ -45,7 +45,7 @@ from scipy.integrate import simpson
 from ..design import plan as planning
 from ..run.continuous import simulate
 from ..run.piecewise import simulate_piecewise
-from ..run.loop import closed_loop
+from ..run.loop import closed_loop, ug_allocation
 
 __all__ = ["DAY_RULES", "DayRun", "DayStudy", "day_study", "run_rule", "cost_rate",
            "interval_columns", "refined_times", "SETTLE_TOL", "REFINE"]
@@ -56,7 +56,7 @@ DAY_RULES = ("fixed", "redesign", "local", "warm")
 #: its scale (MC: max γ; powers: max |P_M*| and max |P_UG*|).
 SETTLE_TOL = 1e-3
 #: Geometric refinement of the output grid after each event (:func:`refined_times`).
-REFINE = 12
+REFINE = 8
 #: Largest state dimension for which the slowest mode is computed (dense eigenvalues).
 EIG_MAX = 1000
 
@@ -156,14 +156,21 @@ def _messages(p, pl, rule: str) -> np.ndarray:
     return out
 
 
-def _slowest(p, sp_) -> float:
+def _slowest(p, sp_, cache: dict) -> float:
     """The slowest nonzero decay rate −max Re λ(M) of a segment's loop [1/s] (nan above
-    EIG_MAX states).  The loop's marginal modes (the estimator's invariants) are excluded."""
-    N = 2 * p.n + p.m + p.mu
-    if N > EIG_MAX:
+    EIG_MAX states).  M is block lower triangular (:mod:`edopt.run.piecewise`), so its
+    spectrum is that of the (λ, χ, P_M) block, set by Ω (cached in ``cache``), and of the
+    small UG block U.  The marginal modes (the estimator's invariants) are excluded."""
+    ny = 2 * p.n + p.m
+    if ny + p.mu > EIG_MAX:
         return float("nan")
-    M, _ = closed_loop(p, sp_.segment, sp_.omega, sp_.R)
-    ev = np.linalg.eigvals(M.toarray()).real
+    w = sp_.omega.weights
+    key = (w.data.tobytes(), w.indices.tobytes(), sp_.omega.rho, id(p.adjacency(sp_.segment)[0]))
+    if key not in cache:
+        M, _ = closed_loop(p, sp_.segment, sp_.omega, sp_.R)
+        cache[key] = np.linalg.eigvals(M.toarray()[:ny, :ny]).real
+    U = ug_allocation(p, p.adjacency(sp_.segment)[1], sp_.R).toarray()
+    ev = np.concatenate([cache[key], np.linalg.eigvals(U).real])
     ev = ev[ev < -1e-9]
     return float(-ev.max()) if len(ev) else float("nan")
 
@@ -219,6 +226,7 @@ def day_study(p, *, rules=DAY_RULES, dt: float = 5.0, progress=None) -> DayStudy
         arr = {k: np.zeros(K) for k in ("gap", "cen", "imb", "mce", "pme", "uge", "mci", "pmi",
                                         "ugi", "slow")}
         settled = np.zeros(K, bool)
+        eig_cache: dict = {}
         gap_series = np.zeros(len(T))
         for k, s in enumerate(pl.segments):
             seg = s.segment
@@ -244,7 +252,7 @@ def day_study(p, *, rules=DAY_RULES, dt: float = 5.0, progress=None) -> DayStudy
             settled[k] = (e_mc[-1] <= SETTLE_TOL * np.max(gam)
                           and e_pm[-1] <= SETTLE_TOL * max(np.max(np.abs(opt[k].P_M)), 1.0)
                           and e_ug[-1] <= SETTLE_TOL * max(np.max(np.abs(P_UG_opt[k])), 1.0))
-            arr["slow"][k] = _slowest(q, s)
+            arr["slow"][k] = _slowest(q, s, eig_cache)
         runs.append(DayRun(rule, arr["gap"], arr["cen"], arr["imb"], arr["mce"], arr["pme"],
                            arr["uge"], arr["mci"], arr["pmi"], arr["ugi"], settled,
                            _messages(q, pl, rule), arr["slow"], t_sim, t_plan,
