@@ -122,8 +122,11 @@ def test_piecewise_route_equals_dense(paper_day):
 def test_local_and_warm_reach_the_new_targets(paper_day):
     """After a tariff change ``fixed`` misses the new MC targets; ``redesign``, ``local`` and
     ``warm`` all satisfy eq. (sle) on them (``local`` gives the min-norm redesign's rows)."""
+    from edopt.model.problem import Event
     k = next(i for i, e in enumerate(paper_day.events) if e.prices is not None)  # 07:00
-    p = _short(paper_day, k + 2)  # ends with the first interval of the mid tier
+    before, after = paper_day.segments[k], paper_day.segments[k + 1]
+    p = dataclasses.replace(paper_day, load=before.loads, prices=before.prices, horizon=1800.0,
+                            events=(Event(900.0, prices=after.prices, loads=after.loads),))
     plans = {r: plan(_with_rule(p, r), ground_truth=False) for r in ("fixed", "redesign", "local", "warm")}
     last = {r: pl.segments[-1] for r, pl in plans.items()}
     assert not last["fixed"].cert_omega.ok
