@@ -39,7 +39,7 @@ DAY = dict(help="a day of 15-minute intervals: tracking error and cost of distri
 def add_day(d) -> None:
     d.add_argument("file", metavar="FILE", help="problem file (TOML) with the intervals as events")
     d.add_argument("--report", default=None, metavar="DIR",
-                   help="write report.md, day.json, intervals.csv and the figures into DIR")
+                   help="write report.md, day.json, intervals.csv and the figures into DIR (default: print only)")
     d.add_argument("--dt", type=float, default=5.0, metavar="S",
                    help="output step of the exact trajectory [s] (default 5; the cost integral's grid)")
     d.add_argument("--rules", default="fixed,redesign,local,warm", metavar="LIST",
