@@ -7,78 +7,31 @@ time: the tests run ``--quick`` with one repetition and check the output's struc
 """
 from __future__ import annotations
 
-import os
-import platform
-import statistics
 import time
 import tracemalloc
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["Row", "run_bench", "write_markdown", "SIZES"]
+from .bench_more import bench_day, bench_robust, bench_saturated
+from .benchcore import PROBLEMS_DIR, SLOW_SINGLE_RUN, Row, bench_graph, machine, timed
 
-#: Largest state count at which the saturated benchmark runs RK45 on the clipped loop.
-RK45_SATURATED_MAX = 20_000
+__all__ = ["Row", "run_bench", "write_markdown", "SIZES", "machine"]
 
-#: The repository's problems/ folder (src layout: two levels above this file), when the
-#: package runs from a clone; absent in a plain install, where the paper rows are skipped.
-_PROBLEMS = Path(__file__).resolve().parents[2] / "problems"
 
 #: Problem sizes per mode.  ``paper``: also simulate the paper's Case 1 (its clipped loop
 #: takes LSODA ~2 s a run; left out of ``--quick``, which must stay near half a minute).
 SIZES = {
     "quick": {"pinv": [8, 100], "design": [10_000], "objectives": [200],
               "centralized": [32, 1000], "simulate": [20], "paper": False,
-              "fastest": [1000], "fastest_slsqp": [20], "robust": [20]},
+              "fastest": [1000], "fastest_slsqp": [20], "robust": [20], "day": ()},
     "full": {"pinv": [8, 100, 500, 1000], "design": [10_000, 100_000, 1_000_000],
              "objectives": [1000, 10_000], "centralized": [32, 1000, 10_000, 100_000],
              "simulate": [1000, 10_000], "paper": True,
              "fastest": [100_000], "fastest_slsqp": [50],  # 10^6: > 14 min, see README
-             "robust": [20, 100, 200]},
+             "robust": [20, 100, 200], "day": ("paper-day", "synth100-day")},
 }
-#: A route whose single (warm-up) run takes longer than this is timed once, and said so
-#: (runs = 1 in the table): it keeps the full run near 8 minutes on 2 cores.
-SLOW_SINGLE_RUN = 10.0
-
-
-@dataclass
-class Row:
-    group: str
-    size: int
-    method: str
-    seconds: float
-    runs: int
-    accuracy: str = ""
-    ratio: float | None = None  # baseline time / this time (for the edopt route)
-    note: str = ""
-    extra: dict = field(default_factory=dict)
-
-
-def _time(fn, repeat: int):
-    """(median seconds, runs, last result); one warm-up call first (not timed)."""
-    from ..util.console import solver_output_off
-
-    with solver_output_off():  # HiGHS's banner must not reach the table (or --json)
-        t0 = time.perf_counter()
-        out = fn()
-        first = time.perf_counter() - t0
-        if first > SLOW_SINGLE_RUN:
-            return first, 1, out
-        ts = []
-        for _ in range(repeat):
-            t0 = time.perf_counter()
-            out = fn()
-            ts.append(time.perf_counter() - t0)
-    return statistics.median(ts), len(ts), out
-
-
-def _graph(m, seed=1):
-    from ..model.synth import random_strong_digraph
-    e = random_strong_digraph(m, 3.0, seed=seed)
-    return sp.csr_array((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(m, m))
 
 
 def _bench_weights(sizes, repeat, rows, log):
@@ -87,7 +40,7 @@ def _bench_weights(sizes, repeat, rows, log):
     from ..design.weights import design_graph, min_norm, spectral_radius
 
     for m in sizes["pinv"]:
-        A = _graph(m)
+        A = bench_graph(m)
         v = np.random.default_rng(m).uniform(0.1, 1.0, m)
         rho = spectral_radius(A).rho
         Ad = A.toarray()
@@ -95,9 +48,9 @@ def _bench_weights(sizes, repeat, rows, log):
         W_dense = min_norm_pinv(Ad, v, rho)
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-        td, nd, W_dense = _time(lambda: min_norm_pinv(Ad, v, rho), repeat)
-        tc, nc, W = _time(lambda: min_norm(A, v, rho), repeat)
-        ts, ns, d = _time(lambda: design_graph(A, v, rho=rho, eig_check=False), repeat)
+        td, nd, W_dense = timed(lambda: min_norm_pinv(Ad, v, rho), repeat)
+        tc, nc, W = timed(lambda: min_norm(A, v, rho), repeat)
+        ts, ns, d = timed(lambda: design_graph(A, v, rho=rho, eig_check=False), repeat)
         diff = float(np.abs(W.toarray() - W_dense).max())
         new = [Row("weights: min-norm Ω", m, "paper pinv (eq. Wm, dense)", td, nd,
                    f"peak {peak / 2**20:.1f} MiB", note="baseline"),
@@ -109,15 +62,15 @@ def _bench_weights(sizes, repeat, rows, log):
             rows.append(r)
             log(r)
     for m in sizes["design"]:
-        A = _graph(m)
+        A = bench_graph(m)
         v = np.random.default_rng(m).uniform(0.1, 1.0, m)
         x1 = np.ones(m)
-        tm, nm, _ = _time(lambda: A @ x1, max(repeat, 10))
-        tb, nb, (bare_rho, bare_it) = _time(lambda: _bare_power(A, RHO_TOL), min(repeat, 3))
-        tr, nr, root = _time(lambda: spectral_radius(A), min(repeat, 3))
+        tm, nm, _ = timed(lambda: A @ x1, max(repeat, 10))
+        tb, nb, (bare_rho, bare_it) = timed(lambda: _bare_power(A, RHO_TOL), min(repeat, 3))
+        tr, nr, root = timed(lambda: spectral_radius(A), min(repeat, 3))
         rho = root.rho
-        ts, ns, d = _time(lambda: design_graph(A, v, rho=rho, eig_check=False), repeat)
-        ta, na, da = _time(lambda: design_graph(A, v), min(repeat, 3))
+        ts, ns, d = timed(lambda: design_graph(A, v, rho=rho, eig_check=False), repeat)
+        ta, na, da = timed(lambda: design_graph(A, v), min(repeat, 3))
         c = d.certificate
         rows.append(Row("weights: ρ(𝒜) (power iteration, CW bracket)", m, "one sparse mat-vec",
                         tm, nm, f"|E| = {A.nnz}", note="baseline: the floor's unit"))
@@ -156,17 +109,17 @@ def _bench_objectives(sizes, repeat, rows, log):
     from ..design.weights import OBJECTIVES, design_graph, spectral_radius
 
     for m in sizes["objectives"]:
-        A = _graph(m)
+        A = bench_graph(m)
         v = np.random.default_rng(m).uniform(0.1, 1.0, m)
         rho = spectral_radius(A).rho
         f = np.random.default_rng(0).uniform(0.5, 2.0, A.nnz)
         for obj, kind in OBJECTIVES.items():
             kw = dict(objective=obj, rho=rho, f=f if obj == "lp" else None, lo=0.01, eig_check=False)
-            tc, nc, dc = _time(lambda: design_graph(A, v, **kw), repeat)
+            tc, nc, dc = timed(lambda: design_graph(A, v, **kw), repeat)
             solvers = ["CLARABEL", "OSQP" if kind == "QP" else "HIGHS"]
             base = None
             for solver in solvers:
-                tv, nv, dv = _time(lambda: design_graph(A, v, method="cvxpy", solver=solver, **kw), repeat)
+                tv, nv, dv = timed(lambda: design_graph(A, v, method="cvxpy", solver=solver, **kw), repeat)
                 rows.append(Row(f"objective {obj} ({kind})", m, f"cvxpy + {solver}", tv, nv,
                                 f"residual {dv.certificate.residual:.1e}, "
                                 f"Σω {dv.certificate.total_weight:.6g}", note="baseline"))
@@ -188,7 +141,7 @@ def _fastest_case(m):
     row), v ~ U(0.1, 1), about 5 % of the agents pinned (agent 0 always)."""
     from ..design.weights import spectral_radius
 
-    A = _graph(m)
+    A = bench_graph(m)
     rng = np.random.default_rng(m)
     v = rng.uniform(0.1, 1.0, m)
     pinned = rng.random(m) < 0.05
@@ -250,11 +203,11 @@ def _bench_fastest(sizes, repeat, rows, log):
         A, v, rho, pinned = _fastest_case(m)
         T = (A / rho + sp.eye_array(m)).tocsr()  # T's pattern and size (eq. (lame) + 2I)
         x1 = np.ones(m)
-        tm, nm, _ = _time(lambda: T @ x1, max(repeat, 10))
+        tm, nm, _ = timed(lambda: T @ x1, max(repeat, 10))
         rows.append(Row("fastest (selective greedy)", m, "one sparse mat-vec with T", tm, nm,
                         f"{T.nnz} nonzeros", note="baseline: the floor's unit"))
         log(rows[-1])
-        t, n, d = _time(lambda: run(A, v, rho, pinned), repeat)
+        t, n, d = timed(lambda: run(A, v, rho, pinned), repeat)
         c = d.certificate
         mv = d.info.matvecs
         rows.append(Row("fastest (selective greedy)", m, "edopt fastest + certificate", t, n,
@@ -265,7 +218,7 @@ def _bench_fastest(sizes, repeat, rows, log):
         log(rows[-1])
     for m in sizes.get("fastest_slsqp", []):
         A, v, rho, pinned = _fastest_case(m)
-        t, n, d = _time(lambda: run(A, v, rho, pinned), repeat)
+        t, n, d = timed(lambda: run(A, v, rho, pinned), repeat)
         w0 = design_graph(A, v, rho=rho, objective="min-norm", lo=d.lo, pinned=pinned,
                           eig_check=False).weights.data  # the greedy's start (CSR order)
         t0 = time.perf_counter()
@@ -326,7 +279,7 @@ def _bench_centralized(sizes, repeat, rows, log):
     from ..model.io import load_problem
     from ..model.synth import random_problem
 
-    here = _PROBLEMS / "paper" / "case1.toml"
+    here = PROBLEMS_DIR / "paper" / "case1.toml"
     group = "centralized ED"
 
     def add(r):
@@ -335,17 +288,17 @@ def _bench_centralized(sizes, repeat, rows, log):
     for n in sizes["centralized"]:
         p = load_problem(here) if n == 32 and here.exists() else random_problem(max(n // 4, 2), seed=7,
                                                                                  limits=True)
-        ta, na, a = _time(lambda: analytic_optimum(p), repeat)
-        tb, nb, (Pb, _) = _time(lambda: _numpy_closed_form(p), repeat)
-        tc, nc, Pc = _time(lambda: _plain_cvxpy(p), repeat)
+        ta, na, a = timed(lambda: analytic_optimum(p), repeat)
+        tb, nb, (Pb, _) = timed(lambda: _numpy_closed_form(p), repeat)
+        tc, nc, Pc = timed(lambda: _plain_cvxpy(p), repeat)
         add(Row(group, p.n, "plain cvxpy + CLARABEL (default settings)", tc, nc,
                 f"max|P − P*| {float(np.abs(Pc - a.P).max()):.1e} kW", note="baseline"))
-        td, nd, d = _time(lambda: solve_centralized(p), repeat)
+        td, nd, d = timed(lambda: solve_centralized(p), repeat)
         add(Row(group, p.n, "edopt solve_centralized() default route", td, nd,
                 f"route {d.route}; KKT {d.kkt.worst:.1e}, max|P − P*| "
                 f"{float(np.abs(d.P - a.P).max()):.1e} kW", tc / td))
         for solver in ("CLARABEL", "OSQP"):
-            tt, nt, r = _time(lambda: solve_centralized(p, solver=solver), repeat)
+            tt, nt, r = timed(lambda: solve_centralized(p, solver=solver), repeat)
             add(Row(group, p.n, f"cvxpy + {solver}", tt, nt,
                     f"edopt {r.route}; KKT {r.kkt.worst:.1e}, max|P − P*| "
                     f"{float(np.abs(r.P - a.P).max()):.1e} kW; build {r.build_time:.3g} s + "
@@ -365,14 +318,14 @@ def _bench_simulate(sizes, repeat, rows, log):
     from ..run.continuous import simulate
     from ..model.synth import random_problem
 
-    here = _PROBLEMS / "paper" / "case1.toml"
+    here = PROBLEMS_DIR / "paper" / "case1.toml"
     paper = sizes.get("paper", True) and here.exists()
     cases = ([("paper case 1", load_problem(here))] if paper else []) + \
         [(f"{m} subgrids × 4 DGs", random_problem(m, seed=3, n_pinned=max(1, m // 10))) for m in sizes["simulate"]]
     for label, p in cases:
         N = 2 * p.n + p.m + p.mu
         # end to end: the plan (weights, certificates; no ground truth) and the run
-        te, ne, tr = _time(lambda: simulate(p, plan(p, ground_truth=False), dt=p.horizon / 240),
+        te, ne, tr = timed(lambda: simulate(p, plan(p, ground_truth=False), dt=p.horizon / 240),
                            repeat)
         sp0 = tr.plan.segments[0]
         M, g = closed_loop(p, p.segments[0], sp0.omega, sp0.R)
@@ -388,7 +341,7 @@ def _bench_simulate(sizes, repeat, rows, log):
         if sat is None:
             meth = "dense" if tr.method == "dense" else "krylov"
             rel = t_eval - t_eval[0]
-            tp, npr, Xp = _time(lambda: propagate_linear(Mp, gp, x0, rel, meth), repeat)
+            tp, npr, Xp = timed(lambda: propagate_linear(Mp, gp, x0, rel, meth), repeat)
             errp = float(np.abs(Xp - X_exact).max())
             ours = Row("simulation over the horizon", N, f"edopt exact propagation ({meth})", tp, npr,
                        f"{label}; max |Δ| vs simulate() {errp:.1e} kW")
@@ -404,7 +357,7 @@ def _bench_simulate(sizes, repeat, rows, log):
                 base = Row("simulation over the horizon", N, "solve_ivp LSODA", float("nan"), 0,
                            "not run: LSODA factorises a dense N × N Jacobian", note="baseline")
             else:
-                tt, nt, Y = _time(lambda: integrate_ivp(Mp, gp, x0, t_eval, method=method, rtol=tol,
+                tt, nt, Y = timed(lambda: integrate_ivp(Mp, gp, x0, t_eval, method=method, rtol=tol,
                                                         atol=tol, saturation=sat), repeat)
                 err = float(np.abs(Y - X_exact).max())
                 base = Row("simulation over the horizon", N, f"solve_ivp {method} (rtol = atol = {tol:g})"
@@ -421,32 +374,6 @@ def _bench_simulate(sizes, repeat, rows, log):
             log(r)
 
 
-def _bench_robust(sizes, repeat, rows, log):
-    """The network-aware objectives' design time (edopt.design.robust) against the closed-form
-    min-norm design on the same graph: a dense eigenvalue problem per evaluation, so they
-    stop at ROBUST_MAX agents (10^3 and above: not offered)."""
-    from ..design.weights import design_graph
-
-    for m in sizes.get("robust", [20]):
-        A = _graph(m)
-        v = np.random.default_rng(m).uniform(0.1, 1.0, m)
-        pinned = np.zeros(m, bool)
-        pinned[0] = True
-        tb, nb, _ = _time(lambda: design_graph(A, v, pinned=pinned, eig_check=False), repeat)
-        rows.append(Row("weights: network-aware objectives", m, "min-norm closed form", tb, nb,
-                        note="baseline"))
-        log(rows[-1])
-        for obj, kw in (("robust-step", {}), ("fastest-sampled", {"sample": 0.4, "delay": 1})):
-            t, n, d = _time(lambda: design_graph(A, v, objective=obj, pinned=pinned, **kw),
-                            min(repeat, 3))
-            c = d.certificate
-            acc = f"value {c.design_value:.4g}" + (
-                "" if c.design_bound is None else f", bound {c.design_bound:.4g}")
-            rows.append(Row("weights: network-aware objectives", m, f"edopt {obj}", t, n, acc,
-                            tb / t))
-            log(rows[-1])
-
-
 def run_bench(*, quick: bool = False, repeat: int = 5, sizes: dict | None = None, log=print) -> list[Row]:
     """Run every benchmark group; returns the rows (also passed to ``log`` as they come)."""
     sz = sizes or SIZES["quick" if quick else "full"]
@@ -459,32 +386,9 @@ def run_bench(*, quick: bool = False, repeat: int = 5, sizes: dict | None = None
                 f"({r.runs}) {ratio}  {r.accuracy}")
     for fn in (_bench_weights, _bench_objectives, _bench_fastest, _bench_centralized, _bench_simulate):
         fn(sz, repeat, rows, show)
-    _bench_saturated(sz, repeat, rows, show)
-    _bench_robust(sz, repeat, rows, show)
+    for fn in (bench_saturated, bench_robust, bench_day):
+        fn(sz | {"full": not quick}, repeat, rows, show)
     return rows
-
-
-def machine() -> dict:
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    blas = "unknown"
-    try:
-        cfg = np.show_config(mode="dicts")
-        b = cfg.get("Build Dependencies", {}).get("blas", {})
-        blas = f"{b.get('name', '?')} {b.get('version', '')}".strip()
-    except Exception:  # pragma: no cover - old numpy
-        pass
-    import cvxpy
-    import scipy
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
-            "numpy": np.__version__, "scipy": scipy.__version__, "cvxpy": cvxpy.__version__,
-            "blas": blas, "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE", "")}
 
 
 def write_markdown(rows: list[Row], path, *, quick: bool, repeat: int) -> None:
@@ -542,74 +446,3 @@ def write_markdown(rows: list[Row], path, *, quick: bool, repeat: int) -> None:
     plt.close(fig)
     write_atomic(png, buf.getvalue())
     write_atomic(path, "\n".join(lines) + "\n")
-
-
-def _bench_saturated(sizes, repeat, rows, log):
-    """Simulation with DG limits (issue 12): edopt's exact clipped-loop propagation
-    (:func:`edopt.run.clipped.propagate_clipped`) beside ``solve_ivp`` RK45 on the same
-    clipped loop (rtol = atol = 1e-6, the ratio's baseline of issue 30), same output grid
-    (horizon/240), same run.  Paper Case 1 with its limits
-    (p_min = 0, p_max = 120 kW) and with p_max = 60 kW; in full mode also m subgrids × 4 DGs
-    of ``random_problem`` with p_max = 30 kW (about 40 % of the DGs at p_max at the optimum,
-    every DG at p_min at the start).  Accuracy: RK45's max error against the exact route;
-    on Case 1 also the exact route against DOP853 at rtol = atol = 1e-12.  Sizes: ``sizes
-    ["saturated"]`` if given, else [1000, 10 000] in full mode and none in quick mode."""
-    from dataclasses import replace
-
-    from ..run.ivp import integrate_ivp
-    from ..run.loop import closed_loop, in_power_coordinates, power_coordinates
-    from ..model.io import load_problem
-    from ..design.plan import plan
-    from ..run.clipped import propagate_clipped
-    from ..model.synth import random_problem
-
-    root = _PROBLEMS
-    cases = [("paper case 1 with limits (p_min 0, p_max 120 kW)",
-              root / "limits" / "case1-limited.toml"),
-             ("case 1, p_max 60 kW", root / "limits" / "case1-pmax60.toml")]
-    cases = [(label, load_problem(f)) for label, f in cases if f.exists()]
-    big = sizes.get("saturated", [1000, 10_000] if sizes is SIZES["full"] else [])
-    for m in big:
-        q = random_problem(m, seed=3, n_pinned=max(1, m // 10), limits=True)
-        cases.append((f"{m} subgrids × 4 DGs, p_max 30 kW",
-                      replace(q, p_max=np.full(q.n, 30.0), name=f"{q.name}-pmax30")))
-    for label, p in cases:
-        seg = p.segments[0]
-        sp0 = plan(p, ground_truth=False).segments[0]
-        M, g = closed_loop(p, seg, sp0.omega, sp0.R)
-        scale, shift = power_coordinates(p)
-        Mp, gp = in_power_coordinates(M, g, scale, shift)
-        x0 = scale * (np.concatenate([p.initial.lam, p.initial.chi, p.initial.P_M,
-                                      p.initial.P_UG]) - shift)
-        span = seg.t_end - seg.t_start
-        rel = np.linspace(0.0, span, 241)
-        N = len(x0)
-        te, ne, (X, sw) = _time(lambda: propagate_clipped(p, Mp, gp, x0, rel), repeat)
-        acc = f"{label}; {sw.count} switches"
-        if N > RK45_SATURATED_MAX:  # RK45 on the clipped loop: ~850 s for the first 60 s alone
-            new = [Row("simulation with DG limits (clipped loop)", N, "solve_ivp RK45 (rtol = atol = 1e-8)",
-                       float("nan"), 0, f"{label}; not run: measured once at about 850 s for the "
-                       "first 60 s of the 1200 s horizon (0.15 kW off there)", note="baseline"),
-                   Row("simulation with DG limits (clipped loop)", N,
-                       "edopt exact (saturate: switches on exact P̂)", te, ne, acc)]
-            for r in new:
-                rows.append(r)
-                log(r)
-            continue
-        tr, nr, Y = _time(lambda: integrate_ivp(Mp, gp, x0, rel, method="RK45", rtol=1e-6,
-                                                atol=1e-6, saturation=p), repeat)
-        err = float(np.abs(Y - X).max())
-        size = float(np.abs(X).max())
-        if N <= 1000:
-            Z = integrate_ivp(Mp, gp, x0, rel, method="DOP853", rtol=1e-12, atol=1e-12,
-                              saturation=p)
-            acc += f"; max |Δ| vs DOP853 (1e-12) {float(np.abs(Z - X).max()):.1e} kW"
-        new = [Row("simulation with DG limits (clipped loop)", N,
-                   "solve_ivp RK45 (rtol = atol = 1e-6)", tr, nr,
-                   f"{label}; max error vs exact {err:.1e} kW (states up to {size:.3g} kW)",
-                   note="baseline"),
-               Row("simulation with DG limits (clipped loop)", N,
-                   "edopt exact (saturate: switches on exact P̂)", te, ne, acc, tr / te)]
-        for r in new:
-            rows.append(r)
-            log(r)

@@ -1,0 +1,153 @@
+"""Benchmark groups of ``edopt bench`` beside :mod:`edopt.studies.bench`: the network-aware
+objectives' design time, a day of 96 intervals, and the clipped loop with DG limits (each
+against a baseline run in the same process)."""
+from __future__ import annotations
+
+import numpy as np
+
+from .benchcore import PROBLEMS_DIR, Row, bench_graph, timed
+
+__all__ = ["bench_robust", "bench_day", "bench_saturated", "RK45_SATURATED_MAX"]
+
+#: Largest state count at which the saturated benchmark runs RK45 on the clipped loop.
+RK45_SATURATED_MAX = 20_000
+
+
+def bench_robust(sizes, repeat, rows, log):
+    """The network-aware objectives' design time (edopt.design.robust) against the closed-form
+    min-norm design on the same graph: a dense eigenvalue problem per evaluation, so they
+    stop at ROBUST_MAX agents (10^3 and above: not offered)."""
+    from ..design.weights import design_graph
+
+    for m in sizes.get("robust", [20]):
+        A = bench_graph(m)
+        v = np.random.default_rng(m).uniform(0.1, 1.0, m)
+        pinned = np.zeros(m, bool)
+        pinned[0] = True
+        tb, nb, _ = timed(lambda: design_graph(A, v, pinned=pinned, eig_check=False), repeat)
+        rows.append(Row("weights: network-aware objectives", m, "min-norm closed form", tb, nb,
+                        note="baseline"))
+        log(rows[-1])
+        for obj, kw in (("robust-step", {}), ("fastest-sampled", {"sample": 0.4, "delay": 1})):
+            t, n, d = timed(lambda: design_graph(A, v, objective=obj, pinned=pinned, **kw),
+                            min(repeat, 3))
+            c = d.certificate
+            acc = f"value {c.design_value:.4g}" + (
+                "" if c.design_bound is None else f", bound {c.design_bound:.4g}")
+            rows.append(Row("weights: network-aware objectives", m, f"edopt {obj}", t, n, acc,
+                            tb / t))
+            log(rows[-1])
+
+
+def bench_day(sizes, repeat, rows, log):
+    """A day of 96 intervals (problems/profiles/): the piecewise exact route (output every
+    10 s, the plan not timed) beside solve_ivp RK45 on the same piecewise system, segment by
+    segment from the same injected states (rtol = atol = 1e-8)."""
+    from ..design.plan import plan
+    from ..model.io import load_problem
+    from ..run.continuous import inject_loads
+    from ..run.ivp import integrate_ivp
+    from ..run.loop import closed_loop, in_power_coordinates, power_coordinates
+    from ..run.piecewise import simulate_piecewise
+
+    for name in sizes.get("day", ()):
+        f = PROBLEMS_DIR / "profiles" / f"{name}.toml"
+        if not f.exists():
+            continue
+        p = load_problem(f)
+        pl = plan(p, ground_truth=False)
+        N = 2 * p.n + p.m + p.mu
+        te, ne, tr = timed(lambda: simulate_piecewise(p, pl, dt=10.0), repeat)
+        scale, shift = power_coordinates(p)
+        loops = [in_power_coordinates(*closed_loop(p, s.segment, s.omega, s.R), scale, shift)
+                 for s in pl.segments]
+
+        def rk45():
+            x, err = np.concatenate([p.initial.lam, p.initial.chi, p.initial.P_M, p.initial.P_UG]), 0.0
+            for s, (Mp, gp), run in zip(pl.segments, loops, tr.segments):
+                seg = s.segment
+                x = inject_loads(p, x, seg)
+                Y = integrate_ivp(Mp, gp, scale * (x - shift), [0.0, seg.t_end - seg.t_start],
+                                  method="RK45", rtol=1e-8, atol=1e-8)
+                x = Y[:, -1] / scale + shift
+                err = max(err, float(np.abs(x - run.state_end).max()))
+            return err
+        tb, nb, err = timed(rk45, 1)
+        base = Row("a day of 96 intervals", N, "solve_ivp RK45 (rtol = atol = 1e-8)", tb, nb,
+                   f"{name}; max |Δ| at the interval ends vs piecewise {err:.1e} kW", note="baseline")
+        ours = Row("a day of 96 intervals", N, "edopt piecewise exact (dt 10 s)", te, ne,
+                   f"{name}; plan not timed", ratio=tb / te)
+        for r in (base, ours):
+            rows.append(r)
+            log(r)
+
+
+def bench_saturated(sizes, repeat, rows, log):
+    """Simulation with DG limits (issue 12): edopt's exact clipped-loop propagation
+    (:func:`edopt.run.clipped.propagate_clipped`) beside ``solve_ivp`` RK45 on the same
+    clipped loop (rtol = atol = 1e-6, the ratio's baseline of issue 30), same output grid
+    (horizon/240), same run.  Paper Case 1 with its limits
+    (p_min = 0, p_max = 120 kW) and with p_max = 60 kW; in full mode also m subgrids × 4 DGs
+    of ``random_problem`` with p_max = 30 kW (about 40 % of the DGs at p_max at the optimum,
+    every DG at p_min at the start).  Accuracy: RK45's max error against the exact route;
+    on Case 1 also the exact route against DOP853 at rtol = atol = 1e-12.  Sizes: ``sizes
+    ["saturated"]`` if given, else [1000, 10 000] in full mode and none in quick mode."""
+    from dataclasses import replace
+
+    from ..run.ivp import integrate_ivp
+    from ..run.loop import closed_loop, in_power_coordinates, power_coordinates
+    from ..model.io import load_problem
+    from ..design.plan import plan
+    from ..run.clipped import propagate_clipped
+    from ..model.synth import random_problem
+
+    root = PROBLEMS_DIR
+    cases = [("paper case 1 with limits (p_min 0, p_max 120 kW)",
+              root / "limits" / "case1-limited.toml"),
+             ("case 1, p_max 60 kW", root / "limits" / "case1-pmax60.toml")]
+    cases = [(label, load_problem(f)) for label, f in cases if f.exists()]
+    big = sizes.get("saturated", [1000, 10_000] if sizes.get("full", False) else [])
+    for m in big:
+        q = random_problem(m, seed=3, n_pinned=max(1, m // 10), limits=True)
+        cases.append((f"{m} subgrids × 4 DGs, p_max 30 kW",
+                      replace(q, p_max=np.full(q.n, 30.0), name=f"{q.name}-pmax30")))
+    for label, p in cases:
+        seg = p.segments[0]
+        sp0 = plan(p, ground_truth=False).segments[0]
+        M, g = closed_loop(p, seg, sp0.omega, sp0.R)
+        scale, shift = power_coordinates(p)
+        Mp, gp = in_power_coordinates(M, g, scale, shift)
+        x0 = scale * (np.concatenate([p.initial.lam, p.initial.chi, p.initial.P_M,
+                                      p.initial.P_UG]) - shift)
+        span = seg.t_end - seg.t_start
+        rel = np.linspace(0.0, span, 241)
+        N = len(x0)
+        te, ne, (X, sw) = timed(lambda: propagate_clipped(p, Mp, gp, x0, rel), repeat)
+        acc = f"{label}; {sw.count} switches"
+        if N > RK45_SATURATED_MAX:  # RK45 on the clipped loop: ~850 s for the first 60 s alone
+            new = [Row("simulation with DG limits (clipped loop)", N, "solve_ivp RK45 (rtol = atol = 1e-8)",
+                       float("nan"), 0, f"{label}; not run: measured once at about 850 s for the "
+                       "first 60 s of the 1200 s horizon (0.15 kW off there)", note="baseline"),
+                   Row("simulation with DG limits (clipped loop)", N,
+                       "edopt exact (saturate: switches on exact P̂)", te, ne, acc)]
+            for r in new:
+                rows.append(r)
+                log(r)
+            continue
+        tr, nr, Y = timed(lambda: integrate_ivp(Mp, gp, x0, rel, method="RK45", rtol=1e-6,
+                                                atol=1e-6, saturation=p), repeat)
+        err = float(np.abs(Y - X).max())
+        size = float(np.abs(X).max())
+        if N <= 1000:
+            Z = integrate_ivp(Mp, gp, x0, rel, method="DOP853", rtol=1e-12, atol=1e-12,
+                              saturation=p)
+            acc += f"; max |Δ| vs DOP853 (1e-12) {float(np.abs(Z - X).max()):.1e} kW"
+        new = [Row("simulation with DG limits (clipped loop)", N,
+                   "solve_ivp RK45 (rtol = atol = 1e-6)", tr, nr,
+                   f"{label}; max error vs exact {err:.1e} kW (states up to {size:.3g} kW)",
+                   note="baseline"),
+               Row("simulation with DG limits (clipped loop)", N,
+                   "edopt exact (saturate: switches on exact P̂)", te, ne, acc, tr / te)]
+        for r in new:
+            rows.append(r)
+            log(r)
