@@ -495,7 +495,9 @@ def test_weights_csv_matches_the_json_matrices(tmp_path, capfd):
     with open(f, newline="") as fh:
         rows = list(csv.DictReader(fh))
     objs = {r["objective"] for r in rows}
-    assert objs == {"min-norm", "min-total", "min-max", "prior", "max-min", "fastest"}
+    # no [weights] f (lp) and no [weights] sample (robust-delay, fastest-sampled) in case1
+    assert objs == {"min-norm", "min-total", "min-max", "prior", "max-min", "fastest",
+                    "robust-step"}
     # min-total drops 4 of 𝒜's 12 edges: zero rows are kept, so the drop is visible
     mt = [r for r in rows if r["objective"] == "min-total" and r["graph"] == "omega"]
     assert len(mt) == 12 and sum(float(r["weight"]) == 0 for r in mt) == 4

@@ -22,6 +22,7 @@ from edopt.design import cvxroute
 from edopt.design.objectives import OBJECTIVES, REGISTRY
 from edopt.design.weights import design_graph, design_weights
 from edopt.errors import OptionError, ProblemError, SolverError
+from edopt.model.rules import SAMPLED_OBJECTIVES
 from edopt.model.synth import random_strong_digraph
 
 from conftest import PAPER
@@ -275,6 +276,8 @@ def test_every_objective_with_and_without_f_in_the_file(write, case1_text, objec
     the same design with or without it, by both routes.  (`fastest` has no cvxpy form.)"""
     E = len(load_problem(PAPER / "case1.toml").flex_edges)
     f = np.random.default_rng(900 + seed).uniform(0.01, 100.0, E)
+    if objective in SAMPLED_OBJECTIVES:  # they design for a step h: give one
+        case1_text = case1_text.replace("[weights]", "[weights]\nsample = 0.4", 1)
     with_f = load_problem(write(_with_f(case1_text, objective, f), "f.toml"))
     if objective == "lp":  # lp without f: refused at load, naming the field
         with pytest.raises(ProblemError, match=r"weights\.f: objective 'lp' needs a cost vector"):

@@ -114,7 +114,7 @@ def test_event_weight_rule(write):
     text = (PAPER / "case2.toml").read_text()
     msg = _err(write, text.replace('weights = "fixed"', 'weights = "frozen"', 1))
     assert ("event[0].weights: must be one of ('fixed', 'redesign', 'explicit', 'renormalize', 'local', "
-            "'keep-omega')") in msg
+            "'keep-omega', 'warm')") in msg
 
 
 def test_all_problems_reported_at_once(write, case1_text):

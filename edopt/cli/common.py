@@ -114,11 +114,14 @@ def settling(p, obj, args) -> dict:
     seg = next((s for s in reversed(ver.segments) if s.t_start <= args.at), ver.segments[0])
     out["settling"] = float(seg.check("VF08").value)
     h = q.weights.sample
+    q = ver.plan.problem  # the problem the plan was made for (the objective in force)
     mg = margins(q, ver.plan, sample=h, at=args.at).segments[0]
     out["max_step"] = float(mg.max_step)
     if h is not None:
         out["delay_margin"] = mg.delay_margin_steps
         sp_ = ver.plan.segments[seg.index]
-        out["radius"] = max(spectral_radius_delayed(b, float(h), int(q.weights.delay or 0))
+        d = getattr(args, "delay", None)
+        d = int((q.weights.delay if d is None else d) or 0)
+        out["radius"] = max(spectral_radius_delayed(b, float(h), d)
                             for b in loop_blocks(q, sp_.omega, sp_.R))
     return out

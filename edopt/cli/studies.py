@@ -44,6 +44,7 @@ def add_day(d) -> None:
                    help="output step of the exact trajectory [s] (default 5; the cost integral's grid)")
     d.add_argument("--rules", default="fixed,redesign,local,warm", metavar="LIST",
                    help="comma-separated weight rules (default fixed,redesign,local,warm)")
+    add_common(d, json_help="print the day's totals per rule as one JSON document")
 
 
 def run_day(args) -> int:
@@ -59,16 +60,28 @@ def run_day(args) -> int:
         raise OptionError(f"--dt: must be > 0, found {args.dt!r}")
     st = day_study(load_problem(args.file), rules=rules, dt=args.dt)
     central = st.runs[0].central_cost.sum()
-    print(f"{st.problem_name}: {len(st.t_start)} intervals; centralized cost {central:.6g} $")
-    for r in st.runs:
-        print(f"{r.rule:<9} cost of distribution {r.cost_gap.sum():.3g} $ "
-              f"({r.cost_gap.sum() / central:.3g} of the centralized), imbalance "
-              f"{r.imbalance_kwh.sum():.3g} kWh, {int(r.settled.sum())} of {len(st.t_start)} "
-              f"intervals settled, {int(r.messages.sum())} design messages; simulation "
-              f"{r.sim_time:.3g} s, plan {r.plan_time:.3g} s")
     if args.report:
         render_day_report(st, args.report)
-        print(f"wrote {args.report}/report.md")
+    if args.json:
+        from ..model.io import dumps
+        from ..report.numbers import round_json
+        print(dumps(round_json({
+            "problem": st.problem_name, "intervals": len(st.t_start),
+            "centralized_cost": float(central), "report": args.report,
+            "rules": [{"rule": r.rule, "cost_of_distribution": float(r.cost_gap.sum()),
+                       "imbalance_kwh": float(r.imbalance_kwh.sum()),
+                       "settled": int(r.settled.sum()), "messages": int(r.messages.sum())}
+                      for r in st.runs]})))
+        return 0
+    say(args, f"{st.problem_name}: {len(st.t_start)} intervals; centralized cost {central:.6g} $")
+    for r in st.runs:
+        say(args, f"{r.rule:<9} cost of distribution {r.cost_gap.sum():.3g} $ "
+            f"({r.cost_gap.sum() / central:.3g} of the centralized), imbalance "
+            f"{r.imbalance_kwh.sum():.3g} kWh, {int(r.settled.sum())} of {len(st.t_start)} "
+            f"intervals settled, {int(r.messages.sum())} design messages; simulation "
+            f"{r.sim_time:.3g} s, plan {r.plan_time:.3g} s")
+    if args.report:
+        say(args, f"wrote {args.report}/report.md")
     return 0
 
 

@@ -25,7 +25,7 @@ __all__ = ["Row", "run_bench", "write_markdown", "SIZES", "machine"]
 SIZES = {
     "quick": {"pinv": [8, 100], "design": [10_000], "objectives": [200],
               "centralized": [32, 1000], "simulate": [20], "paper": False,
-              "fastest": [1000], "fastest_slsqp": [20], "robust": [20], "day": ()},
+              "fastest": [1000], "fastest_slsqp": [20], "robust": [8], "day": ()},
     "full": {"pinv": [8, 100, 500, 1000], "design": [10_000, 100_000, 1_000_000],
              "objectives": [1000, 10_000], "centralized": [32, 1000, 10_000, 100_000],
              "simulate": [1000, 10_000], "paper": True,

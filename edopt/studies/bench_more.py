@@ -26,7 +26,7 @@ def bench_robust(sizes, repeat, rows, log):
         pinned[0] = True
         tb, nb, _ = timed(lambda: design_graph(A, v, pinned=pinned, eig_check=False), repeat)
         rows.append(Row("weights: network-aware objectives", m, "min-norm closed form", tb, nb,
-                        note="baseline"))
+                        f"|E| = {A.nnz}", note="baseline"))
         log(rows[-1])
         for obj, kw in (("robust-step", {}), ("fastest-sampled", {"sample": 0.4, "delay": 1})):
             t, n, d = timed(lambda: design_graph(A, v, objective=obj, pinned=pinned, **kw),
