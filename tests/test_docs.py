@@ -17,7 +17,7 @@ DOCS = ROOT / "docs"
 README = (ROOT / "README.md").read_text()
 # pages other branches write (the lead merges their content over the placeholders here);
 # they are held to the number rule once they move out of this list
-OTHERS = {"how-to/day.md"}  # a page whose branch has not landed yet
+OTHERS: set = set()  # pages exempt from the number guard and the code-block runs: none
 NO_RUN = re.compile(r"<!--\s*no-run:\s*(.+?)\s*-->")
 
 
