@@ -325,12 +325,16 @@ def _steady_state(p: Problem, pl, i: int, run: _Run):
     s0 = pl.segments[0]
     M, _ = closed_loop(p, s0.segment, s0.omega, s0.R)
     ev = np.linalg.eigvals(M.toarray())
-    # P_M integrates the flexible agents' χ: m zero modes (the estimator's invariant);
-    # the horizon is 40 time constants of the slowest *decaying* mode of the whole loop
-    decaying = ev.real[ev.real < -1e-9 * max(1.0, float(np.max(np.abs(ev))))]
-    if not len(decaying):
+    # the loop has exactly 2m marginal modes (each flexible agent's χ_f and each P_M,j:
+    # edopt.verify.margins); the horizon is 40 time constants of the slowest mode after
+    # them.  Counting them, not thresholding |Re μ|, keeps a decaying but very slow mode
+    # (a certified R with rate ~1e-9 1/s on targets spanning 4 decades) from passing as
+    # marginal and the check from stopping long before that mode has decayed.
+    re_desc = np.sort(ev.real)[::-1]
+    k = 2 * p.m
+    if len(re_desc) <= k or not re_desc[k] < 0:
         return
-    horizon = float(40.0 / -decaying.max())
+    horizon = float(40.0 / -re_desc[k])
     if horizon > STEADY_HORIZON_MAX:
         run.count("steady-state skipped")  # a very slow mode: too long to simulate here
         return
