@@ -300,7 +300,8 @@ def _sources():
 def test_no_run_markers_are_few_and_give_a_reason():
     skips = [(name, why) for name, text in _sources() for _, _, why in _blocks(text) if why]
     assert all(len(why) > 10 for _, why in skips)
-    assert len(skips) <= 20, skips  # installs, CI itself, long runs (the two days), other hosts, committed-file rewrites
+    # installs, CI itself, long runs (the two days), other hosts, committed-file rewrites
+    assert len(skips) <= 20, skips
 
 
 RUNNABLE = [(n, t) for n, t in _sources() if any(not why for _, _, why in _blocks(t))]
