@@ -93,11 +93,10 @@ def settling(p, obj, args) -> dict:
     simulation fails (the table row is then a finding)."""
     from dataclasses import replace
 
-    from ..design.sampling import spectral_radius_delayed
     from ..errors import EdoptError
     from ..pipeline import verify_problem
     from ..util.console import solver_output_off
-    from ..verify.margins import loop_blocks, margins
+    from ..verify.margins import loop_blocks, loop_radius, margins
 
     w = p.weights
     h, d = getattr(args, "sample", None), getattr(args, "delay", None)
@@ -122,6 +121,5 @@ def settling(p, obj, args) -> dict:
         sp_ = ver.plan.segments[seg.index]
         d = getattr(args, "delay", None)
         d = int((q.weights.delay if d is None else d) or 0)
-        out["radius"] = max(spectral_radius_delayed(b, float(h), d)
-                            for b in loop_blocks(q, sp_.omega, sp_.R))
+        out["radius"] = loop_radius(loop_blocks(q, sp_.omega, sp_.R), h, d)
     return out

@@ -15,10 +15,9 @@ from dataclasses import dataclass, field, replace
 
 from ..design.plan import plan
 from ..design.robust import ROBUST_MAX
-from ..design.sampling import spectral_radius_delayed
 from ..design.weights import REGISTRY
 from ..errors import EdoptError
-from ..verify.margins import loop_blocks, margins
+from ..verify.margins import loop_blocks, loop_radius, margins
 
 __all__ = ["CodesignRow", "CodesignStudy", "codesign_study", "write_codesign_report",
            "STEPS", "DELAYS"]
@@ -97,8 +96,7 @@ def _row(problem, obj, label, h_design, d_design, steps, delays) -> CodesignRow:
     sp_ = pl.segments[0]
     blocks = loop_blocks(q, sp_.omega, sp_.R)
     dm = {h: margins(q, pl, sample=h, at=0.0).segments[0].delay_margin_steps for h in steps}
-    rad = {(h, d): max(spectral_radius_delayed(b, h, d) for b in blocks)
-           for h in steps for d in delays}
+    rad = {(h, d): loop_radius(blocks, h, d) for h in steps for d in delays}
     return CodesignRow(obj, label, float(mg0.max_step), mg0.limiting_block,
                        sp_.omega.certificate.rate, dm, rad)
 

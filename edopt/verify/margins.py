@@ -70,7 +70,7 @@ from ..errors import OptionError
 from ..model.problem import Problem
 
 __all__ = ["Block", "SegmentMargins", "Margins", "loop_blocks", "margins", "companion",
-           "spectral_radius_delayed", "frequency_sweep", "stability_map", "full_companion",
+           "spectral_radius_delayed", "frequency_sweep", "stability_map", "loop_radius", "full_companion",
            "DENSE_MAX", "MAX_DELAY", "STABLE_TOL"]
 
 
@@ -185,9 +185,8 @@ def _segment_margins(p, sp_, h, max_delay) -> SegmentMargins:
             name, steps, r_at, r_past = "", math.inf, None, None
             how = "sweep" if any(r[5] == "sweep" for r in res) else "certificate"
         if steps is not None and steps != math.inf:  # the whole loop's ρ, not one block's
-            r_past = max(spectral_radius_delayed(b, h, int(steps) + 1) for b in blocks)
-            r_at = None if steps < 0 else max(spectral_radius_delayed(b, h, int(steps))
-                                              for b in blocks)
+            r_past = loop_radius(blocks, h, int(steps) + 1)
+            r_at = None if steps < 0 else loop_radius(blocks, h, int(steps))
         out.update(sample=h, rate=rate, delay_margin_steps=steps,
                    delay_margin_s=None if steps is None else (steps * h if steps >= 0 else -1.0),
                    rho_at_margin=r_at, rho_past_margin=r_past, delay_block=name, delay_method=how,
@@ -230,6 +229,12 @@ def margins(problem: Problem, plan, *, sample: float | None = None, at: float | 
     return Margins(problem, tuple(_segment_margins(problem, s, h, int(max_delay)) for s in segs))
 
 
+def loop_radius(blocks, h: float, d: int) -> float:
+    """ρ of the whole delayed iteration at step h and delay d: the largest over the loop's
+    blocks (:func:`loop_blocks`; marginal modes excluded)."""
+    return max(spectral_radius_delayed(b, float(h), int(d)) for b in blocks)
+
+
 def stability_map(problem: Problem, seg_plan, hs, ds) -> np.ndarray:
     """(len(hs), len(ds)) spectral radius of the delayed iteration (max over the blocks,
     marginal modes excluded) for each step h and delay d."""
@@ -237,7 +242,7 @@ def stability_map(problem: Problem, seg_plan, hs, ds) -> np.ndarray:
     out = np.empty((len(hs), len(ds)))
     for i, h in enumerate(hs):
         for j, d in enumerate(ds):
-            out[i, j] = max(spectral_radius_delayed(b, float(h), int(d)) for b in blocks)
+            out[i, j] = loop_radius(blocks, h, d)
     return out
 
 
