@@ -346,3 +346,26 @@ weights = "redesign"
     assert s.cert_omega.ok and s.cert_omega.residual < 1e-12
     v = verify(pl, simulate(p, pl))
     assert v.segments[2].passed and v.segments[2].check("VF01").value < 1e-9
+
+
+def test_design_weights_at_a_time_with_a_link_down_uses_the_graph_in_force():
+    """``design_weights(p, t=T)`` (the public call behind ``edopt weights``) designs on the
+    graph in force at T: the down link SG2 <- SG1 carries no weight, ρ is the in-force
+    graph's, and the result is the plan's `redesign` segment to the last bit; the row of
+    SG2 is eq. (Wm) on its remaining in-edge: ω_24 = c v_2 / v_4 exactly."""
+    from edopt.design.weights import design_weights
+
+    p = load_problem(LINKS / "case1-link-redesign.toml")
+    T = p.segments[1].t_start
+    d = design_weights(p, t=T)
+    seg_plan = plan(p, ground_truth=False).segments[1]
+    W = d.omega.weights.toarray()
+    assert W[SG("SG2"), SG("SG1")] == 0.0 and d.omega.weights.nnz == p.A.nnz - 1
+    assert np.array_equal(W, seg_plan.omega.weights.toarray())
+    assert np.array_equal(d.R.weights.toarray(), seg_plan.R.weights.toarray())
+    assert d.omega.rho == seg_plan.omega.rho
+    assert d.omega.certificate.ok
+    v = p.segments[1].target_prices
+    assert W[SG("SG2"), SG("SG4")] == pytest.approx(d.omega.rho * v[SG("SG2")] / v[SG("SG4")], rel=1e-12)
+    # at t = 0 the file's graph is in force: the link carries its weight
+    assert design_weights(p, t=0.0).omega.weights.toarray()[SG("SG2"), SG("SG1")] > 0

@@ -73,8 +73,8 @@ from .certificate import carry_rho, certify
 from .objectives import check_registry
 from .plug import design_partial
 from .rows import edges_of, waterfill
-from .weights import (GraphDesign, design_graph, design_weights, file_order_to_csr, given_design,
-                      graph_rho)
+from .weights import (GraphDesign, design_graph, design_weights, f_in_force, file_order_to_csr,
+                      given_design, graph_rho)
 
 __all__ = ["Decision", "RuleContext", "RuleResult", "RULES", "rule_for", "initial", "remember"]
 
@@ -419,11 +419,7 @@ def _redesign_on(ctx: RuleContext) -> RuleResult:
     f = None
     if spec.f is not None and objective == "lp":
         # f is per flexible_edges entry; keep the entries of the edges in force (CSR order)
-        f_csr = file_order_to_csr(p, spec.f)
-        full = sp.csr_array(p.A, dtype=float)
-        r = np.repeat(np.arange(p.m), np.diff(full.indptr))
-        up = np.asarray(sp.csr_array(ctx.A)[r, full.indices]).ravel() > 0
-        f = f_csr[up]
+        f = f_in_force(p, file_order_to_csr(p, spec.f), ctx.A)
     om = design_graph(ctx.A, seg.target_prices, objective=objective, lo=spec.lo, hi=spec.hi,
                       f=f, names=p.subgrid_names, pinned=p.pinned, K=p.K1, what="omega",
                       eig_check=ctx.eig_check)

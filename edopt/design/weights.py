@@ -60,7 +60,7 @@ from ..optimum.solvers import DEFAULT_SOLVER  # the cvxpy solver used when none 
 from .spectra import DENSE_RHO_MAX, PerronRoot, spectral_radius  # noqa: F401  (re-exported)
 
 __all__ = ["DEFAULT_SOLVER", "WeightDesign", "GraphDesign", "design_graph", "design_weights",
-           "given_design", "file_order_to_csr", "min_norm", "graph_rho", "rho_notes",
+           "given_design", "file_order_to_csr", "f_in_force", "min_norm", "graph_rho", "rho_notes",
            # re-exported from their homes (objectives, certificate, spectra)
            "OBJECTIVES", "REGISTRY", "Objective", "Certificate", "certify", "spectral_radius",
            "EIG_CHECK_MAX"]
@@ -394,8 +394,9 @@ def design_weights(problem: Problem, *, t: float = 0.0, objective: str | None = 
     f = spec.f if f is None else f
     sample = spec.sample if sample is None else sample
     delay = int((spec.delay if delay is None else delay) or 0)
+    A, G = problem.adjacency(seg)  # the graphs in force at t (links down removed)
     if f is not None:
-        f = file_order_to_csr(problem, f)
+        f = f_in_force(problem, file_order_to_csr(problem, f), A)
     v = seg.target_prices
     if ug_target is None:
         # the scheme's own target: the optimum without P_M/UG limits, which it cannot see
@@ -408,13 +409,24 @@ def design_weights(problem: Problem, *, t: float = 0.0, objective: str | None = 
                           field=f"utility_grid {problem.ug_names[k]!r}")
     explicit_om = seg.omega if seg.omega is not None else (spec.omega if seg.index == 0 else None)
     explicit_R = seg.R if seg.R is not None else (spec.R if seg.index == 0 else None)
-    om = _given_or_designed(problem.A, v, explicit_om, objective, lo, hi, f, prior, method,
+    om = _given_or_designed(A, v, explicit_om, objective, lo, hi, f, prior, method,
                             solver, problem.subgrid_names, problem.pinned, problem.K1, "omega",
                             eig_check, sample, delay)
-    R = _given_or_designed(problem.G, ug_target, explicit_R, objective if objective != "lp" else "min-norm",
+    R = _given_or_designed(G, ug_target, explicit_R, objective if objective != "lp" else "min-norm",
                            lo, hi, None, None, method, solver, problem.ug_names,
                            problem.ug_pinned, problem.K2, "R", True, sample, delay)
     return WeightDesign(t, om, R, problem)
+
+
+def f_in_force(problem: Problem, f_csr, A) -> np.ndarray:
+    """The entries of ``f_csr`` (one per edge of the file's 𝒜, CSR order) on the edges of
+    ``A`` (the graph in force, a subgraph of 𝒜), in ``A``'s CSR order."""
+    if A is problem.A:
+        return f_csr
+    full = sp.csr_array(problem.A, dtype=float)
+    r = np.repeat(np.arange(problem.m), np.diff(full.indptr))
+    up = np.asarray(sp.csr_array(A)[r, full.indices]).ravel() > 0
+    return np.asarray(f_csr)[up]
 
 
 def file_order_to_csr(problem: Problem, f) -> np.ndarray:
