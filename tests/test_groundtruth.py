@@ -313,3 +313,18 @@ def test_the_default_route_asks_no_solver_when_the_closed_form_passes(monkeypatc
     r = solve_centralized(q)
     assert (r.status, r.route) == ("optimal", "CLARABEL+polish")
     np.testing.assert_allclose(r.P, [40.0, 10.0], rtol=0, atol=1e-9)
+
+
+def test_highs_is_stopped_at_its_time_limit_and_the_polish_makes_its_point_exact():
+    """HiGHS's QP solver does not return on IEEE case14 (minutes at full CPU, cvxpy 1.9);
+    the route gives it a time limit and polishes the iterate it hands back: the result is
+    the Clarabel route's optimum (here with the limit at 1 s, to keep the test short)."""
+    from edopt.optimum.solvers import HIGHS_TIME_LIMIT, ROUTE_OPTIONS
+
+    assert ROUTE_OPTIONS["HIGHS"]["time_limit"] == HIGHS_TIME_LIMIT < 60
+    p = load_problem(PAPER.parent / "ieee" / "case14.toml")
+    h = solve_centralized(p, solver="HIGHS", options={"output_flag": False, "time_limit": 1.0})
+    c = solve_centralized(p, solver="CLARABEL")
+    assert h.ok and h.route.startswith(("HIGHS", "CLARABEL", "OSQP"))
+    np.testing.assert_allclose(h.P, c.P, rtol=0, atol=1e-9 * max(1.0, np.abs(c.P).max()))
+    np.testing.assert_allclose(h.gamma, c.gamma, rtol=1e-12)

@@ -13,11 +13,14 @@ from functools import cache
 
 from ..errors import OptionError
 
-__all__ = ["DEFAULT_SOLVER", "FALLBACK_SOLVERS", "ROUTE_OPTIONS", "SOLVER_OPTIONS",
+__all__ = ["DEFAULT_SOLVER", "FALLBACK_SOLVERS", "HIGHS_TIME_LIMIT", "ROUTE_OPTIONS", "SOLVER_OPTIONS",
            "available_solvers", "solver_name", "solvers_for"]
 
 #: The cvxpy solver used when none is named (the ground truth, the plan, the weight design).
 DEFAULT_SOLVER = "CLARABEL"
+
+#: Seconds HiGHS may run in a ground-truth route (ROUTE_OPTIONS) before it is stopped.
+HIGHS_TIME_LIMIT = 10.0
 
 #: Tight tolerances per solver (the weight route used them until issue 26; it now takes
 #: ROUTE_OPTIONS and polishes, :mod:`edopt.design.cvxroute`).  Neither route uses them: at these
@@ -31,10 +34,13 @@ SOLVER_OPTIONS: dict[str, dict] = {
 #: Settings of the ground truth's solver routes: each solver's robust defaults (OSQP a
 #: little tighter, so that the active set its point implies is nearly right).  The polish
 #: makes the point exact, so no solver is pushed to its limits.  Overridable per call.
+#: HiGHS gets a time limit: its QP solver (cvxpy 1.9, highspy 1.x) does not return on IEEE
+#: case14 (minutes at 100 % CPU); stopped at the limit it hands over its iterate, which
+#: the polish makes exact (or the route fails and the fallback solvers run).
 ROUTE_OPTIONS: dict[str, dict] = {
     "CLARABEL": {},
     "OSQP": {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 100_000, "polishing": True},
-    "HIGHS": {"output_flag": False},
+    "HIGHS": {"output_flag": False, "time_limit": HIGHS_TIME_LIMIT},
 }
 #: Solvers tried after the requested one, in order, before the solver-free route: the
 #: default (Clarabel), then OSQP.
