@@ -1,5 +1,7 @@
 """edopt bench: the structure of its output (never a time)."""
 
+import pytest
+
 from edopt.studies.bench import Row, run_bench, write_markdown
 from edopt.cli import main
 
@@ -33,3 +35,33 @@ def test_bench_rows_and_markdown(tmp_path):
 def test_bench_cli_rejects_bad_repeat(capsys):
     assert main(["bench", "--repeat", "0"]) == 2
     assert "--repeat: must be >= 1" in capsys.readouterr().err
+
+
+def test_goals_are_judged_on_the_rows_of_one_run():
+    """Each goal's figure is formed from the rows it names (a time, a ratio of two
+    routes, a time in mat-vecs' worth), compared with its limit; a missing row is
+    'not run', never met."""
+    from edopt.studies.benchgoals import GOALS, goals_markdown, judge
+
+    rho = "weights: ρ(𝒜) (power iteration, CW bracket)"
+    cent = "centralized ED"
+    rows = [Row(rho, 1_000_000, "one sparse mat-vec", 0.01, 10),
+            Row(rho, 1_000_000, "edopt", 0.55, 3),  # 55 mat-vecs' worth: met (≤ 60)
+            Row(rho, 100_000, "one sparse mat-vec", 0.001, 10),
+            Row(rho, 100_000, "edopt", 0.07, 3),  # 70: not met
+            Row(cent, 100_000, "plain cvxpy + CLARABEL (default settings)", 2.0, 5),
+            Row(cent, 100_000, "edopt solve_centralized() default route", 0.05, 5),  # 40×: met
+            Row(cent, 100_000, "bare numpy closed form (eq. MCc, no residuals)", 0.002, 5),
+            Row(cent, 100_000, "edopt analytic (eq. MCc)", 0.02, 5),  # 10×: not met (≤ 2×)
+            Row("fastest (selective greedy)", 100_000, "edopt fastest + certificate", float("nan"), 0)]
+    v = {x.goal.what: x for x in judge(rows)}
+    assert len(v) == len(GOALS)
+    by = {g.what: g for g in GOALS}
+    got = {w: (x.state, x.value) for w, x in v.items() if x.state != "not run"}
+    assert got[next(w for w in by if "10^6 in" in w)] == ("met", pytest.approx(55.0))
+    assert got[next(w for w in by if "10^5 in" in w)] == ("not met", pytest.approx(70.0))
+    assert got[next(w for w in by if "default route" in w)] == ("met", pytest.approx(40.0))
+    assert got[next(w for w in by if "analytic" in w)] == ("not met", pytest.approx(10.0))
+    assert len(got) == 4  # every other goal lacks a row (a NaN time is not a measurement)
+    text = "\n".join(goals_markdown(rows))
+    assert text.count("| not run |") == len(GOALS) - 4 and "| 55 mat-vecs | met |" in text

@@ -7,6 +7,7 @@ time: the tests run ``--quick`` with one repetition and check the output's struc
 """
 from __future__ import annotations
 
+import os
 import time
 import tracemalloc
 from pathlib import Path
@@ -15,6 +16,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .bench_more import bench_day, bench_robust, bench_saturated
+from .benchgoals import goals_markdown
 from .benchcore import PROBLEMS_DIR, SLOW_SINGLE_RUN, Row, bench_graph, machine, timed
 
 __all__ = ["Row", "run_bench", "write_markdown", "SIZES", "machine"]
@@ -406,7 +408,10 @@ def write_markdown(rows: list[Row], path, *, quick: bool, repeat: int) -> None:
              f"Each time is the median of {repeat} runs after a warm-up (a run over "
              f"{SLOW_SINGLE_RUN:g} s is timed once: runs = 1); ratios compare routes on the same input "
              "in the same process; accuracy is beside every time.", "",
-             "Machine: " + ", ".join(f"{k} {v}" for k, v in mach.items() if v), "",
+             "Machine: " + ", ".join(f"{k} {v}" for k, v in mach.items() if v)
+             + (f"; load average {os.getloadavg()[0]:.1f} (1 min) when the run ended (the machine "
+                "may be shared: ratios within a run are the figures to compare)"
+                if hasattr(os, "getloadavg") else ""), "",
              "| group | size | method | time [s] | runs | speed-up | accuracy / notes |",
              "|---|---:|---|---:|---:|---:|---|"]
     for r in rows:
@@ -416,8 +421,8 @@ def write_markdown(rows: list[Row], path, *, quick: bool, repeat: int) -> None:
         lines.append(f"| {r.group} | {r.size} | {r.method} | {t} | {r.runs} | {ratio} | {acc} |")
     png = path.with_suffix(".png")
     lines += ["", "Size is m (flexible agents) for weights, n (DGs) for the centralized problem, "
-              "the state dimension N = 2n + m + μ for the simulation.", "",
-              f"![time against size]({png.name})", ""]
+              "the state dimension N = 2n + m + μ for the simulation.", ""]
+    lines += goals_markdown(rows) + [f"![time against size]({png.name})", ""]
     groups = {}
     for r in rows:
         if np.isfinite(r.seconds):
