@@ -252,3 +252,20 @@ weights = "keep-omega"
     assert any("R is kept" in w for w in pl.warnings)
     (d,) = [d for d in p.diagnose() if "keep-omega" in d.where + d.message]
     assert d.severity == "warning" and "t = 600" in d.where + d.message
+
+
+def test_a_certified_but_too_slow_design_is_warned_about():
+    """The certificate says stable at any positive rate; the plan warns when the slowest
+    mode's time constant exceeds the segment.  R's rate is 𝒦₂ times its abscissa, so
+    𝒦₂ = 1e-8 scales it by 1e-8 of the paper's: warned in each of Case 1's three
+    segments, with the rate the certificate carries; Ω (𝒦₁ as printed) is not."""
+    p = load_problem(PAPER / "case1.toml")
+    assert not [w for w in plan(p, ground_truth=False).warnings if "slowest mode" in w]
+    slow = replace(p, K2=p.K2 * 1e-8)
+    pl = plan(slow, ground_truth=False)
+    ws = [w for w in pl.warnings if "slowest mode" in w]
+    assert len(ws) == len(p.segments) and all(w.split(": ")[1].startswith("R's") for w in ws)
+    rate = pl.segments[0].R.certificate.rate
+    assert rate == pytest.approx(plan(p, ground_truth=False).segments[0].R.certificate.rate * 1e-8,
+                                 rel=1e-9)
+    assert f"{rate:.3g} 1/s" in ws[0] and f"time constant {1 / rate:.3g} s" in ws[0]

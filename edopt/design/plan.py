@@ -160,6 +160,22 @@ class Plan:
                 "segments": [s.to_dict() for s in self.segments]}
 
 
+def _slow_warnings(seg, out) -> list[str]:
+    """A certified design whose slowest mode cannot decay within the segment: stable, so
+    the certificate passes, but its time constant 1/rate exceeds the segment's length
+    (the mode keeps more than e⁻¹ of its start at the next event), so the scheme cannot
+    settle there whatever the horizon's checks find."""
+    span = seg.t_end - seg.t_start
+    msgs = []
+    for graph, gd in (("Ω", out.omega), ("R", out.R)):
+        rate = gd.certificate.rate
+        if rate is not None and rate > 0 and np.isfinite(span) and rate * span < 1.0:
+            msgs.append(f"t = {seg.t_start:g} s: {graph}'s slowest mode decays at {rate:.3g} 1/s "
+                        f"(time constant {1 / rate:.3g} s), longer than the segment "
+                        f"({span:g} s): certified stable, but it cannot settle before the next event")
+    return msgs
+
+
 def _unbalanced_warning(p: Problem) -> str | None:
     if p.cluster_balanced.all():
         return None
@@ -258,6 +274,7 @@ def plan(problem: Problem, *, objective: str | None = None, solver: str | None =
         out = rule_for(seg)(ctx)
         om, R = out.omega, out.R
         seg_warn += out.warnings
+        seg_warn += _slow_warnings(seg, out)
         if seg.index == 0:
             mem_om, mem_R = sp.csr_array(om.weights), sp.csr_array(R.weights)
         mem_om, mem_R = remember(mem_om, A_seg, om.weights), remember(mem_R, G_seg, R.weights)
