@@ -20,11 +20,10 @@ import pytest
 
 from conftest import PAPER, ROOT, assert_generator_output_matches
 from edopt import load_problem
-from edopt.errors import OptionError, ProblemError
+from edopt.errors import ProblemError
 from edopt.design.plan import plan
 from edopt.model.read import parse_problem
 from edopt.pipeline import verify_problem
-from edopt.run.models import run_plan
 from edopt.verify.plug import terms
 
 PLUG = ROOT / "problems" / "plug"
@@ -235,12 +234,6 @@ def test_sampled_model_honours_the_events(name):
         for a, b in zip(s.checks, sc.checks):
             if a.code in ("VF03", "VF04", "VF06"):
                 assert abs(a.value - b.value) < 1e-4 + 1e-6 * abs(b.value), (s.index, a.code)
-
-
-def test_agents_refuse_membership_events_for_now():
-    p = load_problem(PLUG / "case1-sg8-local.toml")
-    with pytest.raises(OptionError, match="does not run subgrid_join/subgrid_leave"):
-        run_plan(p, plan(p, ground_truth=False), model="agents")
 
 
 def test_a_plug_problem_round_trips_through_write(tmp_path):

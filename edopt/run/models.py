@@ -58,12 +58,6 @@ def run_plan(problem, plan, *, model: str = "continuous", options: dict | None =
         entry = MODELS[model]
     except KeyError:
         raise OptionError(f"model: choose one of {', '.join(MODELS)}, found {model!r}") from None
-    if model == "agents" and any(s.segment.membership_changed or s.segment.partial
-                                 for s in plan.segments):
-        # the agents' hand-over (a joiner's flexible agent gathering its subgrid's χ and
-        # P, edopt.design.plug) is not built yet: refuse rather than run a naive join
-        raise OptionError("model 'agents' does not run subgrid_join/subgrid_leave events yet; "
-                          "use model 'sampled' (the same step, edopt.run.kernel) or 'continuous'")
     fn = getattr(importlib.import_module(f"{__package__}.{entry.module}"), entry.function)
     opts = dict(options or {})
     params = inspect.signature(fn).parameters

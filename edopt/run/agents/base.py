@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from ...errors import OptionError, SimulationError
-from .spec import VPP, relay_src
+from .spec import VPP, relay_src, sends
 
 __all__ = ["SchemeRole", "AgentFault", "Rejected", "NotANumber", "as_number", "import_mango",
            "DEFAULT_TIMEOUT", "STARTUP_TIMEOUT"]
@@ -111,6 +111,13 @@ class SchemeRole:
         self.finished = False
         self._arrived = None
         self.done = None
+        # plug and play (edopt.design.plug): the subgrids in the scheme per segment (None:
+        # all, always), this agent's subgrid and its in-sources' subgrids
+        self.member = spec.get("membership")
+        self.own_sub = spec.get("own_subgrid")
+        self.src_sub = spec.get("src_subgrid", {})
+        self.on = self.in_scheme(0)
+        self.paused = False  # sim: a round waiting for its hand-over messages
 
     # ---------------------------------------------------------- plumbing
     def addr_of(self, aid):
@@ -125,10 +132,44 @@ class SchemeRole:
         if self.mode == "tcp":
             self.schedule_instant_task(self._drive_tcp())
 
+    def in_scheme(self, s: int) -> bool:
+        """Whether this agent's subgrid is in the scheme in segment s (UGs, the VPP: always)."""
+        if self.member is None or self.own_sub is None or self.member[s] is None:
+            return True
+        return bool(self.member[s][self.own_sub])
+
+    def sends_at(self, j, r: int) -> bool:
+        """Whether subgrid j's agents send round r (:func:`~edopt.run.agents.spec.sends`)."""
+        return sends(self.member, self.event_rounds, j, r)
+
+    def hears(self, src, r: int) -> bool:
+        """Whether in-source ``src`` sends round r (a subgrid out of the scheme is silent)."""
+        return self.member is None or self.sends_at(self.src_sub.get(src), r)
+
+    def subgrid_of(self, source):
+        """The subgrid of a source (this agent, an in-source, a relay ``vpp/j``), or None."""
+        if source == self.aid:
+            return self.own_sub
+        if source.startswith(VPP + "/"):
+            return int(source.split("/", 1)[1])
+        return self.src_sub.get(source)
+
+    def final(self, j, r: int) -> bool:
+        """Whether round r is subgrid j's last data before it is out of the scheme (its
+        leave round): that message is reliable, like the hellos (the state it is frozen at,
+        which its out-neighbours hold until it rejoins)."""
+        if self.member is None or j is None or r < 0:
+            return False
+        s = int(np.searchsorted(np.asarray(self.event_rounds, int), r, side="right"))
+        return self.member[s] is not None and not self.member[s][j] and self.sends_at(j, r)
+
     def lost_at(self, receiver, source, r) -> bool:
         """The seeded loss rule: the message of round r on link (receiver, source) is
-        lost when the draw of step r + d says so (hellos are never lost)."""
+        lost when the draw of step r + d says so (hellos and a leaver's last data are
+        never lost)."""
         if r < 0 or r + self.d >= self.K:
+            return False
+        if self.member is not None and self.final(self.subgrid_of(source), r):
             return False
         col = self.lossy.get((receiver, source))
         return bool(self.mask[r + self.d, col]) if col is not None else False
@@ -155,12 +196,17 @@ class SchemeRole:
         """The messages of round r (r = −1: hello) to every out-neighbour."""
         if r >= 0 and r + self.d > self.K - 1:
             return  # never used: it would arrive after the last round
+        if r >= 0 and not self.sends_at(self.own_sub, r):
+            return  # out of the scheme: silent
         v = self.values()
+        msg = {"type": "data", "k": r, "v": v}
+        if self.final(self.own_sub, r):
+            msg["final"] = True  # reliable (sim: the communication model reads the flag)
         for receiver in self.out_links:
             if self.mode == "tcp" and self.lost_at(receiver, self.aid, r):
                 self.lost += 1  # emulated loss: not sent, not waited for
                 continue
-            await self._send({"type": "data", "k": r, "v": v}, receiver)
+            await self._send(msg, receiver)
 
     # ---------------------------------------------------------- receiving
     def handle_message(self, content, meta):
@@ -252,7 +298,7 @@ class SchemeRole:
 
     async def wait_inputs(self, r, round_, timeout):
         """Every non-lost message of round r from the in-neighbours, into memory."""
-        need = [s for s in self.in_links if not self.lost_at(self.aid, s, r)]
+        need = [s for s in self.in_links if not self.lost_at(self.aid, s, r) and self.hears(s, r)]
         await self.wait_for(lambda: all((s, r) in self.buffer for s in need),
                             lambda: [s for s in need if (s, r) not in self.buffer],
                             f"round-{r} data", round_, timeout)
@@ -263,16 +309,36 @@ class SchemeRole:
     def record(self, k, phase):
         self.history.append([k, phase, *self.state()])
 
-    def record_round(self, k, event_here):
-        """Record x[k] if the schedule asks; at an event: before, apply, after."""
-        want = self.record_at.get(k, ())
+    def begin_round(self, k, event_here):
+        """Record x[k] before the event if the schedule asks, and apply the event (its
+        membership too: ``active`` after it)."""
         if event_here:
-            if 0 in want:
+            if 0 in self.record_at.get(k, ()):
                 self.record(k, 0)
-            self.apply_event(self.control.pop(k))
+            data = self.control.pop(k)
+            self.apply_event(data)
+            self.on = bool(data.get("active", True))
             self.ev += 1
-        if 1 in want:
+
+    def end_record(self, k):
+        """Record x[k] (after the round's events) if the schedule asks."""
+        if 1 in self.record_at.get(k, ()):
             self.record(k, 1)
+
+    async def after_event(self, k):
+        """Hook after round k's event is applied (a joining follower sends its hand-over
+        terms to its flexible agent)."""
+
+    def event_complete(self, k) -> bool:
+        """Whether round k's event is complete (a joining flexible agent: its hand-over
+        terms have arrived and P_M,j is set)."""
+        return True
+
+    def missing_terms(self) -> list[str]:
+        return []
+
+    def idle(self):
+        """A round out of the scheme: the state is held (the sampled model's identity rows)."""
 
     def _event_due(self, k):
         return self.ev < len(self.event_rounds) and self.event_rounds[self.ev] == k
@@ -283,16 +349,32 @@ class SchemeRole:
         k = self.k
         if k > self.K:
             return
+        if self.paused:
+            raise SimulationError(f"{self.aid}: round {k - 1}'s hand-over did not complete "
+                                  f"(missing {', '.join(self.missing_terms())})")
         if k == 0:
             await self.send_data(-1)
-        else:
+        elif self.on:
             self.step()
+        else:
+            self.idle()
         ev = self._event_due(k)
         if ev and k not in self.control:
             raise SimulationError(f"{self.aid}: the VPP's event for round {k} is missing")
-        self.record_round(k, ev)
+        self.begin_round(k, ev)
+        await self.after_event(k)
+        if not self.event_complete(k):
+            self.paused = True  # resumed by the last hand-over message (end_round)
+            return
+        await self.end_round(k)
+
+    async def end_round(self, k):
+        """sim: the rest of round k once its event is complete: record, meter, send."""
+        self.paused = False
+        self.end_record(k)
         if k < self.K:
-            await self.after_state(k)
+            if self.sends_at(self.own_sub, k):
+                await self.after_state(k)
             await self.send_data(k)
         self.k = k + 1
         if self.k > self.K:
@@ -312,15 +394,23 @@ class SchemeRole:
                 if ev:
                     await self.wait_for(lambda: k in self.control, lambda: [VPP],
                                         "event", k, self.timeout)
-                self.record_round(k, ev)
+                self.begin_round(k, ev)
+                await self.after_event(k)
+                await self.wait_for(lambda: self.event_complete(k), self.missing_terms,
+                                    "the hand-over terms", k, self.timeout)
+                self.end_record(k)
                 if k == self.K:
                     break
-                await self.after_state(k)
+                if self.sends_at(self.own_sub, k):
+                    await self.after_state(k)
                 await self.send_data(k)
                 r = k - self.d
                 if r >= 0:
                     await self.wait_inputs(r, k, self.timeout)
-                self.step()
+                if self.on:
+                    self.step()
+                else:
+                    self.idle()
             self.k = self.K + 1
             await self.finish_tcp()
             self.settle(True)

@@ -90,11 +90,28 @@ class DGRole(SchemeRole):
         self.chi = self.chi_self * self.chi + _dot(self.chi_in, self.mem, "chi") - self.dP
         self.lam = lam_n
 
+    def idle(self):
+        if self.flight:  # its χ, held, is what it would have in flight
+            self.flight = self.flight[1:] + [self.chi]
+
     def apply_event(self, data):
         dd = data["load"] - self.load
         self.load = data["load"]
-        self.chi += dd  # a follower's local injection of its load step
+        if data.get("inject", True):
+            self.chi += dd  # a follower's local injection of its load step
+        if data.get("join") == "naive":
+            self.chi = 0.0  # a restarted estimator (edopt.design.plug)
+        self.join_to = data.get("flex") if data.get("join") == "conserve" else None
         self.set_rows(data["rows"])
+
+    async def after_event(self, k):
+        """A follower of a joining subgrid (``conserve``): its hand-over terms d_i, P_i, χ_i
+        to its flexible agent, a control message (reliable, at once)."""
+        to = getattr(self, "join_to", None)
+        if to is not None:
+            self.join_to = None
+            await self._send({"type": "handover", "k": k,
+                              "v": {"d": self.load, "P": self.P, "chi": self.chi}}, to)
 
 class FlexibleRole(DGRole):
     """A subgrid's flexible agent: λ_f (eqs. (MC), (ci1)), χ_f, P_M,j (eq. (ER1)).
@@ -107,6 +124,8 @@ class FlexibleRole(DGRole):
     def __init__(self, spec, **kw):
         super().__init__(spec, **kw)
         self.P_M, self.j = spec["P_M"], spec["subgrid"]
+        self.terms: dict[int, dict[str, tuple]] = {}  # round → follower → (d, P, χ)
+        self.awaiting: tuple[int, list[str]] | None = None  # a conserve join's round, DGs
 
     def set_rows(self, r):
         super().set_rows(r)
@@ -124,8 +143,54 @@ class FlexibleRole(DGRole):
     def apply_event(self, data):
         dd = data["load"] - self.load
         self.load = data["load"]
-        self.P_M += dd  # the flexible agent's local injection into P_M,j
+        if data.get("inject", True):
+            self.P_M += dd  # the flexible agent's local injection into P_M,j
+        if data.get("join") == "naive":  # a restarted estimator (edopt.design.plug)
+            self.chi, self.P_M = 0.0, 0.0
+        elif data.get("join") == "conserve":
+            self.awaiting = (self.ev_round(), list(data["terms_from"]))
         self.set_rows(data["rows"])
+
+    def ev_round(self) -> int:
+        return self.event_rounds[self.ev]
+
+    def accept_other(self, kind, sender, content):
+        if kind != "handover":
+            raise Rejected(f"unexpected message type {kind!r}")
+        v = content.get("v")
+        if not isinstance(v, dict):
+            raise Rejected("hand-over terms missing")
+        k = content["k"]
+        if self.awaiting is not None and (k != self.awaiting[0]
+                                          or sender not in self.awaiting[1]):
+            raise Rejected(f"hand-over terms from {sender!r} at round {k}: not awaited")
+        self.terms.setdefault(k, {})[sender] = tuple(self.number(v.get(key), key)
+                                                     for key in ("d", "P", "chi"))
+        if self.mode == "sim" and self.paused and self.event_complete(self.k):
+            self.schedule_instant_task(self.end_round(self.k))
+
+    def missing_terms(self) -> list[str]:
+        if self.awaiting is None:
+            return []
+        k, dgs = self.awaiting
+        got = self.terms.get(k, {})
+        return [a for a in dgs if a != self.aid and a not in got]
+
+    def event_complete(self, k) -> bool:
+        """The ``conserve`` hand-over (:class:`edopt.design.plug.Handover`): once every
+        follower's terms of round k are in, P_M,j := Σ(d_i − P_i) − Σ χ_i over the
+        subgrid's DGs (in file order), so its invariant term c_j is 0."""
+        if self.awaiting is None:
+            return True
+        if self.missing_terms():
+            return False
+        k0, dgs = self.awaiting
+        got = self.terms.pop(k0, {})
+        got[self.aid] = (self.load, self.P, self.chi)
+        d, P, chi = (np.array([got[a][c] for a in dgs]) for c in range(3))
+        self.P_M = float(np.sum(d - P) - np.sum(chi))
+        self.awaiting = None
+        return True
 
     async def after_state(self, k):
         await self._send({"type": "meter", "k": k, "P_M": self.P_M}, VPP)
@@ -185,11 +250,15 @@ class VPPRole(SchemeRole):
         if r >= 0 and r + self.d > self.K - 1:
             return
         for receiver, j in self.out_links:
+            if r >= 0 and not self.sends_at(j, r):
+                continue  # subgrid j is out of the scheme: nothing to relay
             if self.mode == "tcp" and self.lost_at(receiver, relay_src(j), r):
                 self.lost += 1
                 continue
-            await self._send({"type": "data", "k": r, "j": j,
-                              "v": {"P_M": float(self.P_M[j])}}, receiver)
+            msg = {"type": "data", "k": r, "j": j, "v": {"P_M": float(self.P_M[j])}}
+            if self.final(j, r):
+                msg["final"] = True  # subgrid j's last relay before it is out: reliable
+            await self._send(msg, receiver)
 
     def accept_other(self, kind, sender, content):
         if kind == "meter":
@@ -208,15 +277,23 @@ class VPPRole(SchemeRole):
         else:
             raise Rejected(f"unexpected message type {kind!r}")
 
+    def meters(self, k) -> list[str]:
+        """The flexible agents that meter round k (a subgrid out of the scheme is silent)."""
+        return [a for j, a in enumerate(self.flexible) if self.sends_at(j, k)]
+
     def _metered(self, k):
         got = self.meter.get(k, {})
-        return len(got) == len(self.flexible)
+        return all(a in got for a in self.meters(k))
 
     async def vpp_round(self, k):
         """Round k of the VPP: P_M[k] is metered; relay it and send the event messages
         for round k + 1."""
-        got = self.meter.pop(k)
-        self.P_M = np.array([got[a] for a in self.flexible])
+        got = self.meter.pop(k, {})
+        if self.P_M is None:
+            self.P_M = np.zeros(len(self.flexible))
+        for j, a in enumerate(self.flexible):
+            if a in got:
+                self.P_M[j] = got[a]
         if k == 0:
             await self.send_data(-1)  # hello: P_M[0]
         await self.send_data(k)
@@ -243,7 +320,7 @@ class VPPRole(SchemeRole):
             for k in range(self.K):
                 self.k = k
                 await self.wait_for(lambda: self._metered(k),
-                                    lambda: [a for a in self.flexible
+                                    lambda: [a for a in self.meters(k)
                                              if a not in self.meter.get(k, {})],
                                     "the meter reading", k,
                                     self.timeout + (STARTUP_TIMEOUT if k == 0 else 0))

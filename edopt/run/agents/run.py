@@ -163,6 +163,8 @@ def assemble_trajectory(p: Problem, plan, sched: Schedule, histories: dict[str, 
         cols = np.flatnonzero(segcol == sp_.segment.index)
         inv = invariant(p, lam[:, cols], chi[:, cols], PM[:, cols], sp_.segment.loads[:, None])
         inv += held[:, cols]
+        if sp_.segment.partial:  # the subgrids in the scheme only, as the sampled model
+            inv = inv * np.asarray(sp_.segment.active, float)[:, None]
         drift = float(np.max(np.abs(inv - inv[:, :1]), initial=0.0))
         c = cols[-1]
         runs.append(SegmentRun(sp_, drift, np.concatenate([lam[:, c], chi[:, c], PM[:, c], PUG[:, c]])))

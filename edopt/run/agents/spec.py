@@ -32,7 +32,7 @@ from ..kernel import (Channels, SegmentStep, check_options, loss_threshold, outp
 
 __all__ = ["VPP", "dg_aid", "ug_aid", "relay_src", "source_agent", "agent_ids", "placement_units", "place",
            "links", "loss_mask", "loss_rule", "Schedule", "make_schedule", "segment_rows",
-           "build_specs"]
+           "build_specs", "membership", "sends"]
 
 #: The VPP agent's id.
 VPP = "vpp"
@@ -276,7 +276,10 @@ def build_specs(p: Problem, plan, sched: Schedule) -> dict[str, dict]:
     flex_of = {int(f): j for j, f in enumerate(p.flexible)}
     seg_rows = [segment_rows(p, ch, sp_, h) for sp_ in plan.segments]
     specs: dict[str, dict] = {}
+    member = membership(plan)
     common = {"schedule": sched.to_dict(), "event_rounds": list(sched.event_rounds)}
+    if member is not None:
+        common["membership"] = member
     inv2a = 1.0 / (2 * p.alpha)
     binv = p.beta * inv2a  # as the sampled model rounds them
     for i in range(p.n):
@@ -285,6 +288,8 @@ def build_specs(p: Problem, plan, sched: Schedule) -> dict[str, dict]:
              "binv": float(binv[i]), "p_min": float(p.p_min[i]), "p_max": float(p.p_max[i]),
              "lam": float(init.lam[i]), "chi": float(init.chi[i]), "load": float(p.load[i]),
              "rows": seg_rows[0][a], "in": in_links[a], "out": out_links[a]}
+        if member is not None:
+            s.update(own_subgrid=int(p.dg_subgrid[i]), src_subgrid=_src_subgrids(p, in_links[a]))
         if i in flex_of:
             j = flex_of[i]
             s.update(role="flex", subgrid=j, P_M=float(init.P_M[j]))
@@ -293,12 +298,16 @@ def build_specs(p: Problem, plan, sched: Schedule) -> dict[str, dict]:
         a = ug_aid(p, k)
         specs[a] = {**common, "aid": a, "role": "ug", "P_UG": float(init.P_UG[k]),
                     "rows": seg_rows[0][a], "in": in_links[a], "out": out_links[a]}
+        if member is not None:
+            specs[a]["src_subgrid"] = _src_subgrids(p, in_links[a])
     events = []
     for s_idx in range(1, len(plan.segments)):
         seg = plan.segments[s_idx].segment
         per = {}
         for i in range(p.n):
             per[dg_aid(p, i)] = {"load": float(seg.loads[i]), "rows": seg_rows[s_idx][dg_aid(p, i)]}
+        if member is not None:
+            _membership_events(p, plan.segments[s_idx - 1].segment, seg, per)
         for k in range(p.mu):
             per[ug_aid(p, k)] = {"rows": seg_rows[s_idx][ug_aid(p, k)]}
         events.append({"round": sched.event_rounds[s_idx - 1], "agents": per})
@@ -308,3 +317,69 @@ def build_specs(p: Problem, plan, sched: Schedule) -> dict[str, dict]:
                   "in": [], "out": out_links[VPP]}
     return specs
 
+
+
+# ----------------------------------------------------------------------------- plug and play
+def membership(plan) -> list | None:
+    """Per segment, which subgrids are in the scheme (a list of m booleans, or None for
+    all): None when every subgrid is in every segment (no ``subgrid_join``/``leave``)."""
+    segs = [sp_.segment for sp_ in plan.segments]
+    if not any(s.partial for s in segs):
+        return None
+    return [None if s.active is None else [bool(a) for a in s.active] for s in segs]
+
+
+def sends(member, event_rounds, j: int, r: int) -> bool:
+    """Whether subgrid j's agents send the data of round r (and its flexible agent meters
+    P_M,j[r], which the VPP relays).
+
+    A subgrid sends while it is in the scheme, and once more at the first round of a
+    segment it is out of (its leave round, or round 0 when it is absent at t = 0): the
+    state it is frozen at, so that its out-neighbours hold that state when it rejoins, as
+    the sampled model's receivers do (its frozen state is what they receive, with weight 0,
+    while it is out).  Out of the scheme, it is silent.
+    """
+    if member is None or j is None:
+        return True
+    s = int(np.searchsorted(np.asarray(event_rounds, int), r, side="right"))
+    act = member[s]
+    if act is None or act[j]:
+        return True
+    start = 0 if s == 0 else event_rounds[s - 1]
+    was_in = s == 0 or member[s - 1] is None or member[s - 1][j]
+    return r == start and was_in
+
+
+def _src_subgrids(p: Problem, sources) -> dict[str, int]:
+    """In-source → its subgrid (DG agents and the VPP's relays ``vpp/j``; a UG is in every
+    segment, so it is not listed)."""
+    sub = {dg_aid(p, i): int(p.dg_subgrid[i]) for i in range(p.n)}
+    out = {}
+    for s in sources:
+        if s.startswith(VPP + "/"):
+            out[s] = int(s.split("/", 1)[1])
+        elif s in sub:
+            out[s] = sub[s]
+    return out
+
+
+def _membership_events(p: Problem, prev, seg, per: dict) -> None:
+    """The membership part of each DG agent's event data (in ``per``, by agent id): whether
+    it is in the scheme after the event, whether its load step is injected (only when its
+    subgrid is in the scheme on both sides, :func:`edopt.run.loop.step_membership`), and at
+    a join the hand-over rule (``conserve``: the followers send their terms to their
+    flexible agent, which sets P_M,j; :class:`edopt.design.plug.Handover`)."""
+    on_prev = np.ones(p.m, bool) if prev.active is None else np.asarray(prev.active, bool)
+    on = np.ones(p.m, bool) if seg.active is None else np.asarray(seg.active, bool)
+    joined = set(seg.joined)
+    for i in range(p.n):
+        j = int(p.dg_subgrid[i])
+        d = per[dg_aid(p, i)]
+        d.update(active=bool(on[j]), inject=bool(on[j] and on_prev[j]))
+        if j in joined:
+            d["join"] = seg.handover
+            flex = int(p.flexible[j])
+            if i == flex:
+                d["terms_from"] = [dg_aid(p, int(q)) for q in np.flatnonzero(p.dg_subgrid == j)]
+            else:
+                d["flex"] = dg_aid(p, flex)

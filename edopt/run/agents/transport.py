@@ -63,7 +63,7 @@ def _make_comm(sched: Schedule, p: Problem):
                     col = lossy.get((m.receiver_id, src))
                     use = content["k"] + sched.delay
                     gone = bool(mask[use, col]) if col is not None and use < sched.rounds \
-                        else False
+                        and not content.get("final") else False
                     self.lost += gone
                     res.append(PackageResult(reached=not gone, delay_s=float(sched.delay)))
                 else:
