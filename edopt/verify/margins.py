@@ -69,17 +69,32 @@ from ..design.sampling import (DENSE_MAX, MAX_DELAY, STABLE_TOL, Block, companio
 from ..errors import OptionError
 from ..model.problem import Problem
 
-__all__ = ["Block", "SegmentMargins", "Margins", "loop_blocks", "margins", "companion",
+__all__ = ["Block", "SegmentMargins", "Margins", "loop_blocks", "marginal_count", "margins", "companion",
            "spectral_radius_delayed", "frequency_sweep", "stability_map", "loop_radius", "full_companion",
            "DENSE_MAX", "MAX_DELAY", "STABLE_TOL"]
 
 
-def loop_blocks(problem: Problem, omega, R) -> list[Block]:
-    """The non-trivial diagonal blocks of the split loop (module docstring)."""
+def loop_blocks(problem: Problem, omega, R, seg=None) -> list[Block]:
+    """The non-trivial diagonal blocks of the split loop (module docstring).
+
+    With ``seg`` a segment where some subgrids are out of the scheme (``seg.partial``,
+    :mod:`edopt.design.plug`), the blocks of the active subgrids alone: ``mc`` on 𝒜 in
+    force among them, the follower blocks of the active subgrids; the frozen states are
+    not in any block (:func:`marginal_count`)."""
     p = problem
     fol = ~p.is_flexible
-    blocks = [Block("mc", p.K1, 1.0 + p.pinned.astype(float),
-                    sp.csr_array(p.A.multiply(omega.weights)) / omega.rho)]
+    on = np.ones(p.m, bool)
+    A = p.A
+    if seg is not None and seg.partial:
+        on = np.asarray(seg.active, bool)
+        idx = np.flatnonzero(on)
+        A = sp.csr_array(p.adjacency(seg)[0], dtype=float)[idx][:, idx]
+        omega_w = sp.csr_array(omega.weights, dtype=float)[idx][:, idx]
+        blocks = [Block("mc", p.K1, 1.0 + p.pinned[idx].astype(float),
+                        sp.csr_array(A.multiply(omega_w)) / omega.rho)]
+    else:
+        blocks = [Block("mc", p.K1, 1.0 + p.pinned.astype(float),
+                        sp.csr_array(A.multiply(omega.weights)) / omega.rho)]
     L = p.L.tocsr()
     seen: dict[bytes, int] = {}
     sub_blocks: list[list] = []
@@ -87,7 +102,7 @@ def loop_blocks(problem: Problem, omega, R) -> list[Block]:
     for j in range(p.m):
         idx = np.arange(starts[j], starts[j + 1])
         f_idx = idx[fol[idx]]
-        if len(f_idx) == 0:
+        if len(f_idx) == 0 or not on[j]:
             continue
         Lj = L[f_idx][:, f_idx].toarray()
         D = Lj.diagonal().astype(float)  # in-degree (edges from the flexible agent too)
@@ -104,6 +119,18 @@ def loop_blocks(problem: Problem, omega, R) -> list[Block]:
     blocks.append(Block("ug", p.K2, 1.0 + p.ug_pinned.astype(float),
                         sp.csr_array(p.G.multiply(R.weights)) / R.rho))
     return blocks
+
+
+def marginal_count(p: Problem, seg=None) -> int:
+    """The loop's marginal modes (eigenvalue 0 of M, modulus 1 of every iteration) in a
+    segment: 2 per subgrid in the scheme (χ_f and P_M,j, module docstring), and every state
+    of a subgrid out of the scheme (λ and χ of its n_j DGs and P_M,j: 2 n_j + 1, frozen,
+    their rows of M are zero, so each is an eigenvalue 0 with its own eigenvector)."""
+    if seg is None or not seg.partial:
+        return 2 * p.m
+    on = np.asarray(seg.active, bool)
+    n_out = int(np.sum(~on[p.dg_subgrid]))
+    return 2 * int(on.sum()) + 2 * n_out + int((~on).sum())
 
 
 @dataclass(frozen=True, eq=False)
@@ -154,10 +181,11 @@ class Margins:
 
 def _segment_margins(p, sp_, h, max_delay) -> SegmentMargins:
     seg = sp_.segment
-    blocks = loop_blocks(p, sp_.omega, sp_.R)
+    blocks = loop_blocks(p, sp_.omega, sp_.R, seg)
     best = (math.inf, "", 0j)
     rate = 0.0
-    n_modes = 2 * p.m
+    marginal = marginal_count(p, seg)
+    n_modes = marginal
     for b in blocks:
         mu = b.modes()
         n_modes += len(mu) * b.count
@@ -170,7 +198,7 @@ def _segment_margins(p, sp_, h, max_delay) -> SegmentMargins:
     cg = max(gains)
     pos = min(1.0 / (b.K * float(np.max(b.D))) for b in blocks if b.size)
     out = dict(index=seg.index, t_start=seg.t_start, t_end=seg.t_end, n_modes=n_modes,
-               marginal=2 * p.m, max_step=best[0], limiting_block=best[1],
+               marginal=marginal, max_step=best[0], limiting_block=best[1],
                limiting_mode=best[2], positive_step=pos, continuous_gain=cg,
                continuous_delay_margin=math.inf if cg < 1 else 0.0, max_delay=max_delay)
     if h is not None:
@@ -238,7 +266,7 @@ def loop_radius(blocks, h: float, d: int) -> float:
 def stability_map(problem: Problem, seg_plan, hs, ds) -> np.ndarray:
     """(len(hs), len(ds)) spectral radius of the delayed iteration (max over the blocks,
     marginal modes excluded) for each step h and delay d."""
-    blocks = loop_blocks(problem, seg_plan.omega, seg_plan.R)
+    blocks = loop_blocks(problem, seg_plan.omega, seg_plan.R, seg_plan.segment)
     out = np.empty((len(hs), len(ds)))
     for i, h in enumerate(hs):
         for j, d in enumerate(ds):
