@@ -25,7 +25,10 @@ the **marginal modes**: eigenvalue 0 of M, eigenvalue 1 of I + hM and of every d
 iteration, for every h and d.  They are semisimple (the kernel of M has dimension 2m: χ
 constant per subgrid and any P_M), so they neither grow nor decay: they carry the
 conserved quantities (χ_f and the estimator invariant 𝒬ᵀ(χ − ΔP) + P_M of Theorem TH21),
-which select *which* equilibrium the loop reaches (the power deficit).  Hence
+which select *which* equilibrium the loop reaches (the power deficit).  In a segment with
+subgrids out of the scheme (:mod:`edopt.design.plug`) their states are frozen (their rows
+of M are zero): each of them, λ and χ of their DGs and P_M,j, is one more marginal mode
+(:func:`marginal_count`), and the blocks are those of the subgrids in the scheme.  Hence
 ρ(I + hM) = 1 always; convergence is decided by the other modes, and ``rate`` is their
 spectral radius.
 

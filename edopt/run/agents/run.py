@@ -36,6 +36,21 @@ messages (reliable, in force at their round).
 the first sample at or after the horizon, and the output columns are those of
 :func:`edopt.run.sampled.simulate_sampled` (the same times, the same labels).
 
+**Plug and play** (``subgrid_leave``/``subgrid_join``, :mod:`edopt.design.plug`).  A
+subgrid out of the scheme in a segment is *silent*: its agents hold their state (the
+sampled model's identity rows), send no data, and nobody waits for them; its flexible
+agent does not meter P_M,j and the VPP does not relay it.  At its leave round (round 0
+for a subgrid absent at t = 0) it sends its state once more, reliably (the state it is
+frozen at, which its out-neighbours hold until it rejoins: the value the sampled model's
+receivers hold, with weight 0, while it is out); it keeps its inbox, so on rejoining its
+memory of its in-neighbours is current.  At a join its load step is not injected, and the
+plan's hand-over is applied: ``naive`` locally (χ_i = 0, P_M,j = 0), ``conserve`` by
+messages, each follower sending (d_i, P_i, χ_i) to its flexible agent in the join round
+(a control message, reliable), which sets P_M,j := Σ(d_i − P_i) − Σχ_i before it meters
+P_M,j[k] (:class:`edopt.design.plug.Handover`; over TCP it waits up to the timeout, a
+missing follower is a fault naming it).  The invariant's drift is that of the subgrids
+in the scheme, as in the sampled model.
+
 Transports (:mod:`edopt.run.agents.transport`): ``sim`` runs every agent in one mango
 simulation world; ``tcp`` runs N OS processes with one mango TCP container each on
 127.0.0.1; ``serve`` starts one host's containers from an address file.
