@@ -121,5 +121,5 @@ def settling(p, obj, args) -> dict:
         sp_ = ver.plan.segments[seg.index]
         d = getattr(args, "delay", None)
         d = int((q.weights.delay if d is None else d) or 0)
-        out["radius"] = loop_radius(loop_blocks(q, sp_.omega, sp_.R), h, d)
+        out["radius"] = loop_radius(loop_blocks(q, sp_.omega, sp_.R, sp_.segment), h, d)
     return out

@@ -94,7 +94,7 @@ def _row(problem, obj, label, h_design, d_design, steps, delays) -> CodesignRow:
         return CodesignRow(obj, label, None, "", None, error=str(exc))
     mg0 = margins(q, pl, at=0.0).segments[0]
     sp_ = pl.segments[0]
-    blocks = loop_blocks(q, sp_.omega, sp_.R)
+    blocks = loop_blocks(q, sp_.omega, sp_.R, sp_.segment)
     dm = {h: margins(q, pl, sample=h, at=0.0).segments[0].delay_margin_steps for h in steps}
     rad = {(h, d): loop_radius(blocks, h, d) for h in steps for d in delays}
     return CodesignRow(obj, label, float(mg0.max_step), mg0.limiting_block,

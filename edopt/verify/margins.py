@@ -87,7 +87,8 @@ def loop_blocks(problem: Problem, omega, R, seg=None) -> list[Block]:
     p = problem
     fol = ~p.is_flexible
     on = np.ones(p.m, bool)
-    A = p.A
+    # the graphs in force (links down removed; the plan's weights are 0 there anyway)
+    A, G = (p.A, p.G) if seg is None else p.adjacency(seg)
     if seg is not None and seg.partial:
         on = np.asarray(seg.active, bool)
         idx = np.flatnonzero(on)
@@ -97,7 +98,7 @@ def loop_blocks(problem: Problem, omega, R, seg=None) -> list[Block]:
                         sp.csr_array(A.multiply(omega_w)) / omega.rho)]
     else:
         blocks = [Block("mc", p.K1, 1.0 + p.pinned.astype(float),
-                        sp.csr_array(A.multiply(omega.weights)) / omega.rho)]
+                        sp.csr_array(sp.csr_array(A, dtype=float).multiply(omega.weights)) / omega.rho)]
     L = p.L.tocsr()
     seen: dict[bytes, int] = {}
     sub_blocks: list[list] = []
@@ -120,7 +121,7 @@ def loop_blocks(problem: Problem, omega, R, seg=None) -> list[Block]:
         for tag, K in (("mc-followers", p.K1), ("est-followers", p.K2)):
             blocks.append(Block(f"{tag}:{name}", K, D, sp.csr_array(A), cnt))
     blocks.append(Block("ug", p.K2, 1.0 + p.ug_pinned.astype(float),
-                        sp.csr_array(p.G.multiply(R.weights)) / R.rho))
+                        sp.csr_array(sp.csr_array(G, dtype=float).multiply(R.weights)) / R.rho))
     return blocks
 
 
