@@ -190,21 +190,29 @@ def knapsack(rows, m, f, v_cols, c, lo, hi) -> np.ndarray:
     """
     w = np.full(len(rows), float(lo))
     need = c - np.bincount(rows, weights=lo * v_cols, minlength=m)
-    order = np.lexsort((f / v_cols, rows))  # by row, then cheapest ratio first
-    r, vv = rows[order], v_cols[order]
-    counts = np.bincount(r, minlength=m)
-    first = np.concatenate([[0], np.cumsum(counts)[:-1]])  # sorted position of each row's first edge
-    take = np.zeros(len(r))
+    if not len(rows):
+        return w
     if not np.isfinite(hi):
-        has = counts > 0
-        take[first[has]] = need[has]  # the cheapest edge takes it all
+        # no upper bound: the row's cheapest edge (the first in CSR order among ties, as
+        # the sort below would pick) takes it all; O(|E|), no sort (``fastest`` calls this
+        # once per iteration on every row)
+        ratio = f / v_cols
+        starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+        low = np.minimum.reduceat(ratio, starts)
+        cand = np.flatnonzero(ratio == np.repeat(low, np.diff(np.r_[starts, len(rows)])))
+        k = cand[np.r_[True, rows[cand[1:]] != rows[cand[:-1]]]]
+        w[k] = lo + need[rows[k]] / v_cols[k]
     else:
+        order = np.lexsort((f / v_cols, rows))  # by row, then cheapest ratio first
+        r, vv = rows[order], v_cols[order]
+        counts = np.bincount(r, minlength=m)
+        first = np.concatenate([[0], np.cumsum(counts)[:-1]])  # sorted position of each row's first edge
         cap = (hi - lo) * vv
         cs = np.cumsum(cap)
         before = cs - cap - (cs - cap)[first[r]]  # capacity of cheaper edges in the same row
         take = np.clip(need[r] - before, 0.0, cap)
-    # an edge filled to capacity is at hi exactly (lo + (hi − lo)·v/v can round past it)
-    w[order] = np.where(take >= (hi - lo) * vv, hi, lo + take / vv)
+        # an edge filled to capacity is at hi exactly (lo + (hi − lo)·v/v can round past it)
+        w[order] = np.where(take >= (hi - lo) * vv, hi, lo + take / vv)
     # make each row's equation exact on its partial edge (the cumulative sums above carry
     # rounding of the order of all rows' capacities); a vertex has at most one such edge
     res = c - np.bincount(rows, weights=w * v_cols, minlength=m)
