@@ -22,6 +22,16 @@ x_j / v_j, O(deg log deg), :func:`~edopt.design.rows.knapsack` — and replace r
 lowers ω_i·x by more than a relative 1e-12 (the *selective* rule: a row that is already a
 minimiser is kept, so ties never make the iteration oscillate).
 
+Two phases (issue 30).  Far from the minimum the Perron vectors need few digits: any
+x > 0 gives a feasible step and a valid bound.  Phase 1 runs the same greedy with each
+vector solved to a relative TOL_GAP × the gap left (TOL_FIRST at first), keeps the design
+with the best certified lower end of the rate, and stops when that tolerance would fall
+below TOL_EXACT, when no row improves, when the gap is certified, or when a design is
+certainly worse than the best (an inexact vector chose badly).  Phase 2 is the greedy
+below, every vector to ``tol``, from phase 1's best design and vector; its answer and
+certificate are those of the exact greedy.  Row minimisers are a knapsack with no sort
+when hi = inf (the cheapest edge per row), and T's CSR pattern is built once.
+
 Why it is monotone and cannot cycle.  With lo > 0 every Ω in the family has the full
 support of 𝒜 (strongly connected), so every T(Ω) is irreducible with a unique positive
 Perron vector.  If Ωᵏ⁺¹ differs from Ωᵏ only in rows where ω_i·x decreased, then
@@ -68,6 +78,23 @@ GAP_RTOL = 1e-8
 GAP_ATOL = 1e-12
 #: Relative decrease of ω_i·x below which a row is kept (the selective rule).
 SELECT_RTOL = 1e-12
+#: Phase 1 (inexact): the first Perron vector to a relative TOL_FIRST, each later one to
+#: TOL_GAP × the gap left (relative to ρ(T)), until that falls below TOL_EXACT; then
+#: phase 2 solves every vector to ``tol``.
+TOL_FIRST = 1e-1
+TOL_GAP = 1e-1
+TOL_EXACT = 1e-8
+
+
+def _row_step(rp: RowProblem, w: np.ndarray, x: np.ndarray, b: np.ndarray):
+    """The rows' minimisers for the vector x (a knapsack with cost x_j per edge), which
+    rows they improve (the selective rule) and the rate bound they give (module docstring)."""
+    rows, cols, m = rp.rows, rp.cols, rp.m
+    w_star = knapsack(rows, m, x[cols], rp.v_cols, rp.c, rp.lo, rp.hi)
+    cur = np.bincount(rows, weights=w * x[cols], minlength=m)
+    new = np.bincount(rows, weights=w_star * x[cols], minlength=m)
+    bound = rp.K * float(np.max(1.0 + b - new / (rp.rho * x)))
+    return w_star, (cur - new) > SELECT_RTOL * np.abs(cur), bound
 
 
 @dataclass(frozen=True, eq=False)
@@ -76,11 +103,12 @@ class FastestResult:
 
     ``rate`` is K·(−abscissa) of S(Ω) from the certified Perron root of T(Ω) (the bracket
     is [``rate_lower``, ``rate_upper``]); ``rate_bound`` bounds the rate of every feasible
-    design with these bounds; ``history`` holds the rate after each accepted iteration,
-    non-decreasing up to the brackets' widths (~1e-13·K: the last steps may raise the
-    rate by less, while they still tighten the bound); ``iterations`` counts
-    Perron-vector computations (``matvecs`` the products with T they took, each
-    warm-started at the previous vector).
+    design with these bounds; ``history`` holds the best certified lower end of the rate
+    after each phase-1 iteration that raised it, then the rate after each exact
+    iteration: non-decreasing up to the brackets' widths (~1e-13·K: the last steps may
+    raise the rate by less, while they still tighten the bound); ``iterations`` counts
+    Perron-vector computations of both phases (``matvecs`` the products with T they
+    took, each warm-started at the previous vector).
     """
 
     weights: np.ndarray  # one per edge, CSR order
@@ -146,21 +174,55 @@ def fastest(rp: RowProblem, *, max_iter: int = 200, tol: float = 1e-13) -> Faste
     b = np.zeros(m) if rp.pinned is None else np.asarray(rp.pinned, float)
     # feasible start: the bounded min-norm design
     w = waterfill(rows, m, np.zeros(len(rows)), v_cols, v_cols, c, rp.lo, rp.hi)
-    eye = sp.diags_array(1.0 - b).tocsr()
+    # T's CSR pattern (𝒜's edges and the nonzero diagonal 1 − b_i) once: each iteration
+    # only writes the new weights into it
+    d = np.flatnonzero(1.0 - b)
+    P = sp.csr_array((np.r_[np.arange(1, len(rows) + 1), -1 - d], (np.r_[rows, d], np.r_[cols, d])),
+                     shape=(m, m))
+    at_edge = P.data > 0
+    t_data = np.empty(P.nnz)
+    t_data[~at_edge] = (1.0 - b)[-1 - P.data[~at_edge]]
+    edge_of = P.data[at_edge] - 1
     # T is primitive when some diagonal entry 1 − b_i is positive: iterate T itself, whose
     # second eigenvalue is relatively farther from ρ(T) than in T + I (35 % fewer steps)
     shift = 0.0 if np.any(b < 1.0) else 1.0
-    x = None
     history: list[float] = []
     best = None
     it = 0
     matvecs = 0
-    while it < max_iter:
-        T = sp.csr_array((w / rp.rho, (rows, cols)), shape=(m, m)) + eye
-        pr = perron_root(T, tol=tol, x0=x, shift=shift)  # warm-started at the last x
+
+    def solve(w, tol_k, x):
+        t_data[at_edge] = w[edge_of] / rp.rho
+        T = sp.csr_array((t_data.copy(), P.indices, P.indptr), shape=(m, m))
+        pr = perron_root(T, tol=tol_k, x0=x, shift=shift)  # warm-started at the last x
+        return pr, *_rate_at(rp, w, pr.x, b)
+
+    # phase 1, inexact: the same greedy on Perron vectors solved only to TOL_GAP × the
+    # gap left (any x > 0 gives a feasible step and a valid bound); it ends near the
+    # optimum, at the design with the best certified lower end, and hands it over
+    x, probe, tol_k = None, None, TOL_FIRST
+    while it < max_iter and tol_k > max(tol, TOL_EXACT):
+        pr, r_lo, r_hi = solve(w, tol_k, x)
         it += 1
         matvecs += pr.matvecs
-        r_lo, r_hi = _rate_at(rp, w, pr.x, b)
+        if probe is not None and r_hi < probe[0]:
+            break  # certainly worse than the best so far: an inexact vector chose badly
+        x = pr.x
+        if probe is None or r_lo > probe[0]:
+            probe = (r_lo, w, x)
+            history.append(r_lo)  # certified progress: the rate is at least this
+        w_star, improve, bound = _row_step(rp, w, x, b)
+        if bound - r_lo <= GAP_RTOL * abs(bound) + GAP_ATOL * rp.K or not improve.any():
+            break
+        w = np.where(improve[rows], w_star, w)
+        tol_k = min(TOL_FIRST, TOL_GAP * (bound - r_lo) / (rp.K * pr.upper))
+    if probe is not None:
+        w, x = probe[1], probe[2]
+    # phase 2, exact: the selective greedy of the module docstring, every vector to tol
+    while it < max_iter:
+        pr, r_lo, r_hi = solve(w, tol, x)
+        it += 1
+        matvecs += pr.matvecs
         rate = 0.5 * (r_lo + r_hi)
         noise = 2.0 * (r_hi - r_lo) + 1e-15 * rp.K
         if best is not None and rate < best[1] - noise - 2.0 * (best[3] - best[2]):
@@ -168,16 +230,11 @@ def fastest(rp: RowProblem, *, max_iter: int = 200, tol: float = 1e-13) -> Faste
             # beyond the brackets' widths would be a failure: keep the last design
             break
         x = pr.x
-        # row minimisers for this Perron vector: a knapsack with cost x_j per edge
-        w_star = knapsack(rows, m, x[cols], v_cols, c, rp.lo, rp.hi)
-        cur = np.bincount(rows, weights=w * x[cols], minlength=m)
-        new = np.bincount(rows, weights=w_star * x[cols], minlength=m)
-        bound = rp.K * float(np.max(1.0 + b - new / (rp.rho * x)))
+        w_star, improve, bound = _row_step(rp, w, x, b)
         best = (w, rate, r_lo, r_hi, bound, x)
         history.append(rate)
         if bound - r_lo <= GAP_RTOL * abs(bound) + GAP_ATOL * rp.K:  # certified gap
             break
-        improve = (cur - new) > SELECT_RTOL * np.abs(cur)
         if not improve.any():
             break
         w = np.where(improve[rows], w_star, w)
