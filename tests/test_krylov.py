@@ -1,63 +1,49 @@
-"""The one Arnoldi propagation (edopt.run.krylov) against dense expm: its breakdown rule and
-its a posteriori estimate, for the krylov route and the clipped loop's tail alike."""
+"""Issue 30: the Krylov–Schur Perron route against independent answers: LAPACK's
+rightmost eigenvalue on small dense copies (uniform and skewed weights), and ρ known by
+construction on the selftest's cliques with tails (Perron vectors spanning > 1e300)."""
 import numpy as np
-import scipy.linalg as sla
+import pytest
 import scipy.sparse as sp
 
-from edopt.run.krylov import krylov_affine, krylov_windows
-from edopt.run.linear import propagate_linear
+from edopt.design.krylov import perron_krylov
+from edopt.design.spectra import perron_root
+from edopt.model.synth import random_strong_digraph
+from edopt.studies.perron_cases import SPAN_DECADES, perron_case
 
 
-def _dense(M, g, x0, ts):
-    N = len(x0)
-    aug = np.zeros((N + 1, N + 1))
-    aug[:N, :N] = M.toarray()
-    aug[:N, N] = g
-    return np.array([(sla.expm(aug * t) @ np.append(x0, 1.0))[:N] for t in ts])
+@pytest.mark.parametrize("seed", range(8))
+def test_krylov_matches_lapack_on_small_digraphs(seed):
+    rng = np.random.default_rng(seed)
+    m = int(rng.integers(40, 160))
+    e = random_strong_digraph(m, float(rng.uniform(2.0, 4.0)), seed=seed)
+    # odd seeds: weights over 12 decades, so the Perron vector is skewed too
+    w = rng.uniform(0.5, 1.5, len(e)) if seed % 2 == 0 else np.exp(rng.uniform(-28, 0, len(e)))
+    N = sp.csr_array((w, (e[:, 0], e[:, 1])), shape=(m, m)) + sp.diags_array(rng.uniform(0, 1, m))
+    want = float(np.max(np.linalg.eigvals(N.toarray()).real))
+    r = perron_krylov(N, tol=1e-13)
+    assert r.converged and r.route == "krylov" and r.matvecs > 0
+    np.testing.assert_allclose(r.rho, want, rtol=1e-11, atol=0)
+    assert r.lower <= want * (1 + 1e-13) and r.upper >= want * (1 - 1e-13)
+    # the bracket is certified by the returned vector: recompute it here
+    ratio = (N @ r.x) / r.x
+    assert ratio.min() >= r.lower * (1 - 1e-14) and ratio.max() <= r.upper * (1 + 1e-14)
+    # a warm start from a nearby vector converges to the same root
+    x0 = r.x * np.exp(0.05 * rng.standard_normal(m))
+    r2 = perron_krylov(N, tol=1e-13, x0=x0)
+    assert r2.converged
+    np.testing.assert_allclose(r2.rho, want, rtol=1e-11, atol=0)
 
 
-def test_an_invariant_start_breaks_down_after_one_step_and_is_exact():
-    M = sp.diags_array(-np.arange(1.0, 51.0)).tocsr()
-    x0 = np.zeros(50)
-    g = np.zeros(50)
-    g[3] = 2.0  # r0 = g is an eigenvector: span{r0} is invariant
-    ts = np.linspace(0.0, 5.0, 11)
-    out = np.empty((len(ts), 50))
-    assert krylov_affine(M, g, x0, ts, out) == 1
-    np.testing.assert_allclose(out, _dense(M, g, x0, ts), rtol=0, atol=1e-13)
-
-
-def test_a_large_nearly_stationary_state_is_not_frozen():
-    """Breakdown is judged against ‖M‖, not the state: from x = x* + δ with ‖x*‖ = 1e8 the
-    slow motion of δ is resolved (the regression of the krylov route)."""
-    rng = np.random.default_rng(0)
-    N = 60
-    A = rng.normal(size=(N, N)) / np.sqrt(N)
-    M = sp.csr_array(A - (np.abs(np.linalg.eigvals(A)).max() + 0.1) * np.eye(N))
-    xs = 1e8 * rng.uniform(1, 2, N)
-    g = -(M @ xs)
-    x0 = xs + 0.05 * rng.normal(size=N)
-    ts = np.linspace(0.0, 40.0, 41)
-    ref = _dense(M, g, x0, ts)
-    out = np.empty_like(ref)
-    assert krylov_affine(M, g, x0, ts, out) is not None
-    np.testing.assert_allclose(out - xs, ref - xs, rtol=0, atol=1e-3)
-    np.testing.assert_allclose(propagate_linear(M, g, x0, ts, "krylov").T, ref, rtol=0, atol=1e-3)
-
-
-def test_too_small_a_basis_gives_none_and_windows_subdivide(monkeypatch):
-    from edopt.run import krylov
-    rng = np.random.default_rng(1)
-    N = 100
-    M = sp.csr_array(sp.random(N, N, density=0.03, random_state=1) - 3 * sp.eye(N))
-    g = rng.normal(size=N)
-    x0 = rng.normal(size=N)
-    ts = np.linspace(0.0, 20.0, 41)
-    out = np.empty((len(ts), N))
-    assert krylov_affine(M, g, x0, ts, out, dims=(2,)) is None
-    monkeypatch.setattr(krylov, "KRYLOV_DIMS", (6, 12))  # the whole span needs more
-    assert krylov_affine(M, g, x0, ts, out, dims=krylov.KRYLOV_DIMS) is None
-    seen = []
-    assert krylov_windows(M, g, x0, ts, out, seen.append)
-    np.testing.assert_allclose(out, _dense(M, g, x0, ts), rtol=0, atol=1e-9)
-    assert seen[-1] == 1.0
+@pytest.mark.parametrize("seed", range(4))
+def test_krylov_on_vectors_spanning_1e300_in_the_warm_basis(seed):
+    """Warm-started in the basis of a rough vector (logs off by up to ~0.1), the route
+    runs where that vector is 1 and returns ρ exact by construction."""
+    case = perron_case(np.random.default_rng(seed))
+    ref = perron_root(case.N)
+    lx = ref.log_x + 0.1 * np.random.default_rng(seed).uniform(-1, 1, len(ref.log_x))
+    assert np.ptp(lx) / np.log(10) > SPAN_DECADES
+    x0 = np.exp(lx)
+    assert x0.min() > 0  # down to ~1e-306: representable, so the route balances by it
+    r = perron_krylov(case.N, tol=1e-13, x0=x0)
+    assert r.converged and r.route == "krylov"
+    np.testing.assert_allclose(r.rho, case.rho, rtol=1e-12, atol=0)

@@ -66,6 +66,7 @@ import scipy.sparse as sp
 
 from ..errors import OptionError
 from .rows import RowProblem, knapsack, waterfill
+from .krylov import perron_krylov
 from .spectra import perron_root
 
 __all__ = ["FastestResult", "fastest", "default_lo", "LO_FRACTION", "GAP_RTOL", "GAP_ATOL"]
@@ -194,7 +195,12 @@ def fastest(rp: RowProblem, *, max_iter: int = 200, tol: float = 1e-13) -> Faste
     def solve(w, tol_k, x):
         t_data[at_edge] = w[edge_of] / rp.rho
         T = sp.csr_array((t_data.copy(), P.indices, P.indptr), shape=(m, m))
-        pr = perron_root(T, tol=tol_k, x0=x, shift=shift)  # warm-started at the last x
+        # warm-started at the last x; the exact vectors by Krylov–Schur (at the optimum
+        # |λ₂|/ρ ≈ 0.98: about half the power iteration's mat-vecs)
+        if tol_k <= tol:
+            pr = perron_krylov(T, tol=tol_k, x0=x, shift=shift)
+        else:
+            pr = perron_root(T, tol=tol_k, x0=x, shift=shift)
         return pr, *_rate_at(rp, w, pr.x, b)
 
     # phase 1, inexact: the same greedy on Perron vectors solved only to TOL_GAP × the
