@@ -67,7 +67,7 @@ import scipy.sparse as sp
 from ..errors import OptionError
 from .rows import RowProblem, knapsack, waterfill
 from .krylov import perron_krylov
-from .spectra import perron_root
+from .spectra import DENSE_RHO_MAX, perron_root
 
 __all__ = ["FastestResult", "fastest", "default_lo", "LO_FRACTION", "GAP_RTOL", "GAP_ATOL"]
 
@@ -196,8 +196,9 @@ def fastest(rp: RowProblem, *, max_iter: int = 200, tol: float = 1e-13) -> Faste
         t_data[at_edge] = w[edge_of] / rp.rho
         T = sp.csr_array((t_data.copy(), P.indices, P.indptr), shape=(m, m))
         # warm-started at the last x; the exact vectors by Krylov–Schur (at the optimum
-        # |λ₂|/ρ ≈ 0.98: about half the power iteration's mat-vecs)
-        if tol_k <= tol:
+        # |λ₂|/ρ ≈ 0.98: about half the power iteration's mat-vecs) above the sizes
+        # where perron_root takes LAPACK's dense eigenvector first
+        if tol_k <= tol and m > DENSE_RHO_MAX:
             pr = perron_krylov(T, tol=tol_k, x0=x, shift=shift)
         else:
             pr = perron_root(T, tol=tol_k, x0=x, shift=shift)
