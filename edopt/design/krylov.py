@@ -172,7 +172,7 @@ def perron_krylov(N, *, tol: float = 1e-13, x0=None, dim: int = KRYLOV_DIM,
                 matvecs += n
                 break
             if hi_ - lo_ <= REBALANCE_WIDTH * hi_ and x.min() < 0.5:
-                move, best = x, (lo_, hi_, np.ones(m))
+                move = x
         elif top > 0 and abs(H[dim, :dim] @ y) <= RITZ_RESIDUAL * abs(theta):
             # converged in 2-norm, but the smallest entries are rounding (a vector over
             # more decades than floating point resolves at once): resolve the next decades
@@ -181,8 +181,13 @@ def perron_krylov(N, *, tol: float = 1e-13, x0=None, dim: int = KRYLOV_DIM,
             # x is right to a few digits but spans decades: move to the basis where it
             # is 1, so that the Krylov basis's rounding is relative in every entry
             # (else the bracket stalls near 1e-16 / min x), and restart there at 1
-            lx = lx + np.log(move)
+            old_lx, lx = lx, lx + np.log(move)
             lx -= lx.max()
+            if np.isfinite(best[1] - best[0]):  # the same vector in the new basis
+                with np.errstate(over="ignore", under="ignore"):
+                    bx = best[2] * np.exp(np.clip(old_lx - lx, -745.0, 700.0))
+                best = (best[0], best[1], bx / bx.max()) if np.all(bx > 0) and \
+                    np.all(np.isfinite(bx)) else (-np.inf, np.inf, np.ones(m))
             e = np.clip(lx[N.indices] - lx[rows], -745.0, 700.0)
             M = sp.csr_array((N.data * np.exp(e), N.indices, N.indptr), shape=N.shape)
             V[0] = 1.0 / np.sqrt(m)
