@@ -31,7 +31,7 @@ SIZES = {
     "full": {"pinv": [8, 100, 500, 1000], "design": [10_000, 100_000, 1_000_000],
              "objectives": [1000, 10_000], "centralized": [32, 1000, 10_000, 100_000],
              "simulate": [1000, 10_000], "paper": True,
-             "fastest": [100_000], "fastest_slsqp": [50],  # 10^6: ~90 s CPU, over 60 s (issue 30)
+             "fastest": [100_000, 1_000_000], "fastest_slsqp": [50],  # 10^6: ~90 s CPU (issue 30)
              "robust": [20, 100, 200], "day": ("paper-day", "synth100-day")},
 }
 
