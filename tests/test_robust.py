@@ -160,7 +160,7 @@ def test_sample_is_required_and_checked_in_the_file_and_the_size_is_capped():
     m = ROBUST_MAX + 1
     A = np.roll(np.eye(m), 1, axis=1)
     with pytest.raises(OptionError, match=f"at most {ROBUST_MAX} agents"):
-        design_graph(A, np.ones(m), objective="robust-step")
+        design_graph(A, np.ones(m), objective="robust-delay", sample=0.4)
 
 
 def test_weights_compare_lists_the_new_objectives_with_their_margins():

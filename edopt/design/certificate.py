@@ -148,6 +148,10 @@ class Certificate:
     design_sample: float | None = None
     design_delay: int | None = None
     design_radius: float | None = None
+    # above edopt.design.robust.ROBUST_MAX (edopt.design.robustscale): a certified lower end
+    # of design_value, and what is certified and what estimated
+    design_lower: float | None = None
+    design_note: str | None = None
 
     @property
     def ok(self) -> bool:

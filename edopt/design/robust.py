@@ -49,9 +49,11 @@ each P_i); stop when a sweep improves nothing, after :data:`MAX_SWEEPS` sweeps o
 polytopes of small graphs.
 
 **Scope.**  Each evaluation is a dense eigenvalue problem of size n (n(d+1) with a
-delay), so the objectives are for n <= :data:`ROBUST_MAX` agents; above, an
-:class:`~edopt.errors.OptionError` says so (``fastest`` is the scalable objective, and at
-small h its design is also the fastest sampled one: 1 − ρ = h·rate + O(h²)).  A margin of
+delay), so this search is for n <= :data:`ROBUST_MAX` agents.  Above, ``robust-step``
+and ``fastest-sampled`` (d = 0, h K max D <= 1) take the scalable route of
+:mod:`edopt.design.robustscale` (candidate designs, a certified Gershgorin lower end, the
+value from sparse modes), and ``robust-delay`` (and ``fastest-sampled`` otherwise) raise an
+:class:`~edopt.errors.OptionError`.  A margin of
 the *whole* loop is the minimum over its blocks; blocks the weights do not enter (the
 follower blocks inside each subgrid) cap it whatever Ω and R are — ``edopt margins``
 names the limiting block.
@@ -104,6 +106,9 @@ class RobustResult:
     over every feasible design (None where none is computed) and ``gap`` = bound − value.
     ``spectral_radius`` is ρ of the iteration at (``sample``, ``delay``) (None for
     ``robust-step``); ``start`` names the starting design the search improved on.
+    Above :data:`ROBUST_MAX` agents (:mod:`edopt.design.robustscale`) ``lower`` is a
+    certified lower end of ``value`` and ``route`` says which parts are certified and
+    which estimated; the dense route leaves both None (its value is dense-exact).
     """
 
     weights: np.ndarray
@@ -120,12 +125,15 @@ class RobustResult:
     sweeps: int
     lo: float
     hi: float
+    lower: float | None = None  # certified lower end of value (the scalable route)
+    route: str | None = None  # what is certified and what estimated (the scalable route)
 
     def certificate_fields(self) -> dict:
         """The fields this design adds to its :class:`~edopt.design.certificate.Certificate`."""
         return {"design_value": self.value, "design_bound": self.bound,
                 "design_gap": self.gap, "design_sample": self.sample,
                 "design_delay": self.delay, "design_radius": self.spectral_radius,
+                "design_lower": self.lower, "design_note": self.route,
                 "iterations": self.evaluations}
 
 
@@ -171,11 +179,13 @@ class _Dense:
         return float(np.max(np.abs(np.linalg.eigvals(C))))
 
 
-def _check(rp: RowProblem, name: str, needs_sample: bool) -> tuple[float | None, int]:
-    if rp.m > ROBUST_MAX:
+def _check(rp: RowProblem, name: str, needs_sample: bool,
+           capped: bool = True) -> tuple[float | None, int]:
+    if capped and rp.m > ROBUST_MAX:
         raise OptionError(f"--objective {name}: at most {ROBUST_MAX} agents (each evaluation is a "
-                          f"dense eigenvalue problem), found {rp.m}; use 'fastest' (scalable; "
-                          "at small h it is also the fastest sampled design)")
+                          f"dense eigenvalue problem), found {rp.m}; use 'robust-step' or "
+                          "'fastest' (scalable; at d = 0 and h·K·max(1 + b) <= 1 'fastest' is "
+                          "the fastest sampled design, edopt.design.robustscale)")
     if not rp.lo > 0:
         raise OptionError(f"--lo: objective {name!r} needs lo > 0 (found {rp.lo!r}), so that "
                           "every design keeps 𝒜's strongly connected support")
@@ -285,7 +295,11 @@ def _search(rp: RowProblem, score, name: str):
 
 
 def robust_step(rp: RowProblem) -> RobustResult:
-    """Maximise the largest stable undelayed step of the block (module docstring)."""
+    """Maximise the largest stable undelayed step of the block (module docstring; above
+    ROBUST_MAX agents :func:`edopt.design.robustscale.scaled_step`)."""
+    if rp.m > ROBUST_MAX:
+        from .robustscale import scaled_step
+        return RobustResult(**scaled_step(rp))
     _check(rp, "robust-step", needs_sample=False)
 
     fast = _Dense(rp)
@@ -331,7 +345,12 @@ def robust_delay(rp: RowProblem) -> RobustResult:
 
 
 def fastest_sampled(rp: RowProblem) -> RobustResult:
-    """At (h, d), minimise ρ of the delayed iteration (maximise 1 − ρ)."""
+    """At (h, d), minimise ρ of the delayed iteration (maximise 1 − ρ); above ROBUST_MAX
+    agents, at d = 0 and h K max D <= 1, :func:`edopt.design.robustscale.scaled_fastest_sampled`."""
+    if rp.m > ROBUST_MAX:
+        from .robustscale import scaled_fastest_sampled
+        h, d = _check(rp, "fastest-sampled", needs_sample=True, capped=False)
+        return RobustResult(**scaled_fastest_sampled(rp, h, d))
     h, d = _check(rp, "fastest-sampled", needs_sample=True)
 
     fast = _Dense(rp)

@@ -30,7 +30,7 @@ SIZES = {
              "objectives": [1000, 10_000], "centralized": [32, 1000, 10_000, 100_000],
              "simulate": [1000, 10_000], "paper": True,
              "fastest": [100_000], "fastest_slsqp": [50],  # 10^6: > 14 min, see README
-             "robust": [20, 100, 200], "day": ("paper-day", "synth100-day")},
+             "robust": [20, 100, 200, 1000, 10_000], "day": ("paper-day", "synth100-day")},
 }
 
 

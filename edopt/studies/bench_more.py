@@ -15,8 +15,11 @@ RK45_SATURATED_MAX = 20_000
 
 def bench_robust(sizes, repeat, rows, log):
     """The network-aware objectives' design time (edopt.design.robust) against the closed-form
-    min-norm design on the same graph: a dense eigenvalue problem per evaluation, so they
-    stop at ROBUST_MAX agents (10^3 and above: not offered)."""
+    min-norm design on the same graph.  Up to ROBUST_MAX agents the dense pattern search;
+    above, the scalable route (edopt.design.robustscale): robust-step from candidate designs
+    and sparse modes, fastest-sampled at d = 0 (h K max D <= 1: certified by ``fastest``),
+    timed once (a robust-step design at 10^4 takes ~20 s)."""
+    from ..design.robust import ROBUST_MAX
     from ..design.weights import design_graph
 
     for m in sizes.get("robust", [20]):
@@ -28,12 +31,16 @@ def bench_robust(sizes, repeat, rows, log):
         rows.append(Row("weights: network-aware objectives", m, "min-norm closed form", tb, nb,
                         f"|E| = {A.nnz}", note="baseline"))
         log(rows[-1])
-        for obj, kw in (("robust-step", {}), ("fastest-sampled", {"sample": 0.4, "delay": 1})):
-            t, n, d = timed(lambda: design_graph(A, v, objective=obj, pinned=pinned, **kw),
-                            min(repeat, 3))
+        big = m > ROBUST_MAX
+        for obj, kw in (("robust-step", {}),
+                        ("fastest-sampled", {"sample": 0.4, "delay": 0 if big else 1})):
+            t, n, d = timed(lambda: design_graph(A, v, objective=obj, pinned=pinned,
+                                                 eig_check=False if big else None, **kw),
+                            1 if big else min(repeat, 3))
             c = d.certificate
             acc = f"value {c.design_value:.4g}" + (
-                "" if c.design_bound is None else f", bound {c.design_bound:.4g}")
+                "" if c.design_bound is None else f", bound {c.design_bound:.4g}") + (
+                "" if c.design_lower is None else f", certified >= {c.design_lower:.4g}")
             rows.append(Row("weights: network-aware objectives", m, f"edopt {obj}", t, n, acc,
                             tb / t))
             log(rows[-1])
