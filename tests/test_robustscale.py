@@ -122,3 +122,18 @@ def test_design_graph_dispatches_above_robust_max_with_a_certificate(monkeypatch
         design_graph(A, v, objective="fastest-sampled", sample=h, delay=1, eig_check=False)
     with pytest.raises(OptionError, match="certified for d = 0 and"):
         design_graph(A, v, objective="fastest-sampled", sample=0.6, eig_check=False)
+
+
+def test_ascent_stays_feasible_never_lowers_the_margin_and_reports_it_exactly(monkeypatch):
+    monkeypatch.setattr(rs, "ASCENT_STEPS", 3)
+    m = 120
+    v = np.random.default_rng(4).uniform(0.1, 1.0, m)
+    pinned = np.zeros(m)
+    pinned[0] = 1.0
+    rp = _rp(_graph(m, seed=4), v, pinned)
+    w0 = rs._candidates(rp)[0][1]
+    w, h, evals = rs.ascend(rp, w0)
+    assert h == pytest.approx(_dense_h(rp, w), rel=1e-9)  # the modes found set the margin
+    assert h >= _dense_h(rp, w0) * (1 - 1e-9) and evals >= 1
+    N = sp.csr_array((w / rp.rho, (rp.rows, rp.cols)), shape=(m, m))
+    assert np.allclose(N @ v, v, rtol=1e-10) and w.min() >= rp.lo * (1 - 1e-12)

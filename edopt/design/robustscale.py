@@ -39,10 +39,13 @@ cannot set the margin and the value is the exact margin *up to ARPACK's converge
 and an upper end of the margin (route ``estimate``).  With an unpinned agent the tail is
 at most 1/K (its disc passes through 0), so a margin above 1/K is always ``estimate``.
 
-**The design.**  The problem is not convex (the dense route's docstring), and at this scale
-edopt does no local search: it scores the bounded min-norm, the uniform and the
-``fastest`` designs, then the blends (1 − t)·best + t·second (t ∈ :data:`BLENDS`; every
-row stays in its polytope), and keeps the largest margin found.  The result is not
+**The design.**  The problem is not convex (the dense route's docstring).  edopt scores the
+bounded min-norm, the uniform and the ``fastest`` designs, then the blends
+(1 − t)·best + t·second (t ∈ :data:`BLENDS`; every row stays in its polytope), keeps the
+largest margin found and, from :data:`DENSE_CHECK_MAX` to :data:`ASCENT_MAX` agents,
+improves it by at most
+:data:`ASCENT_STEPS` steps of a projected ascent along the critical mode's eigenvalue
+gradient (:func:`ascend`; its evaluations are the sparse modes).  The result is not
 claimed optimal: the certificate gives the value, the certified lower end, the bound and
 the gap.  ``robust-delay`` has no scalable route: its scan solves a companion of size
 m(d + 1) per delay and per evaluation.
@@ -60,7 +63,7 @@ from .rows import RowProblem, waterfill
 from .spectra import perron_root
 
 __all__ = ["SCALE_MAX", "MODES_K", "DENSE_CHECK_MAX", "BLENDS", "step_lower",
-           "tail_step", "step_modes", "scaled_step", "scaled_fastest_sampled"]
+           "tail_step", "step_modes", "ascend", "scaled_step", "scaled_fastest_sampled"]
 
 #: Largest number of agents of the scalable route (one sparse eigen-solve per candidate).
 SCALE_MAX = 100_000
@@ -75,6 +78,14 @@ BISECT_STEPS = 40
 BISECT_RTOL = 1e-6
 #: Blend fractions between the best two candidate designs.
 BLENDS = (0.25, 0.5, 0.75)
+#: Accepted steps of the critical-mode ascent at most, its first step (relative to the
+#: mean weight) and the step below which it stops.
+ASCENT_STEPS = 12
+ASCENT_STEP0 = 0.05
+ASCENT_STEP_MIN = 1e-4
+#: Largest block the ascent runs on (at 10^4 agents its LU factors and the modes of designs
+#: near a tie took minutes: a bench run stopped after 500 s).
+ASCENT_MAX = 2000
 #: Relative safety on the certified lower bound (rounding of the row quantities).
 SAFETY = 1e-12
 #: ARPACK's relative tolerance on the modes (Ritz residuals).
@@ -207,6 +218,69 @@ def step_modes(rp: RowProblem, w: np.ndarray, x: np.ndarray | None = None
     return h, tail, "sparse" if h <= tail else "estimate"
 
 
+def _lm_modes(rp: RowProblem, w: np.ndarray):
+    """(M, the MODES_K modes of largest modulus, their right eigenvectors, h of the least)."""
+    M = (rp.K * (_N(rp, w) - sp.diags_array(_D(rp)))).tocsc()
+    mu, X = eigs(M, k=MODES_K, which="LM", tol=ARPACK_TOL, v0=np.ones(rp.m), ncv=NCV,
+                 maxiter=50 * rp.m)
+    return M, mu, X, _h_of(mu)
+
+
+def ascend(rp: RowProblem, w: np.ndarray) -> tuple[np.ndarray, float, int]:
+    """Critical-mode ascent of the step margin from the feasible design ``w``: (design, its
+    margin from the modes of largest modulus, evaluations).
+
+    At the mode μ that sets h = −2 Re(1/μ), with right and left eigenvectors x, y (y by
+    two steps of inverse iteration on Mᵀ − μ̄I, one sparse LU), a simple eigenvalue moves
+    by dμ/dω_ij = (K/ρ) ȳ_i x_j / (yᴴx), so dh/dω = Re(2 dμ/μ²).  The step ω + s·g (g
+    that gradient, scaled to max |g| = mean ω) is projected back onto each row's polytope
+    by :func:`~edopt.design.rows.waterfill` (the Euclidean projection: clip(a + τv, lo,
+    hi) with the row equation is its KKT form), so every iterate is feasible; a step is
+    taken only when the margin of the modes found rises (then s grows by 1.5), else s
+    halves.  Where two modes tie the gradient of one may not raise the min: the search
+    then stops (s < :data:`ASCENT_STEP_MIN`).  Not a certificate: a local improvement,
+    whose result is reported with :func:`step_modes` like any design.
+    """
+    from scipy.sparse.linalg import splu
+
+    try:
+        M, mu, X, h = _lm_modes(rp, w)
+    except ArpackNoConvergence:  # pragma: no cover - keep the design as it is
+        return w, math.nan, 1
+    evals, accepted, s = 1, 0, ASCENT_STEP0
+    scale = float(np.mean(w))
+    while accepted < ASCENT_STEPS and s >= ASCENT_STEP_MIN and h > 0:
+        i = int(np.argmin(2 * np.abs(mu.real) / np.abs(mu) ** 2))
+        z, x = mu[i], X[:, i]
+        try:
+            lu = splu((M.T - np.conj(z) * sp.eye_array(rp.m)).tocsc().astype(complex))
+        except RuntimeError:  # pragma: no cover - exactly singular: stop
+            break
+        y = np.ones(rp.m, complex)
+        for _ in range(2):
+            y = lu.solve(y)
+            y /= np.linalg.norm(y)
+        dmu = rp.K / rp.rho * np.conj(y[rp.rows]) * x[rp.cols] / np.vdot(y, x)
+        g = np.real(2 * dmu / z**2)
+        if not np.any(g):
+            break
+        g *= scale / np.max(np.abs(g))
+        while s >= ASCENT_STEP_MIN:
+            wn = waterfill(rp.rows, rp.m, w + s * g, rp.v_cols, rp.v_cols, rp.c, rp.lo, rp.hi)
+            try:
+                Mn, mun, Xn, hn = _lm_modes(rp, wn)
+            except ArpackNoConvergence:  # pragma: no cover
+                hn = -math.inf
+            evals += 1
+            if hn > h:
+                w, M, mu, X, h = wn, Mn, mun, Xn, hn
+                accepted += 1
+                s *= 1.5
+                break
+            s /= 2
+    return w, h, evals
+
+
 def _candidates(rp: RowProblem) -> list[tuple[str, np.ndarray]]:
     from .fastest import fastest
 
@@ -246,7 +320,12 @@ def scaled_step(rp: RowProblem):
         h, _, route = step_modes(rp, w)
         evals += 1
         scored.append((h, f"{l1} + {t:g}·({l2} − {l1})", w))
-    _, label, w = max(scored, key=lambda s: s[0])
+    h0, label, w = max(scored, key=lambda s: s[0])
+    if DENSE_CHECK_MAX < rp.m <= ASCENT_MAX:
+        wa, ha, ev = ascend(rp, w)
+        evals += ev
+        if ha > h0:
+            w, label = wa, f"{label}, then the critical-mode ascent"
     cert, x = step_lower(rp, w)
     h, tail, route = step_modes(rp, w, x)
     bound = 2.0 * rp.m / (rp.K * float(np.sum(_D(rp))))
