@@ -32,7 +32,8 @@ SIZES = {
              "objectives": [1000, 10_000], "centralized": [32, 1000, 10_000, 100_000],
              "simulate": [1000, 10_000], "paper": True,
              "fastest": [100_000, 1_000_000], "fastest_slsqp": [50],  # 10^6: ~90 s CPU (issue 30)
-             "robust": [20, 100, 200], "day": ("paper-day", "synth100-day")},
+             # the dense search at 200 agents takes ~6 min (robust-step) and more (fastest-sampled)
+             "robust": [20, 100, 1000, 10_000], "day": ("paper-day", "synth100-day")},
 }
 
 
