@@ -41,8 +41,7 @@ def bench_robust(sizes, repeat, rows, log):
             acc = f"value {c.design_value:.4g}" + (
                 "" if c.design_bound is None else f", bound {c.design_bound:.4g}") + (
                 "" if c.design_lower is None else f", certified >= {c.design_lower:.4g}")
-            rows.append(Row("weights: network-aware objectives", m, f"edopt {obj}", t, n, acc,
-                            tb / t))
+            rows.append(Row("weights: network-aware objectives", m, f"edopt {obj}", t, n, acc))
             log(rows[-1])
 
 

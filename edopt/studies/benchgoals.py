@@ -21,7 +21,9 @@ __all__ = ["Goal", "Verdict", "GOALS", "judge", "goals_markdown"]
 class Goal:
     issue: int
     what: str  # the goal in words
-    kind: str  # "time" (row a's seconds <= limit), "ratio" (b / a >= limit), "at_most" (a / b <= limit)
+    # "time": row a's seconds <= limit (inf: the row is measured at all); "ratio":
+    # b / a >= limit (a speed-up); "at_most": a / b <= limit
+    kind: str
     a: tuple  # (group, size, method prefix)
     limit: float
     b: tuple | None = None
@@ -75,6 +77,10 @@ GOALS: tuple[Goal, ...] = (
          (_CLIP, 75, _EXACT_CLIP, 0), 10.0, (_CLIP, 75, "solve_ivp RK45", 0), "×"),
     Goal(30, "clipped loop, Case 1 with p_max 60 kW: ≥ 10× RK45 (1e-6)", "ratio",
          (_CLIP, 75, _EXACT_CLIP, 1), 10.0, (_CLIP, 75, "solve_ivp RK45", 1), "×"),
+    Goal(29, "`robust-step` design time given at m = 10^3", "time",
+         ("weights: network-aware objectives", 1000, "edopt robust-step"), math.inf),
+    Goal(29, "`robust-step` design time given at m = 10^4", "time",
+         ("weights: network-aware objectives", 10_000, "edopt robust-step"), math.inf),
     Goal(27, "the paper's day (96 intervals), simulated exactly, < 1 s beyond set-up", "time",
          (_DAY, "paper-day", "edopt"), 1.0),
     Goal(27, "the 100-subgrid day, simulated exactly, < 30 s beyond set-up", "time",
