@@ -27,7 +27,9 @@ import time
 
 import numpy as np
 import scipy.linalg as sla
-from scipy.signal import lfilter
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.sparse import csgraph
 
 from ..errors import OptionError, SimulationError
 from ..model.problem import Problem
@@ -37,11 +39,12 @@ from .trajectory import SegmentRun, Trajectory
 
 __all__ = ["simulate_piecewise", "SEPARATION_TOL"]
 
-#: Least distance between an eigenvalue of U and one of A_z, relative to ‖A_z‖ + ‖U‖,
-#: for the Sylvester route; closer, the segment uses expm of the whole loop.
-SEPARATION_TOL = 1e-6
-#: Largest condition number of U's eigenvector matrix for the diagonalised UG route.
-EIG_COND = 1e6
+#: Least distance between an eigenvalue of U and one of A_z, relative to ‖A‖₁ + ‖U‖₁
+#: (A: A_z without its g column), for the Sylvester route; closer, or when the solution Y
+#: amplifies C_z by more than AMPLIFY (relative to that scale), the segment uses expm of
+#: the whole augmented loop.
+SEPARATION_TOL = 1e-9
+AMPLIFY = 1e6
 
 
 def _grid(t0: float, t1: float, dt: float, extra) -> np.ndarray:
@@ -53,17 +56,61 @@ def _grid(t0: float, t1: float, dt: float, extra) -> np.ndarray:
 
 
 class _Block:
-    """The y-block of one (Ω, targets) pair: A_z, its complex Schur form, e^{A_z h} by h."""
+    """The y-block of one (Ω, targets) pair: A_z (dense and sparse), its spectrum, e^{A_z h}
+    by h, the Gramians by h and the UG solutions Y by U."""
 
     def __init__(self, A_z: np.ndarray):
         self.A_z = A_z
-        self.T, self.Z = sla.schur(A_z.astype(complex), output="complex")
-        self.diag = np.diag(self.T)
+        self.A_sp = sp.csc_array(A_z)
         self.norm = float(np.linalg.norm(A_z, 1))
+        self.spec_norm = float(np.linalg.norm(A_z[:, :-1], 1))  # without g: the spectrum's scale
+        self._spec = None
         self.exp: dict[float, np.ndarray] = {}
         self.steps: dict = {}
-        self.powers: dict = {}
         self.grams: dict = {}
+        self.ugs: dict = {}
+
+    def spectrum(self) -> np.ndarray:
+        """The eigenvalues of A_z: those of the diagonal blocks of its strongly connected
+        components (a reducible matrix's spectrum is theirs; here the flexible agents' MCs,
+        each subgrid's followers, each subgrid's estimator, the P_M and the constant)."""
+        if self._spec is None:
+            k, lab = csgraph.connected_components(self.A_sp, directed=True, connection="strong")
+            order = np.argsort(lab, kind="stable")
+            cuts = np.flatnonzero(np.diff(lab[order])) + 1
+            out = []
+            for idx in np.split(order, cuts):
+                D = self.A_z[np.ix_(idx, idx)]
+                out.append(np.linalg.eigvals(D) if len(idx) > 1 else D[0].astype(complex))
+            self._spec = np.concatenate(out)
+        return self._spec
+
+    def ug(self, U: np.ndarray):
+        """Y (μ, N+1) with U Y − Y A_z = −C_z, so that u − Y z obeys the free UG loop
+        (ẇ = U w, module docstring): by the complex Schur form U = Q T Qᴴ, one sparse LU of
+        T_kk I − A_z per row from the last; None when the spectra are not separated."""
+        key = U.tobytes()
+        if key in self.ugs:
+            return self.ugs[key]
+        T, Q = sla.schur(U.astype(complex), output="complex")
+        ev = np.diag(T)
+        sep = float(np.min(np.abs(ev[:, None] - self.spectrum()[None, :])))
+        scale = self.spec_norm + float(np.linalg.norm(U, 1))
+        Y = None
+        if sep > SEPARATION_TOL * scale:
+            F = -(Q.conj().T @ self.C_z)
+            Yt = np.zeros(F.shape, complex)
+            eye = sp.identity(self.A_z.shape[0], format="csc")
+            for k in range(len(ev) - 1, -1, -1):
+                rhs = F[k] - T[k, k + 1:] @ Yt[k + 1:]
+                lu = spla.splu((ev[k] * eye - self.A_sp).tocsc())
+                Yt[k] = lu.solve(rhs, trans="T")
+            Y = (Q @ Yt).real
+            # u = Y z + w cancels digits when Y is large (near resonance): at most AMPLIFY
+            if np.abs(Y).sum(axis=1).max() * scale > AMPLIFY * max(np.abs(self.C_z).sum(axis=1).max(), 1e-300):
+                Y = None
+        self.ugs[key] = Y
+        return Y
 
     def gram(self, h: float, Q: np.ndarray, C_z: np.ndarray, idx: np.ndarray):
         """(G(h), C_z φ(h)): G = ∫₀ʰ e^{Bᵀs} Q e^{B s} ds on the autonomous (λ, 1) block B of
@@ -112,51 +159,8 @@ class _Block:
         return self.exp[key]
 
 
-def _eig_U(U: np.ndarray):
-    """(eigenvalues, V, V⁻¹) of U when it is diagonalisable with cond(V) <= EIG_COND, else None."""
-    lam, V = np.linalg.eig(U)
-    if np.linalg.cond(V) > EIG_COND:
-        return None
-    return lam, V, np.linalg.inv(V)
-
-
-def _coupling(blk: _Block, U: np.ndarray, C_z: np.ndarray, EU: np.ndarray, EA: np.ndarray, eig):
-    """X(h) of the module docstring by Bartels–Stewart on the cached Schur form A_z = Z T Zᴴ
-    (with U = V Λ V⁻¹: one triangular solve per UG, X̃_l (λ_l I − T) = Q̃_l), or None when
-    the spectra of U and A_z are not separated."""
-    ev = np.linalg.eigvals(U) if eig is None else eig[0]
-    sep = np.min(np.abs(ev[:, None] - blk.diag[None, :]))
-    if sep <= SEPARATION_TOL * (blk.norm + float(np.linalg.norm(U, 1))):
-        return None
-    Q = (EU @ C_z - C_z @ EA) @ blk.Z
-    T = blk.T
-    mu, N = Q.shape
-    if eig is not None:
-        lam, V, Vi = eig
-        Qt = Vi @ Q
-        Y = np.empty((mu, N), complex)
-        for k in range(mu):
-            Y[k] = sla.solve_triangular(lam[k] * np.eye(N) - T, Qt[k], trans="T")
-        return (V @ Y @ blk.Z.conj().T).real
-    Y = np.zeros((mu, N), complex)
-    eye = np.eye(mu)
-    for j in range(N):
-        rhs = Q[:, j] + Y[:, :j] @ T[:j, j]
-        Y[:, j] = np.linalg.solve(U - T[j, j] * eye, rhs)
-    return (Y @ blk.Z.conj().T).real
-
-
-def _ug_run(u0: np.ndarray, EU: np.ndarray, Wz: np.ndarray, eig, h: float) -> np.ndarray:
-    """u_{i+1} = e^{Uh} u_i + Wz[:, i] for every column of Wz: (μ, k) states u_1..u_k
-    (diagonalised: one first-order recursion per eigenvalue, scipy.signal.lfilter)."""
-    if eig is not None:
-        lam, V, Vi = eig
-        a = np.exp(lam * h)
-        ut, wt = Vi @ u0, Vi @ Wz
-        out = np.empty(wt.shape, complex)
-        for k in range(len(a)):
-            out[k], _ = lfilter([1.0], [1.0, -a[k]], wt[k], zi=[a[k] * ut[k]])
-        return (V @ out).real
+def _ug_run(u0: np.ndarray, EU: np.ndarray, Wz: np.ndarray) -> np.ndarray:
+    """u_{i+1} = e^{Uh} u_i + Wz[:, i] for every column of Wz: (μ, k) states u_1..u_k."""
     out = np.empty(Wz.shape)
     u = u0
     for i in range(Wz.shape[1]):
@@ -165,45 +169,53 @@ def _ug_run(u0: np.ndarray, EU: np.ndarray, Wz: np.ndarray, eig, h: float) -> np
     return out
 
 
-#: Powers of e^{A_z h} stacked per run of equal steps (memory: STACK · N² doubles).
+#: Memory for the powers e^{A_z h 2^j} of one step h that :func:`_advance` keeps.
 STACK_BYTES = 64 * 2**20
+#: Widest block of output columns advanced by one matrix product.
+WIDTH = 32
 
 
 def _step(blk: _Block, U: np.ndarray, h: float, mu: int, ny: int):
-    """(e^{A_z h}, X(h), e^{U h}, stacked powers e^{A_z h j}, j = 1..s) for one step h,
-    cached on ``blk`` by (h, U)."""
+    """(X(h), e^{U h}) of one step h from expm of the whole augmented loop (the fallback when
+    U and A_z share an eigenvalue: :meth:`_Block.ug` is None), cached on ``blk`` by (h, U)."""
     key = (round(h, 12), U.tobytes())
+    if any(k[1] != key[1] for k in blk.steps):  # a new U (a rule that redesigns R): drop the old
+        blk.steps.clear()
     hit = blk.steps.get(key)
-    if hit is not None:
-        return hit
-    EA = blk.expm(h)
-    eig = _eig_U(U)
-    EU = sla.expm(U * h) if eig is None else (eig[1] @ np.diag(np.exp(eig[0] * h)) @ eig[2]).real
-    X = _coupling(blk, U, blk.C_z, EU, EA, eig)
-    if X is None:  # spectra too close: the whole augmented loop
-        full = np.zeros((ny + 1 + mu,) * 2)
-        full[:ny + 1, :ny + 1] = blk.A_z
-        full[ny + 1:, :ny + 1] = blk.C_z
-        full[ny + 1:, ny + 1:] = U
-        F = sla.expm(full * h)
-        EA, X, EU = F[:ny + 1, :ny + 1], F[ny + 1:, :ny + 1], F[ny + 1:, ny + 1:]
-        eig = None
-    out = (EA, X, EU, eig)
-    blk.steps[key] = out
-    return out
+    if hit is None:
+        half = blk.steps.get((round(h / 2, 12), key[1]))
+        if half is not None:  # geometric grids: one squaring
+            F = half[2] @ half[2]
+        else:
+            full = np.zeros((ny + 1 + mu,) * 2)
+            full[:ny + 1, :ny + 1] = blk.A_z
+            full[ny + 1:, :ny + 1] = blk.C_z
+            full[ny + 1:, ny + 1:] = U
+            F = sla.expm(full * h)
+        hit = blk.steps[key] = (F[ny + 1:, :ny + 1], F[ny + 1:, ny + 1:], F)
+    return hit[:2]
 
 
-def _powers(blk: _Block, EA: np.ndarray, h: float, run: int) -> np.ndarray:
-    """e^{A_z h j}, j = 1..s, stacked (s <= run and within STACK_BYTES), cached on ``blk``."""
-    s = int(max(1, min(32, run, STACK_BYTES // (8 * EA.shape[0] ** 2))))
-    pk = round(h, 12)
-    have = blk.powers.get(pk)
-    if have is None or len(have) < s:
-        P = [EA]
-        for _ in range(s - 1):
-            P.append(EA @ P[-1])
-        blk.powers[pk] = have = np.stack(P)
-    return have
+def _advance(blk: _Block, h: float, z: np.ndarray, run: int) -> np.ndarray:
+    """(N, run + 1): z, e^{A_z h} z, …, e^{A_z h run} z by doubling, columns
+    [w, 2w) = e^{A_z h w} · columns [0, w) for w = 1, 2, 4, … up to WIDTH, then blocks of
+    WIDTH columns by e^{A_z h WIDTH}: one matrix–matrix product per block (BLAS 3) instead
+    of one matrix–vector product per step; the powers are squarings cached on ``blk``
+    (:meth:`_Block.expm`)."""
+    N = len(z)
+    cap = 1
+    while cap < WIDTH and (int(np.log2(cap)) + 2) * 8 * N * N <= STACK_BYTES:
+        cap *= 2
+    Z = np.empty((N, run + 1))
+    Z[:, 0] = z
+    done, w = 0, 1
+    while done < run:
+        nb = min(w, run - done)
+        Z[:, done + 1:done + 1 + nb] = blk.expm(h * w) @ Z[:, done + 1 - w:done + 1 - w + nb]
+        done += nb
+        if w < cap and done + 1 >= 2 * w:
+            w *= 2
+    return Z
 
 
 def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = None,
@@ -260,38 +272,45 @@ def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = N
             blk.C_z[:, :ny] = Mp[ny:, :ny]
         U = ug_allocation(p, G_seg, sp_.R).toarray()
         grid = _grid(seg.t_start, seg.t_end, dt, times)
-        z = np.append(scale[:ny] * (x[:ny] - shift[:ny]), 1.0)
-        u = x[ny:].copy()
-        out = np.empty((ny + p.mu, len(grid)))
-        out[:ny, 0], out[ny:, 0] = z[:ny], u
         steps = np.diff(grid)
+        Zg = np.empty((ny + 1, len(grid)))  # z on the grid
+        Zg[:, 0] = np.append(scale[:ny] * (x[:ny] - shift[:ny]), 1.0)
+        seg_runs = []  # runs of equal steps (c, k, h), advanced by blocks of columns
         c = 0
-        acc = 0.0
-        while c < len(steps):  # runs of equal steps: the stacked powers of e^{A_z h} at once
+        while c < len(steps):
             h = float(steps[c])
             k = c + 1
             while k < len(steps) and abs(steps[k] - h) <= 1e-12 * max(h, 1.0):
                 k += 1
-            EA, X, EU, eig = _step(blk, U, h, p.mu, ny)
-            powers = _powers(blk, EA, h, k - c)
-            Z = np.empty((ny + 1, k - c + 1))
-            Z[:, 0] = z
-            for b in range(0, k - c, len(powers)):
-                nb = min(len(powers), k - c - b)
-                Z[:, b + 1:b + 1 + nb] = (powers[:nb] @ Z[:, b]).T
-            out[ny:, c + 1:k + 1] = _ug_run(u, EU, X @ Z[:, :-1], eig, h)
-            if cost:  # exact ∫ C dt over these steps (module docstring)
-                G, Cp = blk.gram(h, Qz, blk.C_z, lam_idx)
-                Zs = Z[:, :-1]
-                Zl = Zs[lam_idx]
-                Us = np.concatenate([u[:, None], out[ny:, c + 1:k]], axis=1)
-                r = np.linalg.solve(U.T, seg.prices)  # ρᵀU⁻¹
-                acc += float(np.sum(Zl * (G @ Zl)) + r @ ((EU - np.eye(p.mu)) @ Us).sum(axis=1)
-                             + r @ ((X - Cp) @ Zs).sum(axis=1))
-            u = out[ny:, k]
-            out[:ny, c + 1:k + 1] = Z[:ny, 1:]
-            z = Z[:, -1]
+            Zg[:, c:k + 1] = _advance(blk, h, Zg[:, c], k - c)
+            seg_runs.append((c, k, h))
             c = k
+        out = np.empty((ny + p.mu, len(grid)))
+        out[:ny] = Zg[:ny]
+        Y = blk.ug(U)
+        if Y is not None:  # u = Y z + w, ẇ = U w (module docstring)
+            Wg = np.empty((p.mu, len(grid)))
+            Wg[:, 0] = x[ny:] - Y @ Zg[:, 0]
+            EUs: dict = {}
+            for c, k, h in seg_runs:
+                half = EUs.get(round(h / 2, 12))
+                EU = EUs[round(h, 12)] = half @ half if half is not None else sla.expm(U * h)
+                for i in range(c, k):
+                    Wg[:, i + 1] = EU @ Wg[:, i]
+            out[ny:] = Y @ Zg + Wg
+        else:
+            out[ny:, 0] = x[ny:]
+            for c, k, h in seg_runs:
+                X, EU = _step(blk, U, h, p.mu, ny)
+                out[ny:, c + 1:k + 1] = _ug_run(out[ny:, c], EU, X @ Zg[:, c:k])
+        acc = 0.0
+        if cost:  # exact ∫ C dt (module docstring): Σ zᵀ G z and ∫u = U⁻¹(Δu − C_z ∫z)
+            r = np.linalg.solve(U.T, seg.prices)  # ρᵀU⁻¹
+            for c, k, h in seg_runs:
+                G, Cp = blk.gram(h, Qz, blk.C_z, lam_idx)
+                Zl = Zg[lam_idx, c:k]
+                acc += float(np.sum(Zl * (G @ Zl)) + r @ (out[ny:, k] - out[ny:, c]
+                                                           - Cp @ Zg[:, c:k].sum(axis=1)))
         Xs = out / scale[:, None] + shift[:, None]
         lam, chi, PM, _ = split_state(p, Xs)
         inv = invariant(p, lam, chi, PM, seg.loads[:, None])
