@@ -34,7 +34,7 @@ from scipy.sparse import csgraph
 from ..errors import OptionError, SimulationError
 from ..model.problem import Problem
 from .continuous import inject_loads, run_inputs
-from .loop import closed_loop, in_power_coordinates, invariant, power_coordinates, split_state, ug_allocation
+from .loop import closed_loop, in_power_coordinates, invariant, power_coordinates, split_state
 from .trajectory import SegmentRun, Trajectory
 
 __all__ = ["simulate_piecewise", "SEPARATION_TOL"]
@@ -45,6 +45,15 @@ __all__ = ["simulate_piecewise", "SEPARATION_TOL"]
 #: the whole augmented loop.
 SEPARATION_TOL = 1e-9
 AMPLIFY = 1e6
+#: Largest loop solved densely for Y (:meth:`_Block.ug`); larger, by sparse LU.
+DENSE_MAX = 300
+
+
+def _ug_dense(p: Problem, G_seg, R) -> np.ndarray:
+    """:func:`~edopt.run.loop.ug_allocation` (eq. (agg)) as a dense μ×μ array, built densely
+    (μ is small; the sparse constructions cost more than the day's propagation)."""
+    GR = G_seg.toarray() * (R.weights.toarray() if sp.issparse(R.weights) else np.asarray(R.weights))
+    return p.K2 * (GR / R.rho - np.eye(p.mu) - np.diag(p.ug_pinned.astype(float)))
 
 
 def _grid(t0: float, t1: float, dt: float, extra) -> np.ndarray:
@@ -100,11 +109,13 @@ class _Block:
         if sep > SEPARATION_TOL * scale:
             F = -(Q.conj().T @ self.C_z)
             Yt = np.zeros(F.shape, complex)
-            eye = sp.identity(self.A_z.shape[0], format="csc")
             for k in range(len(ev) - 1, -1, -1):
                 rhs = F[k] - T[k, k + 1:] @ Yt[k + 1:]
-                lu = spla.splu((ev[k] * eye - self.A_sp).tocsc())
-                Yt[k] = lu.solve(rhs, trans="T")
+                if len(rhs) <= DENSE_MAX:
+                    Yt[k] = np.linalg.solve((ev[k] * np.eye(len(rhs)) - self.A_z).T, rhs)
+                else:
+                    eye = sp.identity(len(rhs), format="csc")
+                    Yt[k] = spla.splu((ev[k] * eye - self.A_sp).tocsc()).solve(rhs, trans="T")
             Y = (Q @ Yt).real
             # u = Y z + w cancels digits when Y is large (near resonance): at most AMPLIFY
             if np.abs(Y).sum(axis=1).max() * scale > AMPLIFY * max(np.abs(self.C_z).sum(axis=1).max(), 1e-300):
@@ -196,26 +207,44 @@ def _step(blk: _Block, U: np.ndarray, h: float, mu: int, ny: int):
     return hit[:2]
 
 
-def _advance(blk: _Block, h: float, z: np.ndarray, run: int) -> np.ndarray:
-    """(N, run + 1): z, e^{A_z h} z, …, e^{A_z h run} z by doubling, columns
-    [w, 2w) = e^{A_z h w} · columns [0, w) for w = 1, 2, 4, … up to WIDTH, then blocks of
-    WIDTH columns by e^{A_z h WIDTH}: one matrix–matrix product per block (BLAS 3) instead
-    of one matrix–vector product per step; the powers are squarings cached on ``blk``
-    (:meth:`_Block.expm`)."""
-    N = len(z)
-    cap = 1
-    while cap < WIDTH and (int(np.log2(cap)) + 2) * 8 * N * N <= STACK_BYTES:
-        cap *= 2
-    Z = np.empty((N, run + 1))
+def _advance(expm, h: float, z: np.ndarray, run: int, cap: int = WIDTH) -> np.ndarray:
+    """(N, run + 1): z, e^{A h} z, …, e^{A h run} z by doubling, columns
+    [w, 2w) = e^{A h w} · columns [0, w) for w = 1, 2, 4, … up to ``cap``, then blocks of
+    ``cap`` columns by e^{A h cap}: one matrix–matrix product per block (BLAS 3) instead
+    of one matrix–vector product per step.  ``expm(t)`` gives e^{A t} (cached squarings:
+    :meth:`_Block.expm`)."""
+    Z = np.empty((len(z), run + 1))
     Z[:, 0] = z
     done, w = 0, 1
     while done < run:
         nb = min(w, run - done)
-        Z[:, done + 1:done + 1 + nb] = blk.expm(h * w) @ Z[:, done + 1 - w:done + 1 - w + nb]
+        Z[:, done + 1:done + 1 + nb] = expm(h * w) @ Z[:, done + 1 - w:done + 1 - w + nb]
         done += nb
         if w < cap and done + 1 >= 2 * w:
             w *= 2
     return Z
+
+
+def _width(N: int) -> int:
+    """The widest block of :func:`_advance` whose powers fit in STACK_BYTES."""
+    cap = 1
+    while cap < WIDTH and (int(np.log2(cap)) + 2) * 8 * N * N <= STACK_BYTES:
+        cap *= 2
+    return cap
+
+
+class _Expm:
+    """t ↦ e^{U t} of a small matrix, cached, by one squaring when e^{U t/2} is cached."""
+
+    def __init__(self, U: np.ndarray):
+        self.U, self.cache = U, {}
+
+    def __call__(self, t: float) -> np.ndarray:
+        key = round(t, 12)
+        if key not in self.cache:
+            half = self.cache.get(round(t / 2, 12))
+            self.cache[key] = half @ half if half is not None else sla.expm(self.U * t)
+        return self.cache[key]
 
 
 def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = None,
@@ -249,9 +278,6 @@ def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = N
     blocks: dict = {}
     integrals: list[float] = []
     lam_idx = np.append(np.arange(p.n), ny)  # (λ, 1): the block the cost reads
-    Qz = np.zeros((p.n + 1, p.n + 1))  # C = P̂ᵀ diag(α) P̂ + βᵀP̂ (+ ρᵀ P_UG): P̂ = y[:n]
-    Qz[:p.n, :p.n] = np.diag(p.alpha)
-    Qz[:p.n, p.n] = Qz[p.n, :p.n] = p.beta / 2
     for sp_ in plan.segments:
         seg = sp_.segment
         x = inject_loads(p, x, seg)
@@ -266,37 +292,39 @@ def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = N
             Mp = Mp.toarray()
             A_z = np.zeros((ny + 1, ny + 1))
             A_z[:ny, :ny] = Mp[:ny, :ny]
-            A_z[:ny, ny] = gp[:ny]
+            # the constant state is σ, not 1: g/σ keeps ‖A_z‖ at the loop's own scale (the
+            # squarings of expm and of the Gramians grow with log ‖A_z h‖)
+            sigma = max(float(np.abs(gp[:ny]).sum()) / max(float(np.linalg.norm(Mp[:ny, :ny], 1)), 1e-300), 1.0)
+            A_z[:ny, ny] = gp[:ny] / sigma
             blk = blocks[key] = _Block(A_z)
             blk.C_z = np.zeros((p.mu, ny + 1))
             blk.C_z[:, :ny] = Mp[ny:, :ny]
-        U = ug_allocation(p, G_seg, sp_.R).toarray()
+            blk.sigma = sigma
+            # C = P̂ᵀ diag(α) P̂ + βᵀP̂ (+ ρᵀ P_UG) on (P̂, σ), P̂ = y[:n]
+            blk.Qz = np.zeros((p.n + 1, p.n + 1))
+            blk.Qz[:p.n, :p.n] = np.diag(p.alpha)
+            blk.Qz[:p.n, p.n] = blk.Qz[p.n, :p.n] = p.beta / (2 * sigma)
+        U = _ug_dense(p, G_seg, sp_.R)
         grid = _grid(seg.t_start, seg.t_end, dt, times)
         steps = np.diff(grid)
         Zg = np.empty((ny + 1, len(grid)))  # z on the grid
-        Zg[:, 0] = np.append(scale[:ny] * (x[:ny] - shift[:ny]), 1.0)
-        seg_runs = []  # runs of equal steps (c, k, h), advanced by blocks of columns
-        c = 0
-        while c < len(steps):
-            h = float(steps[c])
-            k = c + 1
-            while k < len(steps) and abs(steps[k] - h) <= 1e-12 * max(h, 1.0):
-                k += 1
-            Zg[:, c:k + 1] = _advance(blk, h, Zg[:, c], k - c)
-            seg_runs.append((c, k, h))
-            c = k
+        Zg[:, 0] = np.append(scale[:ny] * (x[:ny] - shift[:ny]), blk.sigma)
+        # runs of equal steps (c, k, h), each advanced by blocks of columns (_advance)
+        cuts = np.flatnonzero(np.abs(np.diff(steps)) > 1e-12 * np.maximum(steps[1:], 1.0)) + 1
+        bounds = np.concatenate([[0], cuts, [len(steps)]]).astype(int)
+        seg_runs = [(int(c), int(k), float(steps[c])) for c, k in zip(bounds[:-1], bounds[1:])]
+        width = _width(ny + 1)
+        for c, k, h in seg_runs:
+            Zg[:, c:k + 1] = _advance(blk.expm, h, Zg[:, c], k - c, width)
         out = np.empty((ny + p.mu, len(grid)))
         out[:ny] = Zg[:ny]
         Y = blk.ug(U)
         if Y is not None:  # u = Y z + w, ẇ = U w (module docstring)
             Wg = np.empty((p.mu, len(grid)))
             Wg[:, 0] = x[ny:] - Y @ Zg[:, 0]
-            EUs: dict = {}
+            eu = _Expm(U)
             for c, k, h in seg_runs:
-                half = EUs.get(round(h / 2, 12))
-                EU = EUs[round(h, 12)] = half @ half if half is not None else sla.expm(U * h)
-                for i in range(c, k):
-                    Wg[:, i + 1] = EU @ Wg[:, i]
+                Wg[:, c:k + 1] = _advance(eu, h, Wg[:, c], k - c)
             out[ny:] = Y @ Zg + Wg
         else:
             out[ny:, 0] = x[ny:]
@@ -307,7 +335,7 @@ def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = N
         if cost:  # exact ∫ C dt (module docstring): Σ zᵀ G z and ∫u = U⁻¹(Δu − C_z ∫z)
             r = np.linalg.solve(U.T, seg.prices)  # ρᵀU⁻¹
             for c, k, h in seg_runs:
-                G, Cp = blk.gram(h, Qz, blk.C_z, lam_idx)
+                G, Cp = blk.gram(h, blk.Qz, blk.C_z, lam_idx)
                 Zl = Zg[lam_idx, c:k]
                 acc += float(np.sum(Zl * (G @ Zl)) + r @ (out[ny:, k] - out[ny:, c]
                                                            - Cp @ Zg[:, c:k].sum(axis=1)))
