@@ -154,3 +154,27 @@ def test_generator_module_loads_without_simbench():
     gen = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(gen)
     assert gen.INTERVALS == 96 and set(gen.TIERS) == set(gen.TARIFF)
+
+
+def test_bench_day_rows_per_rule(tmp_path, monkeypatch, paper_day):
+    """``bench_day`` times each rule's simulation beyond set-up beside RK45 on the same rule's
+    piecewise system; the two agree at the interval ends and the row says the goal."""
+    import re
+
+    from edopt.model.write import write_problem
+    from edopt.studies import bench_more
+
+    (tmp_path / "profiles").mkdir()
+    write_problem(_short(paper_day, 3), tmp_path / "profiles" / "paper-day.toml")
+    monkeypatch.setattr(bench_more, "PROBLEMS_DIR", tmp_path)
+    rows = []
+    bench_more.bench_day({"day": ("paper-day",), "day_rules": ("fixed", "redesign")}, 1, rows,
+                         lambda r: None)
+    assert [re.search(r"rule (\w+)", r.method).group(1) for r in rows] == \
+        ["fixed", "fixed", "redesign", "redesign"]
+    for base, ours in (rows[:2], rows[2:]):
+        assert base.note == "baseline" and "RK45" in base.method
+        assert ours.ratio == pytest.approx(base.seconds / ours.seconds)
+        assert "goal (issue 27) < 1 s" in ours.note and "set-up (plan)" in ours.accuracy
+        err = float(re.search(r"vs piecewise ([0-9.e+-]+) kW", base.accuracy).group(1))
+        assert err < 1e-3

@@ -7,7 +7,7 @@ import numpy as np
 
 from .benchcore import PROBLEMS_DIR, Row, bench_graph, timed
 
-__all__ = ["bench_robust", "bench_day", "bench_saturated", "RK45_SATURATED_MAX"]
+__all__ = ["bench_robust", "bench_day", "bench_saturated", "RK45_SATURATED_MAX", "DAY_GOALS", "RK45_DAY_ALL_RULES"]
 
 #: Largest state count at which the saturated benchmark runs RK45 on the clipped loop.
 RK45_SATURATED_MAX = 20_000
@@ -39,45 +39,78 @@ def bench_robust(sizes, repeat, rows, log):
             log(rows[-1])
 
 
+#: The speed goals of issue 27: simulation beyond set-up [s] per day file.
+DAY_GOALS = {"paper-day": 1.0, "synth100-day": 30.0}
+#: Largest state count at which the day benchmark runs RK45 for every rule (above: ``fixed``).
+RK45_DAY_ALL_RULES = 200
+
+
 def bench_day(sizes, repeat, rows, log):
-    """A day of 96 intervals (problems/profiles/): the piecewise exact route (output every
-    10 s, the plan not timed) beside solve_ivp RK45 on the same piecewise system, segment by
-    segment from the same injected states (rtol = atol = 1e-8)."""
+    """A day of 96 intervals (problems/profiles/), per weight rule of ``edopt day``: the
+    time of the exact simulation beyond set-up, i.e. ``simulate_piecewise`` exactly as
+    :func:`edopt.studies.day.run_rule` calls it (output every DAY_DT s plus the refined
+    times, the exact cost integral).  The set-up (the plan: 96 intervals' optimum, designs
+    and certificates) is built first and not timed; its time is in the row.  Beside it,
+    solve_ivp RK45 on the same piecewise system (the rule's plan, segment by segment from
+    the same injected states, rtol = atol = 1e-8) in the same process: for every rule up to
+    RK45_DAY_ALL_RULES states, else for ``fixed`` (the other rules' ratios are against it,
+    said in the row).  The goal of issue 27 (DAY_GOALS) is in each row's note."""
+    import time
+
     from ..design.plan import plan
     from ..model.io import load_problem
     from ..run.continuous import inject_loads
     from ..run.ivp import integrate_ivp
     from ..run.loop import closed_loop, in_power_coordinates, power_coordinates
     from ..run.piecewise import simulate_piecewise
+    from .day import DAY_RULES, refined_times, with_rule
 
+    dt = 5.0  # edopt day's default output step
     for name in sizes.get("day", ()):
         f = PROBLEMS_DIR / "profiles" / f"{name}.toml"
         if not f.exists():
             continue
         p = load_problem(f)
-        pl = plan(p, ground_truth=False)
         N = 2 * p.n + p.m + p.mu
-        te, ne, tr = timed(lambda: simulate_piecewise(p, pl, dt=10.0), repeat)
-        scale, shift = power_coordinates(p)
-        loops = [in_power_coordinates(*closed_loop(p, s.segment, s.omega, s.R), scale, shift)
-                 for s in pl.segments]
+        goal = DAY_GOALS.get(name)
+        group = "a day of 96 intervals (simulation beyond set-up)"
+        base_t = base_rule = None
+        for rule in sizes.get("day_rules", DAY_RULES):
+            q = with_rule(p, rule)
+            t0 = time.perf_counter()
+            pl = plan(q, ground_truth=False)
+            t_plan = time.perf_counter() - t0
+            times = refined_times(q, dt)
+            te, ne, tr = timed(lambda: simulate_piecewise(q, pl, dt=dt, times=times, cost=True), repeat)
+            acc = f"{name}, rule {rule}; set-up (plan) {t_plan:.3g} s, not timed"
+            if rule == "fixed" or N <= RK45_DAY_ALL_RULES:
+                scale, shift = power_coordinates(q)
+                loops = [in_power_coordinates(*closed_loop(q, s.segment, s.omega, s.R), scale, shift)
+                         for s in pl.segments]
 
-        def rk45():
-            x, err = np.concatenate([p.initial.lam, p.initial.chi, p.initial.P_M, p.initial.P_UG]), 0.0
-            for s, (Mp, gp), run in zip(pl.segments, loops, tr.segments):
-                seg = s.segment
-                x = inject_loads(p, x, seg)
-                Y = integrate_ivp(Mp, gp, scale * (x - shift), [0.0, seg.t_end - seg.t_start],
-                                  method="RK45", rtol=1e-8, atol=1e-8)
-                x = Y[:, -1] / scale + shift
-                err = max(err, float(np.abs(x - run.state_end).max()))
-            return err
-        tb, nb, err = timed(rk45, 1)
-        base = Row("a day of 96 intervals", N, "solve_ivp RK45 (rtol = atol = 1e-8)", tb, nb,
-                   f"{name}; max |Δ| at the interval ends vs piecewise {err:.1e} kW", note="baseline")
-        ours = Row("a day of 96 intervals", N, "edopt piecewise exact (dt 10 s)", te, ne,
-                   f"{name}; plan not timed", ratio=tb / te)
-        for r in (base, ours):
+                def rk45():
+                    x, err = np.concatenate([q.initial.lam, q.initial.chi, q.initial.P_M, q.initial.P_UG]), 0.0
+                    for s, (Mp, gp), run in zip(pl.segments, loops, tr.segments):
+                        seg = s.segment
+                        x = inject_loads(q, x, seg)
+                        Y = integrate_ivp(Mp, gp, scale * (x - shift), [0.0, seg.t_end - seg.t_start],
+                                          method="RK45", rtol=1e-8, atol=1e-8)
+                        x = Y[:, -1] / scale + shift
+                        err = max(err, float(np.abs(x - run.state_end).max()))
+                    return err
+                base_t, nb, err = timed(rk45, 1)
+                base_rule = rule
+                r = Row(group, N, f"solve_ivp RK45 (rtol = atol = 1e-8), rule {rule}", base_t, nb,
+                        f"{name}; max |Δ| at the interval ends vs piecewise {err:.1e} kW",
+                        note="baseline")
+                rows.append(r)
+                log(r)
+            if base_rule != rule:
+                acc += f"; speed-up against RK45 on rule {base_rule}"
+            note = "" if goal is None else (
+                f"goal (issue 27) < {goal:g} s: {'met' if te < goal else 'not met'} here")
+            r = Row(group, N, f"edopt piecewise exact, rule {rule} (dt {dt:g} s, cost)", te, ne,
+                    acc, ratio=None if base_t is None else base_t / te, note=note)
             rows.append(r)
             log(r)
 

@@ -47,7 +47,7 @@ from ..run.continuous import simulate
 from ..run.piecewise import simulate_piecewise
 from ..run.loop import closed_loop, ug_allocation
 
-__all__ = ["DAY_RULES", "DayRun", "DayStudy", "day_study", "run_rule", "cost_rate",
+__all__ = ["DAY_RULES", "DayRun", "DayStudy", "day_study", "run_rule", "with_rule", "cost_rate",
            "interval_columns", "refined_times", "SETTLE_TOL", "REFINE"]
 
 #: The weight rules compared at the intervals (edopt.design.events.RULES).
@@ -128,7 +128,7 @@ class DayStudy:
                 "rules": [r.to_dict() for r in self.runs]}
 
 
-def _with_rule(p, rule: str):
+def with_rule(p, rule: str):
     """The problem with every event's weight rule set to ``rule``."""
     evs = tuple(dataclasses.replace(ev, weights=rule) for ev in p.events)
     return dataclasses.replace(p, events=evs)
@@ -187,7 +187,7 @@ def run_rule(p, rule: str, *, dt: float):
     """Plan and simulate ``p`` with every event's rule set to ``rule``: (plan, trajectory,
     plan time, simulation time).  The exact continuous model: the piecewise route
     (:func:`edopt.run.piecewise.simulate_piecewise`) without DG limits, else ``simulate``."""
-    q = _with_rule(p, rule)
+    q = with_rule(p, rule)
     t0 = time.perf_counter()
     pl = planning.plan(q, ground_truth=q.has_dg_limits)
     t1 = time.perf_counter()
