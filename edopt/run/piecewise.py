@@ -7,18 +7,28 @@ The loop (power coordinates, :mod:`edopt.run.loop`) is block lower triangular,
 
     ẏ = A y + g_y,  u̇ = C y + U u,    y = (λ, χ, P_M),  u = P_UG,
 
-A and g_y set by Ω and the targets, U by R (eq. (agg)), C = K2 ℋ Wᵀ on P_M.  With z = (y, 1)
-and A_z = [[A, g_y], [0, 0]], one output step h is exactly
+A and g_y set by Ω and the targets, U by R (eq. (agg)), C = K2 ℋ Wᵀ on P_M.  With
+z = (y, σ) (a constant state σ = ‖g_y‖₁/‖A‖₁, so that g_y/σ keeps ‖A_z‖ at the loop's own
+scale) and A_z = [[A, g_y/σ], [0, 0]], C_z = [C, 0]:
 
-    z(t + h) = e^{A_z h} z(t),   u(t + h) = e^{U h} u(t) + X(h) z(t),
-    X(h) = ∫₀ʰ e^{U(h−s)} C_z e^{A_z s} ds,  which solves  U X − X A_z = e^{U h} C_z − C_z e^{A_z h}
+- z on the output grid is exactly z(t + h) = e^{A_z h} z(t).  e^{A_z h} is computed once per
+  distinct (Ω, targets) block and step h (the geometric refinement after each event: one
+  squaring per step) and reused across segments; a run of equal steps is advanced by blocks
+  of columns, e^{A_z h w} times w known columns (w = 1, 2, 4, …, WIDTH), one BLAS-3 product
+  per block instead of one matrix-vector product per step.
+- u: if Y solves the Sylvester equation U Y − Y A_z = −C_z, then w = u − Y z obeys ẇ = U w,
+  so u = Y z + e^{U t} w(0) exactly.  Y is one solve per (block, U): on the complex Schur
+  form U = Q T Qᴴ (μ small) row by row from the last, Ỹ_k (T_kk I − A_z) = (−Qᴴ C_z)_k −
+  Σ_{j>k} T_kj Ỹ_j, by a sparse LU of T_kk I − A_z (dense below DENSE_MAX).  A_z's spectrum,
+  for the separation test, is that of its strongly connected components' diagonal blocks.
+  When an eigenvalue of U is within SEPARATION_TOL of one of A_z, or Y amplifies C_z by more
+  than AMPLIFY, the segment falls back to expm of the whole augmented loop,
+  u(t + h) = e^{U h} u(t) + X(h) z(t) with X(h) = ∫₀ʰ e^{U(h−s)} C_z e^{A_z s} ds read off it.
+- the cost integral (``cost``): Σ zᵀ G(h) z over the steps, G the Gramian of the (λ, σ) block
+  (:meth:`_Block.gram`), and ∫ u = U⁻¹(Δu − C_z ∫ z) with ∫ z = φ(h) z per step.
 
-(differentiate X(h) both ways).  e^{A_z h} and the Schur form A_z = Z T Zᴴ are computed once
-per distinct (Ω, targets, h) and reused across segments; each segment then solves the
-Sylvester equation column by column on T (μ small: O(μ N²)).  When U and A_z share an
-eigenvalue (within SEPARATION_TOL) the segment falls back to expm of the whole augmented
-loop.  Same Trajectory layout and grid as :func:`edopt.run.continuous.simulate` (dense
-route); DG limits are not supported here (the clipped loop switches modes).
+Same Trajectory layout and grid as :func:`edopt.run.continuous.simulate` (dense route);
+DG limits are not supported here (the clipped loop switches modes).
 """
 from __future__ import annotations
 
@@ -124,7 +134,7 @@ class _Block:
         return Y
 
     def gram(self, h: float, Q: np.ndarray, C_z: np.ndarray, idx: np.ndarray):
-        """(G(h), C_z φ(h)): G = ∫₀ʰ e^{Bᵀs} Q e^{B s} ds on the autonomous (λ, 1) block B of
+        """(G(h), C_z φ(h)): G = ∫₀ʰ e^{Bᵀs} Q e^{B s} ds on the autonomous (λ, σ) block B of
         A_z (rows/columns ``idx``; the cost reads only λ) and φ = ∫₀ʰ e^{A_z s} ds, by a
         Taylor series at h/2^k (h/2^k ‖A_z‖₁ <= 1/16) and k doublings,
         G(2h) = G(h) + E(h)ᵀ G(h) E(h), C_zφ(2h) = C_zφ(h) (I + E(h))."""
@@ -256,7 +266,7 @@ def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = N
     ``"piecewise"``).  With ``cost``, ``execution["cost_integral_usd"]`` holds each segment's
     exact ∫ C(t) dt / 3600 [$] of the dispatch's cost rate
     C = Σ_i (α_i P_i² + β_i P_i) + ρᵀ P_UG [$/h] (eq. (cost) of the day study), from the
-    Gramian G(h) of each step and ∫ P_UG = U⁻¹(e^{Uh} − I) u + U⁻¹(X(h) − C_z φ(h)) z.
+    Gramian G(h) of each step and ∫ P_UG = U⁻¹(Δu − C_z φ(h) z) (module docstring).
 
     Raises
     ------
@@ -332,7 +342,7 @@ def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = N
                 X, EU = _step(blk, U, h, p.mu, ny)
                 out[ny:, c + 1:k + 1] = _ug_run(out[ny:, c], EU, X @ Zg[:, c:k])
         acc = 0.0
-        if cost:  # exact ∫ C dt (module docstring): Σ zᵀ G z and ∫u = U⁻¹(Δu − C_z ∫z)
+        if cost:  # exact ∫ C dt (module docstring)
             r = np.linalg.solve(U.T, seg.prices)  # ρᵀU⁻¹
             for c, k, h in seg_runs:
                 G, Cp = blk.gram(h, blk.Qz, blk.C_z, lam_idx)
