@@ -178,3 +178,15 @@ def test_bench_day_rows_per_rule(tmp_path, monkeypatch, paper_day):
         assert "goal (issue 27) < 1 s" in ours.note and "set-up (plan)" in ours.accuracy
         err = float(re.search(r"vs piecewise ([0-9.e+-]+) kW", base.accuracy).group(1))
         assert err < 1e-3
+
+
+def test_spectrum_by_components_equals_dense_eigvals(paper_day):
+    """The loop's spectrum from its strongly connected components' diagonal blocks equals
+    numpy's eigenvalues of the whole matrix (matched by a sort on the rounded values)."""
+    from edopt.run.piecewise import spectrum
+    sp_ = plan(paper_day, ground_truth=False).segments[0]
+    M, _ = closed_loop(paper_day, sp_.segment, sp_.omega, sp_.R)
+    a, b = spectrum(M), np.linalg.eigvals(M.toarray())
+    assert len(a) == len(b) == M.shape[0]
+    key = lambda z: (round(z.real, 6), round(z.imag, 6))  # noqa: E731
+    np.testing.assert_allclose(sorted(a, key=key), sorted(b, key=key), atol=1e-8)

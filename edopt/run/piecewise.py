@@ -47,7 +47,7 @@ from .continuous import inject_loads, run_inputs
 from .loop import closed_loop, in_power_coordinates, invariant, power_coordinates, split_state
 from .trajectory import SegmentRun, Trajectory
 
-__all__ = ["simulate_piecewise", "SEPARATION_TOL"]
+__all__ = ["simulate_piecewise", "spectrum", "SEPARATION_TOL", "AMPLIFY", "DENSE_MAX"]
 
 #: Least distance between an eigenvalue of U and one of A_z, relative to ‖A‖₁ + ‖U‖₁
 #: (A: A_z without its g column), for the Sylvester route; closer, or when the solution Y
@@ -57,6 +57,23 @@ SEPARATION_TOL = 1e-9
 AMPLIFY = 1e6
 #: Largest loop solved densely for Y (:meth:`_Block.ug`); larger, by sparse LU.
 DENSE_MAX = 300
+
+
+def spectrum(A) -> np.ndarray:
+    """The eigenvalues of a square matrix (dense or sparse) as those of the diagonal blocks of
+    its strongly connected components (a reducible matrix's spectrum is theirs).  On the
+    closed loop: the flexible agents' MCs together, each subgrid's followers, each subgrid's
+    estimator, the P_M states and the UGs apart, so a 100-subgrid loop needs eigenvalue
+    problems of about m states instead of one of 2n + m."""
+    S = sp.csr_array(A)
+    dense = A.toarray() if sp.issparse(A) else np.asarray(A)
+    _, lab = csgraph.connected_components(S, directed=True, connection="strong")
+    order = np.argsort(lab, kind="stable")
+    out = []
+    for idx in np.split(order, np.flatnonzero(np.diff(lab[order])) + 1):
+        D = dense[np.ix_(idx, idx)]
+        out.append(np.linalg.eigvals(D) if len(idx) > 1 else D[0].astype(complex))
+    return np.concatenate(out)
 
 
 def _ug_dense(p: Problem, G_seg, R) -> np.ndarray:
@@ -90,18 +107,9 @@ class _Block:
         self.ugs: dict = {}
 
     def spectrum(self) -> np.ndarray:
-        """The eigenvalues of A_z: those of the diagonal blocks of its strongly connected
-        components (a reducible matrix's spectrum is theirs; here the flexible agents' MCs,
-        each subgrid's followers, each subgrid's estimator, the P_M and the constant)."""
+        """The eigenvalues of A_z (:func:`spectrum`), cached."""
         if self._spec is None:
-            k, lab = csgraph.connected_components(self.A_sp, directed=True, connection="strong")
-            order = np.argsort(lab, kind="stable")
-            cuts = np.flatnonzero(np.diff(lab[order])) + 1
-            out = []
-            for idx in np.split(order, cuts):
-                D = self.A_z[np.ix_(idx, idx)]
-                out.append(np.linalg.eigvals(D) if len(idx) > 1 else D[0].astype(complex))
-            self._spec = np.concatenate(out)
+            self._spec = spectrum(self.A_z)
         return self._spec
 
     def ug(self, U: np.ndarray):

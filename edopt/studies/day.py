@@ -44,7 +44,7 @@ from scipy.integrate import simpson
 
 from ..design import plan as planning
 from ..run.continuous import simulate
-from ..run.piecewise import simulate_piecewise
+from ..run.piecewise import simulate_piecewise, spectrum
 from ..run.loop import closed_loop, ug_allocation
 
 __all__ = ["DAY_RULES", "DayRun", "DayStudy", "day_study", "run_rule", "with_rule", "cost_rate",
@@ -168,7 +168,7 @@ def _slowest(p, sp_, cache: dict) -> float:
     key = (w.data.tobytes(), w.indices.tobytes(), sp_.omega.rho, id(p.adjacency(sp_.segment)[0]))
     if key not in cache:
         M, _ = closed_loop(p, sp_.segment, sp_.omega, sp_.R)
-        cache[key] = np.linalg.eigvals(M.toarray()[:ny, :ny]).real
+        cache[key] = spectrum(M[:ny, :ny]).real  # by strongly connected components
     U = ug_allocation(p, p.adjacency(sp_.segment)[1], sp_.R).toarray()
     ev = np.concatenate([cache[key], np.linalg.eigvals(U).real])
     ev = ev[ev < -1e-9]
