@@ -95,8 +95,16 @@ class _Block:
     """The y-block of one (Ω, targets) pair: A_z (dense and sparse), its spectrum, e^{A_z h}
     by h, the Gramians by h and the UG solutions Y by U."""
 
-    def __init__(self, A_z: np.ndarray):
+    def __init__(self, A_z: np.ndarray, n: int | None = None):
         self.A_z = A_z
+        ny = A_z.shape[0] - 1
+        # (n, 2n, ny) when A_z has the loop's zero blocks (module docstring): λ on λ only,
+        # χ on (λ, χ), no column on P_M, the constant's row zero; then e^{A_z h} has them too
+        # (with the identity on P_M) and :meth:`apply` skips them
+        self.tri = None
+        if n is not None and 2 * n <= ny and not (np.any(A_z[:n, n:ny]) or np.any(A_z[n:2 * n, 2 * n:ny])
+                                                  or np.any(A_z[:, 2 * n:ny]) or np.any(A_z[ny])):
+            self.tri = (n, 2 * n, ny)
         self.A_sp = sp.csc_array(A_z)
         self.norm = float(np.linalg.norm(A_z, 1))
         self.spec_norm = float(np.linalg.norm(A_z[:, :-1], 1))  # without g: the spectrum's scale
@@ -179,6 +187,20 @@ class _Block:
         self.grams[key] = out
         return out
 
+    def apply(self, t: float, Z: np.ndarray) -> np.ndarray:
+        """e^{A_z t} @ Z, on the nonzero blocks only when A_z has the loop's structure."""
+        E = self.expm(t)
+        if self.tri is None:
+            return E @ Z
+        n1, n2, ny = self.tri
+        out = np.empty_like(Z)
+        c = Z[ny:ny + 1]
+        out[:n1] = E[:n1, :n1] @ Z[:n1] + E[:n1, ny:ny + 1] * c
+        out[n1:n2] = E[n1:n2, :n2] @ Z[:n2] + E[n1:n2, ny:ny + 1] * c
+        out[n2:ny] = E[n2:ny, :n2] @ Z[:n2] + Z[n2:ny] + E[n2:ny, ny:ny + 1] * c
+        out[ny] = Z[ny]
+        return out
+
     def expm(self, h: float) -> np.ndarray:
         """e^{A_z h}, cached; by one squaring when e^{A_z h/2} is cached (geometric grids)."""
         key = round(h, 12)
@@ -225,18 +247,18 @@ def _step(blk: _Block, U: np.ndarray, h: float, mu: int, ny: int):
     return hit[:2]
 
 
-def _advance(expm, h: float, z: np.ndarray, run: int, cap: int = WIDTH) -> np.ndarray:
+def _advance(apply, h: float, z: np.ndarray, run: int, cap: int = WIDTH) -> np.ndarray:
     """(N, run + 1): z, e^{A h} z, …, e^{A h run} z by doubling, columns
     [w, 2w) = e^{A h w} · columns [0, w) for w = 1, 2, 4, … up to ``cap``, then blocks of
     ``cap`` columns by e^{A h cap}: one matrix–matrix product per block (BLAS 3) instead
-    of one matrix–vector product per step.  ``expm(t)`` gives e^{A t} (cached squarings:
-    :meth:`_Block.expm`)."""
+    of one matrix–vector product per step.  ``apply(t, Z)`` gives e^{A t} Z (cached
+    squarings: :meth:`_Block.apply`)."""
     Z = np.empty((len(z), run + 1))
     Z[:, 0] = z
     done, w = 0, 1
     while done < run:
         nb = min(w, run - done)
-        Z[:, done + 1:done + 1 + nb] = expm(h * w) @ Z[:, done + 1 - w:done + 1 - w + nb]
+        Z[:, done + 1:done + 1 + nb] = apply(h * w, Z[:, done + 1 - w:done + 1 - w + nb])
         done += nb
         if w < cap and done + 1 >= 2 * w:
             w *= 2
@@ -252,17 +274,18 @@ def _width(N: int) -> int:
 
 
 class _Expm:
-    """t ↦ e^{U t} of a small matrix, cached, by one squaring when e^{U t/2} is cached."""
+    """(t, Z) ↦ e^{U t} Z for a small matrix U; e^{U t} cached, by one squaring when
+    e^{U t/2} is cached."""
 
     def __init__(self, U: np.ndarray):
         self.U, self.cache = U, {}
 
-    def __call__(self, t: float) -> np.ndarray:
+    def __call__(self, t: float, Z: np.ndarray) -> np.ndarray:
         key = round(t, 12)
         if key not in self.cache:
             half = self.cache.get(round(t / 2, 12))
             self.cache[key] = half @ half if half is not None else sla.expm(self.U * t)
-        return self.cache[key]
+        return self.cache[key] @ Z
 
 
 def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = None,
@@ -314,7 +337,7 @@ def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = N
             # squarings of expm and of the Gramians grow with log ‖A_z h‖)
             sigma = max(float(np.abs(gp[:ny]).sum()) / max(float(np.linalg.norm(Mp[:ny, :ny], 1)), 1e-300), 1.0)
             A_z[:ny, ny] = gp[:ny] / sigma
-            blk = blocks[key] = _Block(A_z)
+            blk = blocks[key] = _Block(A_z, p.n)
             blk.C_z = np.zeros((p.mu, ny + 1))
             blk.C_z[:, :ny] = Mp[ny:, :ny]
             blk.sigma = sigma
@@ -333,7 +356,7 @@ def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = N
         seg_runs = [(int(c), int(k), float(steps[c])) for c, k in zip(bounds[:-1], bounds[1:])]
         width = _width(ny + 1)
         for c, k, h in seg_runs:
-            Zg[:, c:k + 1] = _advance(blk.expm, h, Zg[:, c], k - c, width)
+            Zg[:, c:k + 1] = _advance(blk.apply, h, Zg[:, c], k - c, width)
         out = np.empty((ny + p.mu, len(grid)))
         out[:ny] = Zg[:ny]
         Y = blk.ug(U)
