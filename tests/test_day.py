@@ -174,6 +174,7 @@ def test_bench_day_rows_per_rule(tmp_path, monkeypatch, paper_day):
         ["fixed", "fixed", "redesign", "redesign"]
     for base, ours in (rows[:2], rows[2:]):
         assert base.note == "baseline" and "RK45" in base.method
+        assert ours.group == base.group == "a day of 96 intervals" and ours.method.startswith("edopt")
         assert ours.ratio == pytest.approx(base.seconds / ours.seconds)
         assert "goal (issue 27) < 1 s" in ours.note and "set-up (plan)" in ours.accuracy
         err = float(re.search(r"vs piecewise ([0-9.e+-]+) kW", base.accuracy).group(1))

@@ -73,7 +73,7 @@ def bench_day(sizes, repeat, rows, log):
         p = load_problem(f)
         N = 2 * p.n + p.m + p.mu
         goal = DAY_GOALS.get(name)
-        group = "a day of 96 intervals (simulation beyond set-up)"
+        group = "a day of 96 intervals"  # the name edopt.studies.benchgoals reads
         base_t = base_rule = None
         for rule in sizes.get("day_rules", DAY_RULES):
             q = with_rule(p, rule)
