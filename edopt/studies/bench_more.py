@@ -55,6 +55,7 @@ def bench_day(sizes, repeat, rows, log):
     the same injected states, rtol = atol = 1e-8) in the same process: for every rule up to
     RK45_DAY_ALL_RULES states, else for ``fixed`` (the other rules' ratios are against it,
     said in the row).  The goal of issue 27 (DAY_GOALS) is in each row's note."""
+    import statistics
     import time
 
     from ..design.plan import plan
@@ -81,8 +82,17 @@ def bench_day(sizes, repeat, rows, log):
             pl = plan(q, ground_truth=False)
             t_plan = time.perf_counter() - t0
             times = refined_times(q, dt)
-            te, ne, tr = timed(lambda: simulate_piecewise(q, pl, dt=dt, times=times, cost=True), repeat)
-            acc = f"{name}, rule {rule}; set-up (plan) {t_plan:.3g} s, not timed"
+            cpu = []
+
+            def sim():
+                c0 = time.process_time()
+                out = simulate_piecewise(q, pl, dt=dt, times=times, cost=True)
+                cpu.append(time.process_time() - c0)
+                return out
+            te, ne, tr = timed(sim, repeat)
+            acc = (f"{name}, rule {rule}; set-up (plan) {t_plan:.3g} s, not timed; CPU "
+                   f"{statistics.median(cpu[1:] or cpu):.3g} s (of the process: the wall time "
+                   "above grows with the machine's load)")
             if rule == "fixed" or N <= RK45_DAY_ALL_RULES:
                 scale, shift = power_coordinates(q)
                 loops = [in_power_coordinates(*closed_loop(q, s.segment, s.omega, s.R), scale, shift)
