@@ -154,3 +154,40 @@ def test_generator_module_loads_without_simbench():
     gen = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(gen)
     assert gen.INTERVALS == 96 and set(gen.TIERS) == set(gen.TARIFF)
+
+
+def test_bench_day_rows_per_rule(tmp_path, monkeypatch, paper_day):
+    """``bench_day`` times each rule's simulation beyond set-up beside RK45 on the same rule's
+    piecewise system; the two agree at the interval ends and the row says the goal."""
+    import re
+
+    from edopt.model.write import write_problem
+    from edopt.studies import bench_more
+
+    (tmp_path / "profiles").mkdir()
+    write_problem(_short(paper_day, 3), tmp_path / "profiles" / "paper-day.toml")
+    monkeypatch.setattr(bench_more, "PROBLEMS_DIR", tmp_path)
+    rows = []
+    bench_more.bench_day({"day": ("paper-day",), "day_rules": ("fixed", "redesign")}, 1, rows,
+                         lambda r: None)
+    assert [re.search(r"rule (\w+)", r.method).group(1) for r in rows] == \
+        ["fixed", "fixed", "redesign", "redesign"]
+    for base, ours in (rows[:2], rows[2:]):
+        assert base.note == "baseline" and "RK45" in base.method
+        assert ours.group == base.group == "a day of 96 intervals" and ours.method.startswith("edopt")
+        assert ours.ratio == pytest.approx(base.seconds / ours.seconds)
+        assert "goal (issue 27) < 1 s" in ours.note and "set-up (plan)" in ours.accuracy
+        err = float(re.search(r"vs piecewise ([0-9.e+-]+) kW", base.accuracy).group(1))
+        assert err < 1e-3
+
+
+def test_spectrum_by_components_equals_dense_eigvals(paper_day):
+    """The loop's spectrum from its strongly connected components' diagonal blocks equals
+    numpy's eigenvalues of the whole matrix (matched by a sort on the rounded values)."""
+    from edopt.run.piecewise import spectrum
+    sp_ = plan(paper_day, ground_truth=False).segments[0]
+    M, _ = closed_loop(paper_day, sp_.segment, sp_.omega, sp_.R)
+    a, b = spectrum(M), np.linalg.eigvals(M.toarray())
+    assert len(a) == len(b) == M.shape[0]
+    key = lambda z: (round(z.real, 6), round(z.imag, 6))  # noqa: E731
+    np.testing.assert_allclose(sorted(a, key=key), sorted(b, key=key), atol=1e-8)

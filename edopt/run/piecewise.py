@@ -7,18 +7,28 @@ The loop (power coordinates, :mod:`edopt.run.loop`) is block lower triangular,
 
     ẏ = A y + g_y,  u̇ = C y + U u,    y = (λ, χ, P_M),  u = P_UG,
 
-A and g_y set by Ω and the targets, U by R (eq. (agg)), C = K2 ℋ Wᵀ on P_M.  With z = (y, 1)
-and A_z = [[A, g_y], [0, 0]], one output step h is exactly
+A and g_y set by Ω and the targets, U by R (eq. (agg)), C = K2 ℋ Wᵀ on P_M.  With
+z = (y, σ) (a constant state σ = ‖g_y‖₁/‖A‖₁, so that g_y/σ keeps ‖A_z‖ at the loop's own
+scale) and A_z = [[A, g_y/σ], [0, 0]], C_z = [C, 0]:
 
-    z(t + h) = e^{A_z h} z(t),   u(t + h) = e^{U h} u(t) + X(h) z(t),
-    X(h) = ∫₀ʰ e^{U(h−s)} C_z e^{A_z s} ds,  which solves  U X − X A_z = e^{U h} C_z − C_z e^{A_z h}
+- z on the output grid is exactly z(t + h) = e^{A_z h} z(t).  e^{A_z h} is computed once per
+  distinct (Ω, targets) block and step h (the geometric refinement after each event: one
+  squaring per step) and reused across segments; a run of equal steps is advanced by blocks
+  of columns, e^{A_z h w} times w known columns (w = 1, 2, 4, …, WIDTH), one BLAS-3 product
+  per block instead of one matrix-vector product per step.
+- u: if Y solves the Sylvester equation U Y − Y A_z = −C_z, then w = u − Y z obeys ẇ = U w,
+  so u = Y z + e^{U t} w(0) exactly.  Y is one solve per (block, U): on the complex Schur
+  form U = Q T Qᴴ (μ small) row by row from the last, Ỹ_k (T_kk I − A_z) = (−Qᴴ C_z)_k −
+  Σ_{j>k} T_kj Ỹ_j, by a sparse LU of T_kk I − A_z (dense below DENSE_MAX).  A_z's spectrum,
+  for the separation test, is that of its strongly connected components' diagonal blocks.
+  When an eigenvalue of U is within SEPARATION_TOL of one of A_z, or Y amplifies C_z by more
+  than AMPLIFY, the segment falls back to expm of the whole augmented loop,
+  u(t + h) = e^{U h} u(t) + X(h) z(t) with X(h) = ∫₀ʰ e^{U(h−s)} C_z e^{A_z s} ds read off it.
+- the cost integral (``cost``): Σ zᵀ G(h) z over the steps, G the Gramian of the (λ, σ) block
+  (:meth:`_Block.gram`), and ∫ u = U⁻¹(Δu − C_z ∫ z) with ∫ z = φ(h) z per step.
 
-(differentiate X(h) both ways).  e^{A_z h} and the Schur form A_z = Z T Zᴴ are computed once
-per distinct (Ω, targets, h) and reused across segments; each segment then solves the
-Sylvester equation column by column on T (μ small: O(μ N²)).  When U and A_z share an
-eigenvalue (within SEPARATION_TOL) the segment falls back to expm of the whole augmented
-loop.  Same Trajectory layout and grid as :func:`edopt.run.continuous.simulate` (dense
-route); DG limits are not supported here (the clipped loop switches modes).
+Same Trajectory layout and grid as :func:`edopt.run.continuous.simulate` (dense route);
+DG limits are not supported here (the clipped loop switches modes).
 """
 from __future__ import annotations
 
@@ -27,21 +37,50 @@ import time
 
 import numpy as np
 import scipy.linalg as sla
-from scipy.signal import lfilter
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.sparse import csgraph
 
 from ..errors import OptionError, SimulationError
 from ..model.problem import Problem
 from .continuous import inject_loads, run_inputs
-from .loop import closed_loop, in_power_coordinates, invariant, power_coordinates, split_state, ug_allocation
+from .loop import closed_loop, in_power_coordinates, invariant, power_coordinates, split_state
 from .trajectory import SegmentRun, Trajectory
 
-__all__ = ["simulate_piecewise", "SEPARATION_TOL"]
+__all__ = ["simulate_piecewise", "spectrum", "SEPARATION_TOL", "AMPLIFY", "DENSE_MAX"]
 
-#: Least distance between an eigenvalue of U and one of A_z, relative to ‖A_z‖ + ‖U‖,
-#: for the Sylvester route; closer, the segment uses expm of the whole loop.
-SEPARATION_TOL = 1e-6
-#: Largest condition number of U's eigenvector matrix for the diagonalised UG route.
-EIG_COND = 1e6
+#: Least distance between an eigenvalue of U and one of A_z, relative to ‖A‖₁ + ‖U‖₁
+#: (A: A_z without its g column), for the Sylvester route; closer, or when the solution Y
+#: amplifies C_z by more than AMPLIFY (relative to that scale), the segment uses expm of
+#: the whole augmented loop.
+SEPARATION_TOL = 1e-9
+AMPLIFY = 1e6
+#: Largest loop solved densely for Y (:meth:`_Block.ug`); larger, by sparse LU.
+DENSE_MAX = 300
+
+
+def spectrum(A) -> np.ndarray:
+    """The eigenvalues of a square matrix (dense or sparse) as those of the diagonal blocks of
+    its strongly connected components (a reducible matrix's spectrum is theirs).  On the
+    closed loop: the flexible agents' MCs together, each subgrid's followers, each subgrid's
+    estimator, the P_M states and the UGs apart, so a 100-subgrid loop needs eigenvalue
+    problems of about m states instead of one of 2n + m."""
+    S = sp.csr_array(A)
+    dense = A.toarray() if sp.issparse(A) else np.asarray(A)
+    _, lab = csgraph.connected_components(S, directed=True, connection="strong")
+    order = np.argsort(lab, kind="stable")
+    out = []
+    for idx in np.split(order, np.flatnonzero(np.diff(lab[order])) + 1):
+        D = dense[np.ix_(idx, idx)]
+        out.append(np.linalg.eigvals(D) if len(idx) > 1 else D[0].astype(complex))
+    return np.concatenate(out)
+
+
+def _ug_dense(p: Problem, G_seg, R) -> np.ndarray:
+    """:func:`~edopt.run.loop.ug_allocation` (eq. (agg)) as a dense μ×μ array, built densely
+    (μ is small; the sparse constructions cost more than the day's propagation)."""
+    GR = G_seg.toarray() * (R.weights.toarray() if sp.issparse(R.weights) else np.asarray(R.weights))
+    return p.K2 * (GR / R.rho - np.eye(p.mu) - np.diag(p.ug_pinned.astype(float)))
 
 
 def _grid(t0: float, t1: float, dt: float, extra) -> np.ndarray:
@@ -53,20 +92,65 @@ def _grid(t0: float, t1: float, dt: float, extra) -> np.ndarray:
 
 
 class _Block:
-    """The y-block of one (Ω, targets) pair: A_z, its complex Schur form, e^{A_z h} by h."""
+    """The y-block of one (Ω, targets) pair: A_z (dense and sparse), its spectrum, e^{A_z h}
+    by h, the Gramians by h and the UG solutions Y by U."""
 
-    def __init__(self, A_z: np.ndarray):
+    def __init__(self, A_z: np.ndarray, n: int | None = None):
         self.A_z = A_z
-        self.T, self.Z = sla.schur(A_z.astype(complex), output="complex")
-        self.diag = np.diag(self.T)
+        ny = A_z.shape[0] - 1
+        # (n, 2n, ny) when A_z has the loop's zero blocks (module docstring): λ on λ only,
+        # χ on (λ, χ), no column on P_M, the constant's row zero; then e^{A_z h} has them too
+        # (with the identity on P_M) and :meth:`apply` skips them
+        self.tri = None
+        if n is not None and 2 * n <= ny and not (np.any(A_z[:n, n:ny]) or np.any(A_z[n:2 * n, 2 * n:ny])
+                                                  or np.any(A_z[:, 2 * n:ny]) or np.any(A_z[ny])):
+            self.tri = (n, 2 * n, ny)
+        self.A_sp = sp.csc_array(A_z)
         self.norm = float(np.linalg.norm(A_z, 1))
+        self.spec_norm = float(np.linalg.norm(A_z[:, :-1], 1))  # without g: the spectrum's scale
+        self._spec = None
         self.exp: dict[float, np.ndarray] = {}
         self.steps: dict = {}
-        self.powers: dict = {}
         self.grams: dict = {}
+        self.ugs: dict = {}
+
+    def spectrum(self) -> np.ndarray:
+        """The eigenvalues of A_z (:func:`spectrum`), cached."""
+        if self._spec is None:
+            self._spec = spectrum(self.A_z)
+        return self._spec
+
+    def ug(self, U: np.ndarray):
+        """Y (μ, N+1) with U Y − Y A_z = −C_z, so that u − Y z obeys the free UG loop
+        (ẇ = U w, module docstring): by the complex Schur form U = Q T Qᴴ, one sparse LU of
+        T_kk I − A_z per row from the last; None when the spectra are not separated."""
+        key = U.tobytes()
+        if key in self.ugs:
+            return self.ugs[key]
+        T, Q = sla.schur(U.astype(complex), output="complex")
+        ev = np.diag(T)
+        sep = float(np.min(np.abs(ev[:, None] - self.spectrum()[None, :])))
+        scale = self.spec_norm + float(np.linalg.norm(U, 1))
+        Y = None
+        if sep > SEPARATION_TOL * scale:
+            F = -(Q.conj().T @ self.C_z)
+            Yt = np.zeros(F.shape, complex)
+            for k in range(len(ev) - 1, -1, -1):
+                rhs = F[k] - T[k, k + 1:] @ Yt[k + 1:]
+                if len(rhs) <= DENSE_MAX:
+                    Yt[k] = np.linalg.solve((ev[k] * np.eye(len(rhs)) - self.A_z).T, rhs)
+                else:
+                    eye = sp.identity(len(rhs), format="csc")
+                    Yt[k] = spla.splu((ev[k] * eye - self.A_sp).tocsc()).solve(rhs, trans="T")
+            Y = (Q @ Yt).real
+            # u = Y z + w cancels digits when Y is large (near resonance): at most AMPLIFY
+            if np.abs(Y).sum(axis=1).max() * scale > AMPLIFY * max(np.abs(self.C_z).sum(axis=1).max(), 1e-300):
+                Y = None
+        self.ugs[key] = Y
+        return Y
 
     def gram(self, h: float, Q: np.ndarray, C_z: np.ndarray, idx: np.ndarray):
-        """(G(h), C_z φ(h)): G = ∫₀ʰ e^{Bᵀs} Q e^{B s} ds on the autonomous (λ, 1) block B of
+        """(G(h), C_z φ(h)): G = ∫₀ʰ e^{Bᵀs} Q e^{B s} ds on the autonomous (λ, σ) block B of
         A_z (rows/columns ``idx``; the cost reads only λ) and φ = ∫₀ʰ e^{A_z s} ds, by a
         Taylor series at h/2^k (h/2^k ‖A_z‖₁ <= 1/16) and k doublings,
         G(2h) = G(h) + E(h)ᵀ G(h) E(h), C_zφ(2h) = C_zφ(h) (I + E(h))."""
@@ -103,6 +187,20 @@ class _Block:
         self.grams[key] = out
         return out
 
+    def apply(self, t: float, Z: np.ndarray) -> np.ndarray:
+        """e^{A_z t} @ Z, on the nonzero blocks only when A_z has the loop's structure."""
+        E = self.expm(t)
+        if self.tri is None:
+            return E @ Z
+        n1, n2, ny = self.tri
+        out = np.empty_like(Z)
+        c = Z[ny:ny + 1]
+        out[:n1] = E[:n1, :n1] @ Z[:n1] + E[:n1, ny:ny + 1] * c
+        out[n1:n2] = E[n1:n2, :n2] @ Z[:n2] + E[n1:n2, ny:ny + 1] * c
+        out[n2:ny] = E[n2:ny, :n2] @ Z[:n2] + Z[n2:ny] + E[n2:ny, ny:ny + 1] * c
+        out[ny] = Z[ny]
+        return out
+
     def expm(self, h: float) -> np.ndarray:
         """e^{A_z h}, cached; by one squaring when e^{A_z h/2} is cached (geometric grids)."""
         key = round(h, 12)
@@ -112,51 +210,8 @@ class _Block:
         return self.exp[key]
 
 
-def _eig_U(U: np.ndarray):
-    """(eigenvalues, V, V⁻¹) of U when it is diagonalisable with cond(V) <= EIG_COND, else None."""
-    lam, V = np.linalg.eig(U)
-    if np.linalg.cond(V) > EIG_COND:
-        return None
-    return lam, V, np.linalg.inv(V)
-
-
-def _coupling(blk: _Block, U: np.ndarray, C_z: np.ndarray, EU: np.ndarray, EA: np.ndarray, eig):
-    """X(h) of the module docstring by Bartels–Stewart on the cached Schur form A_z = Z T Zᴴ
-    (with U = V Λ V⁻¹: one triangular solve per UG, X̃_l (λ_l I − T) = Q̃_l), or None when
-    the spectra of U and A_z are not separated."""
-    ev = np.linalg.eigvals(U) if eig is None else eig[0]
-    sep = np.min(np.abs(ev[:, None] - blk.diag[None, :]))
-    if sep <= SEPARATION_TOL * (blk.norm + float(np.linalg.norm(U, 1))):
-        return None
-    Q = (EU @ C_z - C_z @ EA) @ blk.Z
-    T = blk.T
-    mu, N = Q.shape
-    if eig is not None:
-        lam, V, Vi = eig
-        Qt = Vi @ Q
-        Y = np.empty((mu, N), complex)
-        for k in range(mu):
-            Y[k] = sla.solve_triangular(lam[k] * np.eye(N) - T, Qt[k], trans="T")
-        return (V @ Y @ blk.Z.conj().T).real
-    Y = np.zeros((mu, N), complex)
-    eye = np.eye(mu)
-    for j in range(N):
-        rhs = Q[:, j] + Y[:, :j] @ T[:j, j]
-        Y[:, j] = np.linalg.solve(U - T[j, j] * eye, rhs)
-    return (Y @ blk.Z.conj().T).real
-
-
-def _ug_run(u0: np.ndarray, EU: np.ndarray, Wz: np.ndarray, eig, h: float) -> np.ndarray:
-    """u_{i+1} = e^{Uh} u_i + Wz[:, i] for every column of Wz: (μ, k) states u_1..u_k
-    (diagonalised: one first-order recursion per eigenvalue, scipy.signal.lfilter)."""
-    if eig is not None:
-        lam, V, Vi = eig
-        a = np.exp(lam * h)
-        ut, wt = Vi @ u0, Vi @ Wz
-        out = np.empty(wt.shape, complex)
-        for k in range(len(a)):
-            out[k], _ = lfilter([1.0], [1.0, -a[k]], wt[k], zi=[a[k] * ut[k]])
-        return (V @ out).real
+def _ug_run(u0: np.ndarray, EU: np.ndarray, Wz: np.ndarray) -> np.ndarray:
+    """u_{i+1} = e^{Uh} u_i + Wz[:, i] for every column of Wz: (μ, k) states u_1..u_k."""
     out = np.empty(Wz.shape)
     u = u0
     for i in range(Wz.shape[1]):
@@ -165,45 +220,72 @@ def _ug_run(u0: np.ndarray, EU: np.ndarray, Wz: np.ndarray, eig, h: float) -> np
     return out
 
 
-#: Powers of e^{A_z h} stacked per run of equal steps (memory: STACK · N² doubles).
+#: Memory for the powers e^{A_z h 2^j} of one step h that :func:`_advance` keeps.
 STACK_BYTES = 64 * 2**20
+#: Widest block of output columns advanced by one matrix product.
+WIDTH = 32
 
 
 def _step(blk: _Block, U: np.ndarray, h: float, mu: int, ny: int):
-    """(e^{A_z h}, X(h), e^{U h}, stacked powers e^{A_z h j}, j = 1..s) for one step h,
-    cached on ``blk`` by (h, U)."""
+    """(X(h), e^{U h}) of one step h from expm of the whole augmented loop (the fallback when
+    U and A_z share an eigenvalue: :meth:`_Block.ug` is None), cached on ``blk`` by (h, U)."""
     key = (round(h, 12), U.tobytes())
+    if any(k[1] != key[1] for k in blk.steps):  # a new U (a rule that redesigns R): drop the old
+        blk.steps.clear()
     hit = blk.steps.get(key)
-    if hit is not None:
-        return hit
-    EA = blk.expm(h)
-    eig = _eig_U(U)
-    EU = sla.expm(U * h) if eig is None else (eig[1] @ np.diag(np.exp(eig[0] * h)) @ eig[2]).real
-    X = _coupling(blk, U, blk.C_z, EU, EA, eig)
-    if X is None:  # spectra too close: the whole augmented loop
-        full = np.zeros((ny + 1 + mu,) * 2)
-        full[:ny + 1, :ny + 1] = blk.A_z
-        full[ny + 1:, :ny + 1] = blk.C_z
-        full[ny + 1:, ny + 1:] = U
-        F = sla.expm(full * h)
-        EA, X, EU = F[:ny + 1, :ny + 1], F[ny + 1:, :ny + 1], F[ny + 1:, ny + 1:]
-        eig = None
-    out = (EA, X, EU, eig)
-    blk.steps[key] = out
-    return out
+    if hit is None:
+        half = blk.steps.get((round(h / 2, 12), key[1]))
+        if half is not None:  # geometric grids: one squaring
+            F = half[2] @ half[2]
+        else:
+            full = np.zeros((ny + 1 + mu,) * 2)
+            full[:ny + 1, :ny + 1] = blk.A_z
+            full[ny + 1:, :ny + 1] = blk.C_z
+            full[ny + 1:, ny + 1:] = U
+            F = sla.expm(full * h)
+        hit = blk.steps[key] = (F[ny + 1:, :ny + 1], F[ny + 1:, ny + 1:], F)
+    return hit[:2]
 
 
-def _powers(blk: _Block, EA: np.ndarray, h: float, run: int) -> np.ndarray:
-    """e^{A_z h j}, j = 1..s, stacked (s <= run and within STACK_BYTES), cached on ``blk``."""
-    s = int(max(1, min(32, run, STACK_BYTES // (8 * EA.shape[0] ** 2))))
-    pk = round(h, 12)
-    have = blk.powers.get(pk)
-    if have is None or len(have) < s:
-        P = [EA]
-        for _ in range(s - 1):
-            P.append(EA @ P[-1])
-        blk.powers[pk] = have = np.stack(P)
-    return have
+def _advance(apply, h: float, z: np.ndarray, run: int, cap: int = WIDTH) -> np.ndarray:
+    """(N, run + 1): z, e^{A h} z, …, e^{A h run} z by doubling, columns
+    [w, 2w) = e^{A h w} · columns [0, w) for w = 1, 2, 4, … up to ``cap``, then blocks of
+    ``cap`` columns by e^{A h cap}: one matrix–matrix product per block (BLAS 3) instead
+    of one matrix–vector product per step.  ``apply(t, Z)`` gives e^{A t} Z (cached
+    squarings: :meth:`_Block.apply`)."""
+    Z = np.empty((len(z), run + 1))
+    Z[:, 0] = z
+    done, w = 0, 1
+    while done < run:
+        nb = min(w, run - done)
+        Z[:, done + 1:done + 1 + nb] = apply(h * w, Z[:, done + 1 - w:done + 1 - w + nb])
+        done += nb
+        if w < cap and done + 1 >= 2 * w:
+            w *= 2
+    return Z
+
+
+def _width(N: int) -> int:
+    """The widest block of :func:`_advance` whose powers fit in STACK_BYTES."""
+    cap = 1
+    while cap < WIDTH and (int(np.log2(cap)) + 2) * 8 * N * N <= STACK_BYTES:
+        cap *= 2
+    return cap
+
+
+class _Expm:
+    """(t, Z) ↦ e^{U t} Z for a small matrix U; e^{U t} cached, by one squaring when
+    e^{U t/2} is cached."""
+
+    def __init__(self, U: np.ndarray):
+        self.U, self.cache = U, {}
+
+    def __call__(self, t: float, Z: np.ndarray) -> np.ndarray:
+        key = round(t, 12)
+        if key not in self.cache:
+            half = self.cache.get(round(t / 2, 12))
+            self.cache[key] = half @ half if half is not None else sla.expm(self.U * t)
+        return self.cache[key] @ Z
 
 
 def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = None,
@@ -215,7 +297,7 @@ def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = N
     ``"piecewise"``).  With ``cost``, ``execution["cost_integral_usd"]`` holds each segment's
     exact ∫ C(t) dt / 3600 [$] of the dispatch's cost rate
     C = Σ_i (α_i P_i² + β_i P_i) + ρᵀ P_UG [$/h] (eq. (cost) of the day study), from the
-    Gramian G(h) of each step and ∫ P_UG = U⁻¹(e^{Uh} − I) u + U⁻¹(X(h) − C_z φ(h)) z.
+    Gramian G(h) of each step and ∫ P_UG = U⁻¹(Δu − C_z φ(h) z) (module docstring).
 
     Raises
     ------
@@ -237,9 +319,6 @@ def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = N
     blocks: dict = {}
     integrals: list[float] = []
     lam_idx = np.append(np.arange(p.n), ny)  # (λ, 1): the block the cost reads
-    Qz = np.zeros((p.n + 1, p.n + 1))  # C = P̂ᵀ diag(α) P̂ + βᵀP̂ (+ ρᵀ P_UG): P̂ = y[:n]
-    Qz[:p.n, :p.n] = np.diag(p.alpha)
-    Qz[:p.n, p.n] = Qz[p.n, :p.n] = p.beta / 2
     for sp_ in plan.segments:
         seg = sp_.segment
         x = inject_loads(p, x, seg)
@@ -254,44 +333,53 @@ def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = N
             Mp = Mp.toarray()
             A_z = np.zeros((ny + 1, ny + 1))
             A_z[:ny, :ny] = Mp[:ny, :ny]
-            A_z[:ny, ny] = gp[:ny]
-            blk = blocks[key] = _Block(A_z)
+            # the constant state is σ, not 1: g/σ keeps ‖A_z‖ at the loop's own scale (the
+            # squarings of expm and of the Gramians grow with log ‖A_z h‖)
+            sigma = max(float(np.abs(gp[:ny]).sum()) / max(float(np.linalg.norm(Mp[:ny, :ny], 1)), 1e-300), 1.0)
+            A_z[:ny, ny] = gp[:ny] / sigma
+            blk = blocks[key] = _Block(A_z, p.n)
             blk.C_z = np.zeros((p.mu, ny + 1))
             blk.C_z[:, :ny] = Mp[ny:, :ny]
-        U = ug_allocation(p, G_seg, sp_.R).toarray()
+            blk.sigma = sigma
+            # C = P̂ᵀ diag(α) P̂ + βᵀP̂ (+ ρᵀ P_UG) on (P̂, σ), P̂ = y[:n]
+            blk.Qz = np.zeros((p.n + 1, p.n + 1))
+            blk.Qz[:p.n, :p.n] = np.diag(p.alpha)
+            blk.Qz[:p.n, p.n] = blk.Qz[p.n, :p.n] = p.beta / (2 * sigma)
+        U = _ug_dense(p, G_seg, sp_.R)
         grid = _grid(seg.t_start, seg.t_end, dt, times)
-        z = np.append(scale[:ny] * (x[:ny] - shift[:ny]), 1.0)
-        u = x[ny:].copy()
-        out = np.empty((ny + p.mu, len(grid)))
-        out[:ny, 0], out[ny:, 0] = z[:ny], u
         steps = np.diff(grid)
-        c = 0
+        Zg = np.empty((ny + 1, len(grid)))  # z on the grid
+        Zg[:, 0] = np.append(scale[:ny] * (x[:ny] - shift[:ny]), blk.sigma)
+        # runs of equal steps (c, k, h), each advanced by blocks of columns (_advance)
+        cuts = np.flatnonzero(np.abs(np.diff(steps)) > 1e-12 * np.maximum(steps[1:], 1.0)) + 1
+        bounds = np.concatenate([[0], cuts, [len(steps)]]).astype(int)
+        seg_runs = [(int(c), int(k), float(steps[c])) for c, k in zip(bounds[:-1], bounds[1:])]
+        width = _width(ny + 1)
+        for c, k, h in seg_runs:
+            Zg[:, c:k + 1] = _advance(blk.apply, h, Zg[:, c], k - c, width)
+        out = np.empty((ny + p.mu, len(grid)))
+        out[:ny] = Zg[:ny]
+        Y = blk.ug(U)
+        if Y is not None:  # u = Y z + w, ẇ = U w (module docstring)
+            Wg = np.empty((p.mu, len(grid)))
+            Wg[:, 0] = x[ny:] - Y @ Zg[:, 0]
+            eu = _Expm(U)
+            for c, k, h in seg_runs:
+                Wg[:, c:k + 1] = _advance(eu, h, Wg[:, c], k - c)
+            out[ny:] = Y @ Zg + Wg
+        else:
+            out[ny:, 0] = x[ny:]
+            for c, k, h in seg_runs:
+                X, EU = _step(blk, U, h, p.mu, ny)
+                out[ny:, c + 1:k + 1] = _ug_run(out[ny:, c], EU, X @ Zg[:, c:k])
         acc = 0.0
-        while c < len(steps):  # runs of equal steps: the stacked powers of e^{A_z h} at once
-            h = float(steps[c])
-            k = c + 1
-            while k < len(steps) and abs(steps[k] - h) <= 1e-12 * max(h, 1.0):
-                k += 1
-            EA, X, EU, eig = _step(blk, U, h, p.mu, ny)
-            powers = _powers(blk, EA, h, k - c)
-            Z = np.empty((ny + 1, k - c + 1))
-            Z[:, 0] = z
-            for b in range(0, k - c, len(powers)):
-                nb = min(len(powers), k - c - b)
-                Z[:, b + 1:b + 1 + nb] = (powers[:nb] @ Z[:, b]).T
-            out[ny:, c + 1:k + 1] = _ug_run(u, EU, X @ Z[:, :-1], eig, h)
-            if cost:  # exact ∫ C dt over these steps (module docstring)
-                G, Cp = blk.gram(h, Qz, blk.C_z, lam_idx)
-                Zs = Z[:, :-1]
-                Zl = Zs[lam_idx]
-                Us = np.concatenate([u[:, None], out[ny:, c + 1:k]], axis=1)
-                r = np.linalg.solve(U.T, seg.prices)  # ρᵀU⁻¹
-                acc += float(np.sum(Zl * (G @ Zl)) + r @ ((EU - np.eye(p.mu)) @ Us).sum(axis=1)
-                             + r @ ((X - Cp) @ Zs).sum(axis=1))
-            u = out[ny:, k]
-            out[:ny, c + 1:k + 1] = Z[:ny, 1:]
-            z = Z[:, -1]
-            c = k
+        if cost:  # exact ∫ C dt (module docstring)
+            r = np.linalg.solve(U.T, seg.prices)  # ρᵀU⁻¹
+            for c, k, h in seg_runs:
+                G, Cp = blk.gram(h, blk.Qz, blk.C_z, lam_idx)
+                Zl = Zg[lam_idx, c:k]
+                acc += float(np.sum(Zl * (G @ Zl)) + r @ (out[ny:, k] - out[ny:, c]
+                                                           - Cp @ Zg[:, c:k].sum(axis=1)))
         Xs = out / scale[:, None] + shift[:, None]
         lam, chi, PM, _ = split_state(p, Xs)
         inv = invariant(p, lam, chi, PM, seg.loads[:, None])

@@ -44,10 +44,10 @@ from scipy.integrate import simpson
 
 from ..design import plan as planning
 from ..run.continuous import simulate
-from ..run.piecewise import simulate_piecewise
+from ..run.piecewise import simulate_piecewise, spectrum
 from ..run.loop import closed_loop, ug_allocation
 
-__all__ = ["DAY_RULES", "DayRun", "DayStudy", "day_study", "run_rule", "cost_rate",
+__all__ = ["DAY_RULES", "DayRun", "DayStudy", "day_study", "run_rule", "with_rule", "cost_rate",
            "interval_columns", "refined_times", "SETTLE_TOL", "REFINE"]
 
 #: The weight rules compared at the intervals (edopt.design.events.RULES).
@@ -128,7 +128,7 @@ class DayStudy:
                 "rules": [r.to_dict() for r in self.runs]}
 
 
-def _with_rule(p, rule: str):
+def with_rule(p, rule: str):
     """The problem with every event's weight rule set to ``rule``."""
     evs = tuple(dataclasses.replace(ev, weights=rule) for ev in p.events)
     return dataclasses.replace(p, events=evs)
@@ -168,7 +168,7 @@ def _slowest(p, sp_, cache: dict) -> float:
     key = (w.data.tobytes(), w.indices.tobytes(), sp_.omega.rho, id(p.adjacency(sp_.segment)[0]))
     if key not in cache:
         M, _ = closed_loop(p, sp_.segment, sp_.omega, sp_.R)
-        cache[key] = np.linalg.eigvals(M.toarray()[:ny, :ny]).real
+        cache[key] = spectrum(M[:ny, :ny]).real  # by strongly connected components
     U = ug_allocation(p, p.adjacency(sp_.segment)[1], sp_.R).toarray()
     ev = np.concatenate([cache[key], np.linalg.eigvals(U).real])
     ev = ev[ev < -1e-9]
@@ -187,7 +187,7 @@ def run_rule(p, rule: str, *, dt: float):
     """Plan and simulate ``p`` with every event's rule set to ``rule``: (plan, trajectory,
     plan time, simulation time).  The exact continuous model: the piecewise route
     (:func:`edopt.run.piecewise.simulate_piecewise`) without DG limits, else ``simulate``."""
-    q = _with_rule(p, rule)
+    q = with_rule(p, rule)
     t0 = time.perf_counter()
     pl = planning.plan(q, ground_truth=q.has_dg_limits)
     t1 = time.perf_counter()
