@@ -65,3 +65,15 @@ def test_goals_are_judged_on_the_rows_of_one_run():
     assert len(got) == 4  # every other goal lacks a row (a NaN time is not a measurement)
     text = "\n".join(goals_markdown(rows))
     assert text.count("| not run |") == len(GOALS) - 4 and "| 55 mat-vecs | met |" in text
+
+
+def test_a_per_rule_goal_is_judged_on_its_slowest_rule():
+    from edopt.studies.benchgoals import judge
+
+    day = "a day of 96 intervals"
+    rows = [Row(day, 75, f"edopt piecewise exact, rule {r} (dt 5 s, cost)", t, 5, "paper-day; x")
+            for r, t in (("fixed", 0.4), ("redesign", 1.2), ("local", 0.3))]
+    v = next(x for x in judge(rows) if "paper's day" in x.goal.what)
+    assert (v.state, v.value) == ("not met", 1.2)
+    v = next(x for x in judge(rows[:1] + rows[2:]) if "paper's day" in x.goal.what)
+    assert (v.state, v.value) == ("met", 0.4)

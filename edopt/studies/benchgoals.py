@@ -81,20 +81,22 @@ GOALS: tuple[Goal, ...] = (
          ("weights: network-aware objectives", 1000, "edopt robust-step"), math.inf),
     Goal(29, "`robust-step` design time given at m = 10^4", "time",
          ("weights: network-aware objectives", 10_000, "edopt robust-step"), math.inf),
-    Goal(27, "the paper's day (96 intervals), simulated exactly, < 1 s beyond set-up", "time",
-         (_DAY, "paper-day", "edopt"), 1.0),
-    Goal(27, "the 100-subgrid day, simulated exactly, < 30 s beyond set-up", "time",
-         (_DAY, "synth100-day", "edopt"), 30.0),
+    Goal(27, "the paper's day (96 intervals), simulated exactly, < 1 s beyond set-up (slowest rule)",
+         "time", (_DAY, "paper-day", "edopt", "slowest"), 1.0),
+    Goal(27, "the 100-subgrid day, simulated exactly, < 30 s beyond set-up (slowest rule)", "time",
+         (_DAY, "synth100-day", "edopt", "slowest"), 30.0),
 )
 
 
 def _find(rows, key):
-    """The row matching (group, size, method prefix[, k-th match]); size may name a
-    problem, matched in the row's accuracy text."""
+    """The row matching (group, size, method prefix[, k-th match | "slowest"]); size may
+    name a problem, matched in the row's accuracy text."""
     group, size, prefix, *k = key
     hits = [r for r in rows if r.group == group and r.method.startswith(prefix)
             and (r.size == size if isinstance(size, int) else str(size) in r.accuracy)
             and math.isfinite(r.seconds) and r.runs > 0]
+    if k and k[0] == "slowest":  # every matching row must meet the goal: judge the slowest
+        return max(hits, key=lambda r: r.seconds, default=None)
     i = k[0] if k else 0
     return hits[i] if len(hits) > i else None
 
