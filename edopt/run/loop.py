@@ -169,5 +169,25 @@ def step_membership(p: Problem, prev: Segment, seg: Segment, handover, x) -> np.
 def invariant(problem: Problem, lam, chi, P_M, loads) -> np.ndarray:
     """Theorem TH21's invariant 𝒬ᵀ(χ − ΔP) + P_M with ΔP = d − P (per subgrid) [kW],
     P the actual (clipped) outputs.  Works on (n,) or (n, T) columns (loads (n,) or (n, 1)
-    broadcast)."""
-    return problem.Q.T @ (chi - (loads - problem.output(lam))) + P_M
+    broadcast).
+
+    Without DG limits P = (λ − β)/(2α) is affine, so 𝒬ᵀP = Sλ − 𝒬ᵀ(β/(2α)) with
+    S = 𝒬ᵀ diag(1/(2α)): three sparse products and no (n, T) temporaries (at 10^4 × 4 DGs
+    and 241 columns the clipped form's temporaries were a third of ``simulate``).
+    """
+    p = problem
+    if not p.has_dg_limits:
+        S, c = _affine_output_sum(p)
+        QT = p.Q.T
+        loads = np.asarray(loads, float)
+        lam = np.asarray(lam, float)
+        base = (QT @ loads).reshape((-1,) + (1,) * (lam.ndim - 1)) + c.reshape((-1,) + (1,) * (lam.ndim - 1))
+        return QT @ np.asarray(chi, float) + S @ lam - base + P_M
+    return p.Q.T @ (chi - (loads - p.output(lam))) + P_M
+
+
+def _affine_output_sum(p: Problem):
+    """(S, c) with 𝒬ᵀP = Sλ − c for unclipped outputs P = (λ − β)/(2α)."""
+    inv = 1.0 / (2.0 * p.alpha)
+    S = sp.csr_array((inv, (p.dg_subgrid, np.arange(p.n))), shape=(p.m, p.n))
+    return S, p.subgrid_sum(p.beta * inv)
