@@ -55,7 +55,7 @@ def test_complexity_numbers_are_the_committed_benchmark_rows():
     assert b["exponent"] == pytest.approx(math.log2(b["pinv_1000"] / b["pinv_500"]))
     assert b["cert_1e6"] == _row("weights: min-norm design + certificate", 1000000, "edopt")[0]
     assert f"|E| = {b['edges_1e6']}" in _row("weights: ρ(𝒜) (power iteration, CW bracket)",
-                                               1000000, "edopt")[1]
+                                               1000000, "one sparse mat-vec")[1]
     assert b["krylov_90003"] == _row("simulation over the horizon", 90003,
                                      "edopt exact propagation (krylov)")[0]
 

@@ -325,7 +325,7 @@ def complexity_numbers(path=None) -> dict[str, float]:
         out[f"closed_{n}"] = row(w, n, "edopt closed form (sparse)")[0]
     out["exponent"] = math.log2(out["pinv_1000"] / out["pinv_500"])
     out["cert_1e6"] = row("weights: min-norm design + certificate", 1000000, "edopt")[0]
-    notes = row("weights: ρ(𝒜) (power iteration, CW bracket)", 1000000, "edopt")[1]
+    notes = row("weights: ρ(𝒜) (power iteration, CW bracket)", 1000000, "one sparse mat-vec")[1]
     out["edges_1e6"] = int(re.search(r"\|E\| = ([0-9]+)", notes).group(1))
     out["krylov_90003"] = row("simulation over the horizon", 90003,
                               "edopt exact propagation (krylov)")[0]
