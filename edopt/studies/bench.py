@@ -389,8 +389,8 @@ def run_bench(*, quick: bool = False, repeat: int = 5, sizes: dict | None = None
                 f"({r.runs}) {ratio}  {r.accuracy}")
     for fn in (_bench_weights, _bench_objectives, _bench_fastest, _bench_centralized, _bench_simulate):
         fn(sz, repeat, rows, show)
-    for fn in (bench_saturated, bench_robust, bench_day):
-        fn(sz | {"full": not quick}, repeat, rows, show)
+    for fn in (bench_saturated, bench_robust, bench_day):  # full: the default full sizes only
+        fn(sz | {"full": not quick and sizes is None}, repeat, rows, show)
     return rows
 
 

@@ -22,7 +22,7 @@ def bench_robust(sizes, repeat, rows, log):
     from ..design.robust import ROBUST_MAX
     from ..design.weights import design_graph
 
-    for m in sizes.get("robust", [20]):
+    for m in sizes.get("robust", []):
         A = bench_graph(m)
         v = np.random.default_rng(m).uniform(0.1, 1.0, m)
         pinned = np.zeros(m, bool)
@@ -135,7 +135,7 @@ def bench_saturated(sizes, repeat, rows, log):
     """Simulation with DG limits (issue 12): edopt's exact clipped-loop propagation
     (:func:`edopt.run.clipped.propagate_clipped`) beside ``solve_ivp`` RK45 on the same
     clipped loop (rtol = atol = 1e-6, the ratio's baseline of issue 30), same output grid
-    (horizon/240), same run.  Paper Case 1 with its limits
+    (horizon/240), same run.  Paper Case 1 (unless sizes["paper"] is false, as in --quick) with its limits
     (p_min = 0, p_max = 120 kW) and with p_max = 60 kW; in full mode also m subgrids × 4 DGs
     of ``random_problem`` with p_max = 30 kW (about 40 % of the DGs at p_max at the optimum,
     every DG at p_min at the start).  Accuracy: RK45's max error against the exact route;
@@ -154,7 +154,8 @@ def bench_saturated(sizes, repeat, rows, log):
     cases = [("paper case 1 with limits (p_min 0, p_max 120 kW)",
               root / "limits" / "case1-limited.toml"),
              ("case 1, p_max 60 kW", root / "limits" / "case1-pmax60.toml")]
-    cases = [(label, load_problem(f)) for label, f in cases if f.exists()]
+    cases = [(label, load_problem(f)) for label, f in cases
+             if f.exists() and sizes.get("paper", True)]  # the paper's cases: not in --quick
     big = sizes.get("saturated", [1000, 10_000] if sizes.get("full", False) else [])
     for m in big:
         q = random_problem(m, seed=3, n_pinned=max(1, m // 10), limits=True)
