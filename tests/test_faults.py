@@ -508,7 +508,8 @@ def test_tasks_lost_beyond_the_rebuilds_are_retryable_and_resume_reruns_them(tmp
     first = {r["key"]: r["row"] for r in _rows(out)}
     lost = sorted(k for k, r in first.items() if r.get("retryable"))
     assert lost and all(first[k]["error"].startswith("worker failed (retryable") for k in lost)
-    assert sum(d["error"] for d in s["problems"].values()) >= len(lost)
+    # the summary counts the scenarios' rows; a lost base row ("b0") is in base.csv only
+    assert sum(d["error"] for d in s["problems"].values()) >= len([k for k in lost if k[0] != "b"])
     # --resume runs exactly the retryable rows (and nothing that has a result)
     seen = []
     real = ex.EXECUTORS["serial"].run
