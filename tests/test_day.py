@@ -119,6 +119,20 @@ def test_piecewise_route_equals_dense(paper_day):
         np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=0, atol=1e-7)
 
 
+
+@pytest.mark.parametrize("name", ["case1-sg8-naive", "case1-sg9-naive"])
+def test_piecewise_route_runs_the_naive_hand_over(name):
+    """A join with the ``naive`` hand-over (χ_j = 0 and P_M,j = 0 locally at the join) is
+    the plan's state change: the piecewise route applies it as the dense route does (it
+    once dropped it: P_M off by 400 kW after SG9's join, 247 kW after SG8's rejoin)."""
+    p = load_problem(ROOT / "problems" / "plug" / f"{name}.toml")
+    pl = plan(p, ground_truth=False)
+    a = simulate_piecewise(p, pl, dt=20.0)
+    b = simulate(p, pl, dt=20.0, method="dense")
+    np.testing.assert_array_equal(a.time, b.time)
+    for f in ("lam", "chi", "P_M", "P_UG"):
+        np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=0, atol=1e-7)
+
 def test_local_and_warm_reach_the_new_targets(paper_day):
     """After a tariff change ``fixed`` misses the new MC targets; ``redesign``, ``local`` and
     ``warm`` all satisfy eq. (sle) on them (``local`` gives the min-norm redesign's rows)."""

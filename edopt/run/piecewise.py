@@ -321,7 +321,7 @@ def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = N
     lam_idx = np.append(np.arange(p.n), ny)  # (λ, 1): the block the cost reads
     for sp_ in plan.segments:
         seg = sp_.segment
-        x = inject_loads(p, x, seg)
+        x = inject_loads(p, x, seg, sp_.handover)  # load step; join: hand-over
         w = sp_.omega.weights
         key = (w.data.tobytes(), w.indices.tobytes(), w.indptr.tobytes(), sp_.omega.rho, seg.target_prices.tobytes(),
                id(p.adjacency(seg)[0]), seg.W.tobytes())
