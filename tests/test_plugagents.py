@@ -71,6 +71,24 @@ def test_agents_equal_sampled_across_join_and_leave(name, delay, loss):
         assert abs(a.invariant_drift - b.invariant_drift) <= 1e-9 * max(1.0, b.invariant_drift)
 
 
+
+@pytest.mark.parametrize("name, times, delay", [("case1-sg8-redesign", (3.0, 4.0), 0),
+                                                ("case1-sg8-naive", (3.0, 3.5), 1),
+                                                ("case1-sg9-naive", (1.0,), 2)])
+def test_agents_equal_sampled_when_every_message_of_the_out_period_could_be_lost(name, times, delay):
+    """A short out period at loss 0.9: the leaver's last data is reliable and then it is
+    silent (the agents), so its out-neighbours hold its frozen state at the rejoin; the
+    sampled model loses none of a silent subgrid's messages either (it once drew them
+    lossy, and after SG8's rejoin at 4 s the two differed by up to 9.6 relative)."""
+    p = load_problem(PLUG / f"{name}.toml")
+    p = replace(p, horizon=HORIZON, events=tuple(replace(e, time=t) for e, t in zip(p.events, times)))
+    pl = plan(p, ground_truth=False)
+    opts = dict(sample=H, delay=delay, loss=0.9, seed=0)
+    tr = run_plan(p, pl, model="agents", options=opts)
+    ref = simulate_sampled(p, pl, **opts)
+    assert np.array_equal(tr.time, ref.time)
+    assert rel_err(full_state(tr), full_state(ref)) <= 1e-9
+
 def _subgrid_states(p, j):
     """Rows of subgrid j's λ, χ (its DGs) and P_M,j in the stacked state."""
     dgs = np.flatnonzero(p.dg_subgrid == j)

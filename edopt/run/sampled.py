@@ -55,6 +55,11 @@ received.  Draws are raw 64-bit outputs of ``PCG64(SeedSequence(seed))`` (a mess
 when its draw is below p·2^64): the same seed gives the same run, bit for bit.  With loss
 the in-flight accounting above no longer telescopes (a stale value is used twice), the
 invariant drifts, and the subgrids' P_M can settle off the power deficit: verification reports it (VF03, VF04, VF11).
+A subgrid out of the scheme (``subgrid_leave``, :mod:`edopt.design.plug`) sends the state it
+is frozen at once, reliably, and is then silent (:func:`edopt.run.agents.spec.sends`): its
+messages of the rounds it is out are never lost, so that its out-neighbours hold its
+frozen state when it rejoins (the draws are made all the same: the other links' are
+unchanged).
 
 **Events** take effect at the first sample instant at or after the event time (the
 segment boundary of the plan); the weights of the new segment are the plan's, and load
@@ -214,7 +219,7 @@ def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
     seed_used = int(ss.entropy) if seed is None else seed
     bounds = sample_bounds([s.segment for s in plan.segments], p.horizon, h)
     run = _SampledRun(p, plan, h, d, loss, rng, output_columns(bounds, stride, times, h),
-                      compensate=loss_compensation == "running-sum")
+                      compensate=loss_compensation == "running-sum", bounds=bounds)
     for s_idx, sp_ in enumerate(plan.segments):
         if run.run_segment(s_idx, sp_, bounds[s_idx + 1]):
             break
@@ -229,7 +234,7 @@ class _SampledRun:
     draws' buffers, the output columns filled so far and the divergence record."""
 
     def __init__(self, p: Problem, plan, h: float, d: int, loss: float, rng, cols, *,
-                 compensate: bool = False):
+                 compensate: bool = False, bounds=None):
         n, m, mu = p.n, p.m, p.mu
         self.p, self.plan, self.h, self.d = p, plan, h, d
         self.cols, self.T, self.col, self.k = cols, len(cols), 0, 0
@@ -262,6 +267,16 @@ class _SampledRun:
             self.arrive = np.empty(ch.n_links, bool)
             self.gathered = [np.empty(len(pt["indices"])) for pt in pats]
             self.masks = [np.empty(len(pt["indices"]), bool) for pt in pats]
+            # plug and play: per segment, the subgrids out of the scheme (None: all in), and
+            # each channel's sender subgrid (λ, χ: a DG's; P_UG: none; the relays: j)
+            segs = [s.segment for s in plan.segments]
+            self.out_sub = [None if not s.partial else ~np.asarray(s.active, bool) for s in segs]
+            if any(o is not None for o in self.out_sub):
+                self.event_steps = np.asarray(bounds[1:-1], int)
+                self.src_sub = [p.dg_subgrid[ch.lam["indices"]], p.dg_subgrid[ch.chi["indices"]],
+                                None, ch.ref["indices"]]
+            else:
+                self.out_sub = None
         # running-sum compensation of the χ channels: π_c, the mass sent on channel c and not
         # yet received (module docstring), and the channels' subgrids for the invariant
         self.compensate = self.lossy and compensate
@@ -313,15 +328,21 @@ class _SampledRun:
         return [channel_matrix(pt, dat, nc)
                 for pt, dat, nc in zip(self.pats, datas, (p.n, p.n, p.mu, p.m))]
 
-    def received(self, old):
+    def received(self, old, r=None):
         """With loss, the values the receivers use at this step: of the delayed row ``old``
-        of x, the messages that arrive (a message is lost when a raw 64-bit draw falls
-        below p·2^64), else the last copy received; in the order (λ, χ, P_UG, P_M)."""
+        of x (the data of step ``r``), the messages that arrive (a message is lost when a
+        raw 64-bit draw falls below p·2^64; a subgrid out of the scheme at step r loses
+        none, module docstring), else the last copy received; in the order (λ, χ, P_UG, P_M)."""
         rows = [b[old] for b in self.bufs]
         delayed = (rows[0], rows[1], rows[3], rows[2])
         np.greater_equal(self.bitgen.random_raw(self.ch.n_links), self.lost_below, out=self.arrive)
+        off = None
+        if self.out_sub is not None and r is not None and r >= 0:
+            off = self.out_sub[int(np.searchsorted(self.event_steps, r, side="right"))]
         for i_, (v, pt) in enumerate(zip(delayed, self.pats)):
             np.take(self.arrive, self.links[i_], out=self.masks[i_])
+            if off is not None and self.src_sub[i_] is not None:
+                self.masks[i_] |= off[self.src_sub[i_]]  # a silent subgrid's frozen state
             np.take(v, pt["indices"], out=self.gathered[i_])
             if i_ == 1 and self.compensate:  # χ: deliver the pending mass on arrival
                 self.pending += self.gathered[1]
@@ -406,7 +427,7 @@ class _SampledRun:
             nxt = (k + 1) % L
             lam_n, chi_n, pm_n, ug_n = (b[nxt] for b in bufs)
             if lossy:
-                r_lam, r_chi, r_ug, r_pm = self.received((k - d) % L)
+                r_lam, r_chi, r_ug, r_pm = self.received((k - d) % L, k - d)
             else:
                 r_lam, r_chi, r_pm, r_ug = (b[(k - d) % L] for b in bufs)
             nb_lam, nb_chi = Mlam @ r_lam, Mchi @ r_chi
