@@ -291,3 +291,27 @@ def test_krylov_from_a_large_nearly_stationary_state_does_not_freeze():
     assert k.method == "krylov"
     np.testing.assert_allclose(k.P_UG, s.P_UG, rtol=0, atol=1e-3)  # relative 1e-11 of 1e8 kW
     np.testing.assert_allclose(k.P_UG[:, -1], a.P_UG, rtol=0, atol=1e-3)
+
+
+@pytest.mark.parametrize("shape", ["1d", "n1", "nT"])
+def test_invariant_affine_route_equals_the_clipped_form(shape):
+    """Without DG limits the invariant takes the affine route 𝒬ᵀP = Sλ − c; it equals the
+    defining form 𝒬ᵀ(χ − (d − P(λ))) + P_M for every documented shape of the loads, (n,),
+    (n, 1) broadcast and (n, T) (the last once raised a broadcasting error)."""
+    from edopt.run.loop import invariant
+
+    p = load_problem(PAPER / "case1.toml")
+    assert not p.has_dg_limits
+    rng = np.random.default_rng(3)
+    T = 5
+    lam, chi = 0.1 + 0.2 * rng.random((p.n, T)), rng.random((p.n, T))
+    PM, loads = rng.random((p.m, T)), 100 * rng.random((p.n, T))
+    if shape == "1d":
+        lam, chi, PM, loads = lam[:, 0], chi[:, 0], PM[:, 0], loads[:, 0]
+    elif shape == "n1":
+        loads = loads[:, :1]
+    P = (lam - p.beta.reshape((-1,) + (1,) * (lam.ndim - 1))) / (2 * p.alpha.reshape((-1,) + (1,) * (lam.ndim - 1)))
+    ref = p.Q.T @ (chi - (loads - P)) + PM
+    got = invariant(p, lam, chi, PM, loads)
+    assert got.shape == ref.shape
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-9)

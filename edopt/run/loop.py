@@ -168,8 +168,8 @@ def step_membership(p: Problem, prev: Segment, seg: Segment, handover, x) -> np.
 
 def invariant(problem: Problem, lam, chi, P_M, loads) -> np.ndarray:
     """Theorem TH21's invariant 𝒬ᵀ(χ − ΔP) + P_M with ΔP = d − P (per subgrid) [kW],
-    P the actual (clipped) outputs.  Works on (n,) or (n, T) columns (loads (n,) or (n, 1)
-    broadcast).
+    P the actual (clipped) outputs.  Works on (n,) or (n, T) columns (loads (n,), (n, 1)
+    broadcast, or (n, T)).
 
     Without DG limits P = (λ − β)/(2α) is affine, so 𝒬ᵀP = Sλ − 𝒬ᵀ(β/(2α)) with
     S = 𝒬ᵀ diag(1/(2α)): three sparse products and no (n, T) temporaries (at 10^4 × 4 DGs
@@ -179,9 +179,10 @@ def invariant(problem: Problem, lam, chi, P_M, loads) -> np.ndarray:
     if not p.has_dg_limits:
         S, c = _affine_output_sum(p)
         QT = p.Q.T
-        loads = np.asarray(loads, float)
         lam = np.asarray(lam, float)
-        base = (QT @ loads).reshape((-1,) + (1,) * (lam.ndim - 1)) + c.reshape((-1,) + (1,) * (lam.ndim - 1))
+        ql = QT @ np.asarray(loads, float)  # (m,), (m, 1) or (m, T): broadcast as lam's
+        ql = ql.reshape(-1) if lam.ndim == 1 else ql.reshape(ql.shape[0], -1)
+        base = ql + c.reshape((-1,) + (1,) * (lam.ndim - 1))
         return QT @ np.asarray(chi, float) + S @ lam - base + P_M
     return p.Q.T @ (chi - (loads - p.output(lam))) + P_M
 
