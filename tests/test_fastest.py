@@ -238,3 +238,39 @@ def test_bench_fastest_against_slsqp_stays_under_the_bound():
     slsqp = float(rows[2].accuracy.split()[1])
     ours, bound = float(rows[3].accuracy.split()[1]), float(rows[3].accuracy.split()[3][:-2])
     assert slsqp <= bound + 1e-9 and ours >= slsqp - 1e-9  # a local optimum cannot beat the bound
+
+
+def test_fastest_answers_exactly_whatever_max_iter():
+    """Phase 2 (exact) always runs: max_iter = 1 evaluates the bounded min-norm start
+    exactly (its rate = −abscissa of K(N − D) by a dense eigenvalue problem), and small
+    max_iter values return certified brackets (phase 1 once used them all and the result
+    was unpacked from None)."""
+    from edopt.design.fastest import fastest
+    from edopt.design.rows import RowProblem, edges_of, waterfill
+    from edopt.model.synth import random_strong_digraph
+
+    m = 50
+    e = random_strong_digraph(m, 3.0, seed=4)
+    A = sp.csr_array((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(m, m))
+    rows, cols = edges_of(A)
+    rng = np.random.default_rng(4)
+    v = rng.uniform(0.2, 1.2, m)
+    pinned = np.zeros(m, bool)
+    pinned[0] = True
+    rp = RowProblem(rows, cols, m, v, 1.0, 0.05 * float(np.min(v)) / 4, np.inf, pinned=pinned, K=1.0)
+
+    def dense_rate(w):
+        N = sp.csr_array((w / rp.rho, (rows, cols)), shape=(m, m)).toarray()
+        return -float(np.max(np.linalg.eigvals(N - np.diag(1.0 + pinned)).real))
+
+    w0 = waterfill(rows, m, np.zeros(len(rows)), rp.v_cols, rp.v_cols, rp.c, rp.lo, rp.hi)
+    one = fastest(rp, max_iter=1)
+    np.testing.assert_array_equal(one.weights, w0)
+    assert one.iterations == 1 and one.rate == pytest.approx(dense_rate(w0), rel=1e-12, abs=1e-13)
+    full = fastest(rp)
+    assert full.optimal
+    for k in (2, 3, 4):
+        r = fastest(rp, max_iter=k)
+        assert r.iterations <= k
+        assert r.rate_lower - 1e-13 <= dense_rate(r.weights) <= r.rate_upper + 1e-13
+        assert r.rate <= full.rate_bound + 1e-13 and r.rate_bound >= full.rate - 1e-13

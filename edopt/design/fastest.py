@@ -208,7 +208,8 @@ def fastest(rp: RowProblem, *, max_iter: int = 200, tol: float = 1e-13) -> Faste
     # gap left (any x > 0 gives a feasible step and a valid bound); it ends near the
     # optimum, at the design with the best certified lower end, and hands it over
     x, probe, tol_k = None, None, TOL_FIRST
-    while it < max_iter and tol_k > max(tol, TOL_EXACT):
+    # (the last of max_iter iterations is phase 2's: the answer is always an exact one)
+    while it < max_iter - 1 and tol_k > max(tol, TOL_EXACT):
         pr, r_lo, r_hi = solve(w, tol_k, x)
         it += 1
         matvecs += pr.matvecs
