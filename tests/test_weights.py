@@ -255,6 +255,11 @@ def test_bad_options():
         design_weights(p, objective="lp", f=np.ones(5))
     with pytest.raises(OptionError, match="needs a cost vector f"):
         design_graph(p.A, p.W @ p.prices, objective="lp")
+    # a NaN cost used to leave its row unsatisfied silently (the knapsack's minimum is NaN)
+    f = np.ones(p.A.nnz)
+    f[[3, 7]] = np.nan
+    with pytest.raises(OptionError, match=r"f: every cost must be finite; entry 3 .* is nan and 1 more"):
+        design_graph(p.A, p.W @ p.prices, objective="lp", f=f)
 
 
 def test_nonpositive_ug_target_is_explained():

@@ -284,6 +284,10 @@ def _costs(entry: Objective, objective: str, f, prior, rows, cols):
         f = np.asarray(f, float)
         if f.shape != (len(rows),):
             raise OptionError(f"f: expected one cost per edge ({len(rows)}), found shape {f.shape}")
+        bad = np.flatnonzero(~np.isfinite(f))
+        if len(bad):  # a NaN ratio f/v would leave its row's equation unmet (rows.knapsack)
+            raise OptionError(f"f: every cost must be finite; entry {int(bad[0])} (CSR edge "
+                              f"order) is {float(f[bad[0]])!r}" + (f" and {len(bad) - 1} more" if len(bad) > 1 else ""))
     elif entry.needs_f:
         raise OptionError(f"objective {objective!r} needs a cost vector f (one entry per edge)")
     if not entry.needs_f:

@@ -324,7 +324,8 @@ def simulate_piecewise(problem: Problem, plan, *, times=(), dt: float | None = N
         x = inject_loads(p, x, seg, sp_.handover)  # load step; join: hand-over
         w = sp_.omega.weights
         key = (w.data.tobytes(), w.indices.tobytes(), w.indptr.tobytes(), sp_.omega.rho, seg.target_prices.tobytes(),
-               id(p.adjacency(seg)[0]), seg.W.tobytes())
+               id(p.adjacency(seg)[0]), seg.W.tobytes(),
+               None if seg.active is None else np.asarray(seg.active, bool).tobytes())
         blk = blocks.get(key)
         A_seg, G_seg = p.adjacency(seg)
         if blk is None:
