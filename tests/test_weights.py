@@ -194,11 +194,15 @@ def test_random_digraphs_perron_vector_is_v(m, deg, seed):
 
 
 def test_spectral_radius_power_iteration_matches_dense():
-    e = random_strong_digraph(3000, 3.0, seed=2)
-    A = sp.csr_array((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(3000, 3000))
-    r = spectral_radius(A)  # m > DENSE_RHO_MAX: power iteration
+    from edopt.design.spectra import DENSE_RHO_MAX
+
+    m = 800  # > DENSE_RHO_MAX: power iteration; the dense check stays under a second
+    assert m > DENSE_RHO_MAX
+    e = random_strong_digraph(m, 3.0, seed=2)
+    A = sp.csr_array((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(m, m))
+    r = spectral_radius(A)
     rho, x = r.rho, r.x
-    assert r.converged and r.lower <= rho <= r.upper
+    assert r.route == "power" and r.converged and r.lower <= rho <= r.upper
     w = np.linalg.eigvals(A.toarray())
     np.testing.assert_allclose(rho, w.real.max(), rtol=1e-10, atol=0)
     np.testing.assert_allclose(A @ x, rho * x, atol=1e-9)
