@@ -326,12 +326,14 @@ def _steady_state(p: Problem, pl, i: int, run: _Run):
     M, _ = closed_loop(p, s0.segment, s0.omega, s0.R)
     ev = np.linalg.eigvals(M.toarray())
     # the loop has exactly 2m marginal modes (each flexible agent's χ_f and each P_M,j:
-    # edopt.verify.margins); the horizon is 40 time constants of the slowest mode after
+    # edopt.verify.margins.marginal_count); the horizon is 40 time constants of the slowest mode after
     # them.  Counting them, not thresholding |Re μ|, keeps a decaying but very slow mode
     # (a certified R with rate ~1e-9 1/s on targets spanning 4 decades) from passing as
     # marginal and the check from stopping long before that mode has decayed.
     re_desc = np.sort(ev.real)[::-1]
-    k = 2 * p.m
+    from ..verify.margins import marginal_count
+
+    k = marginal_count(p, s0.segment)  # 2m; more with subgrids out of the scheme
     if len(re_desc) <= k or not re_desc[k] < 0:
         return
     horizon = float(40.0 / -re_desc[k])
