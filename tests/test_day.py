@@ -109,15 +109,18 @@ def test_cost_integral_against_quadrature_of_an_ivp_trajectory(paper_day):
     np.testing.assert_allclose(st.runs[0].cost_gap[1], ref, rtol=1e-6, atol=1e-8)
 
 
-def test_piecewise_route_equals_dense(paper_day):
-    p = _with_rule(_short(paper_day, 4), "redesign")
+def _assert_piecewise_equals_dense(p, dt):
+    """The piecewise route's trajectory is the dense exact route's, column for column."""
     pl = plan(p, ground_truth=False)
-    a = simulate_piecewise(p, pl, dt=5.0)
-    b = simulate(p, pl, dt=5.0, method="dense")
+    a = simulate_piecewise(p, pl, dt=dt)
+    b = simulate(p, pl, dt=dt, method="dense")
     np.testing.assert_array_equal(a.time, b.time)
     for f in ("lam", "chi", "P_M", "P_UG"):
         np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=0, atol=1e-7)
 
+
+def test_piecewise_route_equals_dense(paper_day):
+    _assert_piecewise_equals_dense(_with_rule(_short(paper_day, 4), "redesign"), 5.0)
 
 
 @pytest.mark.parametrize("name", ["case1-sg8-naive", "case1-sg9-naive"])
@@ -125,13 +128,8 @@ def test_piecewise_route_runs_the_naive_hand_over(name):
     """A join with the ``naive`` hand-over (χ_j = 0 and P_M,j = 0 locally at the join) is
     the plan's state change: the piecewise route applies it as the dense route does (it
     once dropped it: P_M off by 400 kW after SG9's join, 247 kW after SG8's rejoin)."""
-    p = load_problem(ROOT / "problems" / "plug" / f"{name}.toml")
-    pl = plan(p, ground_truth=False)
-    a = simulate_piecewise(p, pl, dt=20.0)
-    b = simulate(p, pl, dt=20.0, method="dense")
-    np.testing.assert_array_equal(a.time, b.time)
-    for f in ("lam", "chi", "P_M", "P_UG"):
-        np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=0, atol=1e-7)
+    _assert_piecewise_equals_dense(load_problem(ROOT / "problems" / "plug" / f"{name}.toml"), 20.0)
+
 
 def test_local_and_warm_reach_the_new_targets(paper_day):
     """After a tariff change ``fixed`` misses the new MC targets; ``redesign``, ``local`` and
