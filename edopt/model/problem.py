@@ -309,7 +309,7 @@ class Problem:
     def has_dg_limits(self) -> bool:
         return bool(np.any(np.isfinite(self.p_min)) or np.any(np.isfinite(self.p_max)))
 
-    @property
+    @cached_property
     def has_coupled_limits(self) -> bool:
         """Limits on P_M,j or on P_UG,k: they break the W-weighted price structure."""
         return bool(any(np.any(np.isfinite(getattr(self, f)))
@@ -332,6 +332,24 @@ class Problem:
         ``np.bincount`` would (the same sums to the last bit), in about a third of its time.
         """
         return self._QT @ np.asarray(x, float)
+
+    @cached_property
+    def alpha_twice(self) -> np.ndarray:
+        """2α_i (read-only): λ_i = 2α_iP_i + β_i and the clip (γ_j − β_i)/(2α_i) of eq. (MCc)."""
+        return readonly(2 * self.alpha, float)
+
+    def subgrid_loads(self, seg: Segment) -> np.ndarray:
+        """D_j = Σ_{i∈j} d_i [kW] of segment ``seg``'s loads (read-only), computed once per
+        segment (a small cache keyed by the segment object)."""
+        cache = self.__dict__.setdefault("_subgrid_loads_cache", {})
+        hit = cache.get(id(seg))
+        if hit is None or hit[0] is not seg:
+            if len(cache) >= 512:
+                cache.clear()
+            D = self.subgrid_sum(seg.loads)
+            D.setflags(write=False)
+            cache[id(seg)] = hit = (seg, D)
+        return hit[1]
 
     @cached_property
     def _QT(self) -> sp.csr_array:

@@ -9,6 +9,7 @@ events, the segment at a time, and the UG target in force.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Literal
 
 import numpy as np
@@ -107,6 +108,13 @@ class Segment:
     joined: tuple[int, ...] = ()
     left: tuple[int, ...] = ()
     handover: str = "conserve"
+
+    @cached_property
+    def blended_prices(self) -> np.ndarray:
+        """Wρ [$/kWh]: the price each subgrid pays (eq. (MCc)), computed once (read-only)."""
+        c = self.W @ self.prices
+        c.setflags(write=False)
+        return c
 
     @property
     def membership_changed(self) -> bool:

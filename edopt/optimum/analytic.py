@@ -29,15 +29,32 @@ def analytic_optimum(problem: Problem, *, t: float = 0.0,
         raise OptionError("no closed-form optimum with limits on P_M or on UG outputs; "
                           "use solve_centralized (cvxpy)")
     t0 = time.perf_counter()
-    seg = problem.segment_at(t)
-    gamma = seg.W @ seg.prices
-    g = gamma[problem.dg_subgrid]
-    P = np.clip((g - problem.beta) / (2 * problem.alpha), problem.p_min, problem.p_max)
-    P_M = problem.subgrid_sum(seg.loads - P)
-    lam = 2 * problem.alpha * P + problem.beta
-    mu_lo = np.where(P <= problem.p_min, np.maximum(lam - g, 0.0), 0.0)
-    mu_hi = np.where(P >= problem.p_max, np.maximum(g - lam, 0.0), 0.0)
-    obj = float(np.sum(problem.alpha * P**2 + problem.beta * P) + gamma @ P_M)
-    kkt = kkt_residuals(problem, t, P, P_M, gamma, mu_lo, mu_hi)
-    return DispatchResult(problem, t, "optimal", "analytic", obj, P, P_M, gamma, mu_lo,
+    p = problem
+    seg = p.segment_at(t)
+    gamma = np.array(seg.blended_prices)  # γ_j = W_jρ (eq. (MCc)), the result's own copy
+    g = gamma[p.dg_subgrid]
+    P = np.subtract(g, p.beta)  # clip((γ_j − β_i)/(2α_i), p_min, p_max) in place
+    P /= p.alpha_twice
+    np.maximum(P, p.p_min, out=P)
+    np.minimum(P, p.p_max, out=P)
+    P_M = p.subgrid_sum(seg.loads - P)
+    lam = p.alpha_twice * P
+    lam += p.beta
+    mu_lo, mu_hi = _bound_multipliers(p, P, lam, g)
+    # α_iP_i² + β_iP_i = P_i(λ_i + β_i)/2: two dot products, no temporary
+    obj = float(0.5 * (P @ lam + p.beta @ P) + gamma @ P_M)
+    kkt = kkt_residuals(p, t, P, P_M, gamma, mu_lo, mu_hi, lam=lam, g=g)
+    return DispatchResult(p, t, "optimal", "analytic", obj, P, P_M, gamma, mu_lo,
                           mu_hi, kkt, 0.0, time.perf_counter() - t0, route="analytic")
+
+
+def _bound_multipliers(p: Problem, P, lam, g) -> tuple[np.ndarray, np.ndarray]:
+    """μ_lo = max(λ − γ, 0) where P is at p_min, μ_hi = max(γ − λ, 0) where it is at
+    p_max, 0 elsewhere; only the DGs at a limit are visited (none, often)."""
+    out = []
+    for at, sign in ((np.flatnonzero(P <= p.p_min), 1.0), (np.flatnonzero(P >= p.p_max), -1.0)):
+        mu = np.zeros(p.n)
+        if len(at):
+            mu[at] = np.maximum(sign * (lam[at] - g[at]), 0.0)
+        out.append(mu)
+    return out[0], out[1]

@@ -112,17 +112,20 @@ def _nan_max(values) -> float:
 
 
 def residual_scales(problem: Problem, seg: Segment, P, P_M, gamma, *, lam=None, D=None,
-                    c=None) -> tuple[float, float]:
+                    c=None, PUG=None, sum_abs_P=None) -> tuple[float, float]:
     """``price_scale`` [$/kWh] and ``power_scale`` [kW] of a point (see :class:`KKT`); NaN
-    for a point with NaN entries.  ``lam``, ``D``, ``c`` (λ of P, the subgrid loads, Wρ)
-    when the caller has them already."""
-    c = seg.W @ seg.prices if c is None else c
+    for a point with NaN entries.  ``lam``, ``D``, ``c``, ``PUG``, ``sum_abs_P`` (λ of P or
+    max|λ| as a float, the subgrid loads, Wρ, Wᵀ P_M, Σ_{i∈j}|P_i|) when the caller has them
+    already."""
+    c = seg.blended_prices if c is None else c
     lam = 2 * problem.alpha * P + problem.beta if lam is None else lam
-    D = problem.subgrid_sum(seg.loads) if D is None else D
-    ps = max(1.0, *(float(np.max(np.abs(x), initial=0)) for x in (gamma, lam, c)))
-    ws = max(1.0, float(np.max(np.abs(D) + problem.subgrid_sum(np.abs(P)), initial=0)),
-             float(np.max(np.abs(P_M), initial=0)),
-             float(np.max(np.abs(seg.W.T @ P_M), initial=0)))
+    D = problem.subgrid_loads(seg) if D is None else D
+    PUG = seg.W.T @ P_M if PUG is None else PUG
+    if sum_abs_P is None:
+        sum_abs_P = problem.subgrid_sum(np.abs(P))
+    lam_max = lam if isinstance(lam, float) else _absmax(lam)
+    ps = max(1.0, _absmax(gamma), _absmax(c), lam_max)
+    ws = max(1.0, _max(np.abs(D) + sum_abs_P), _absmax(P_M), _absmax(PUG))
     if not (np.isfinite(ps) and np.isfinite(ws)):  # a NaN point: its residuals say NaN
         return float("nan"), float("nan")
     return ps, ws
@@ -135,31 +138,49 @@ def _sensitivity(problem: Problem, W) -> tuple[np.ndarray, np.ndarray]:
     return kap, (W**2).T @ kap
 
 
-def _complementarity(mult, s) -> float:
+def _complementarity(mult, s, out=None, lo=None, hi=None) -> float:
     """max |multiplier · slack|; an absent limit (slack inf) carries no multiplier: 0 where
-    the multiplier is 0, inf where it is not (never inf·0)."""
+    the multiplier is 0, inf where it is not (never inf·0).  ``out``: a work array of the
+    same length for the product; ``lo``, ``hi``: the multiplier's min and max if known."""
+    lo = float(np.min(mult, initial=0)) if lo is None else lo
+    hi = float(np.max(mult, initial=0)) if hi is None else hi
+    if lo == 0 == hi:  # zero throughout (a NaN fails this): nothing to pair
+        return 0.0
     with np.errstate(invalid="ignore"):
         fin = np.isfinite(s)
         if fin.all():  # every limit present (the common case for DG limits): no masking
-            return float(np.max(np.abs(mult * s), initial=0))
+            return _absmax(np.multiply(mult, s, out=out))
         prod = np.where(fin, mult * s, np.where(mult == 0, 0.0, np.inf))
-    return float(np.max(np.abs(prod), initial=0))
+    return _absmax(prod)
 
 
 def _max(x) -> float:
     return float(np.max(x, initial=0))
 
 
-def kkt_residuals(problem: Problem, t: float, P, P_M, gamma, mu_lo, mu_hi, nu=None) -> KKT:
+def _absmax(x) -> float:
+    """max_i |x_i| in two reductions and no temporary (0 when empty, NaN if one is NaN)."""
+    if x.size == 0:
+        return 0.0
+    return abs(max(-float(x.min()), float(x.max())))
+
+
+def kkt_residuals(problem: Problem, t: float, P, P_M, gamma, mu_lo, mu_hi, nu=None, *,
+                  lam=None, g=None) -> KKT:
     """KKT residuals of a candidate primal-dual point (absolute, see :class:`KKT`).
 
     ``nu`` holds the coupled-limit multipliers (``pm_min``, ``pm_max`` (m,), ``ug_min``,
     ``ug_max`` (μ,)), entering P_M's stationarity c_j − γ_j − ν_lo,j + ν_hi,j
-    + Σ_k w_jk (η_hi,k − η_lo,k) = 0.
+    + Σ_k w_jk (η_hi,k − η_lo,k) = 0.  ``lam`` (λ_i = 2α_iP_i + β_i) and ``g`` (γ of each
+    DG's subgrid) when the caller has them already, computed by these formulas from this P
+    and γ (the analytic route does): they are not recomputed.
 
-    Each residual is one pass or a few over the DGs (no concatenated copies; a DG's
-    violation max(p_min − P, P − p_max, 0) is the sum of the two one-sided violations, as
-    p_min <= p_max), so the check costs a few times the closed form it certifies.
+    Cost (issue 30): the per-DG residuals in one blocked pass (:func:`_dg_residuals`: a
+    block's arrays stay in cache), a maximum of |x| as two reductions, a violation
+    max(p_min − P) as −min(P − p_min) (exact: IEEE subtraction is antisymmetric), no
+    complementarity product for a block whose multiplier is zero (an interior optimum),
+    Σ_{i∈j}|P_i| = Σ_{i∈j}P_i when no P_i is negative, Wρ and the subgrid loads cached per
+    segment.  The plain transcription this must equal is in ``tests/test_kkt_fast.py``.
     """
     p = problem
     seg = p.segment_at(t)
@@ -169,37 +190,118 @@ def kkt_residuals(problem: Problem, t: float, P, P_M, gamma, mu_lo, mu_hi, nu=No
     zm, zu = np.zeros(p.m), np.zeros(p.mu)
     n_lo, n_hi = nu.get("pm_min", zm), nu.get("pm_max", zm)
     e_lo, e_hi = nu.get("ug_min", zu), nu.get("ug_max", zu)
-    c0 = seg.W @ seg.prices
-    c = c0 - n_lo + n_hi + seg.W @ (e_hi - e_lo)
-    D = p.subgrid_sum(seg.loads)
-    lam = 2 * p.alpha * P + p.beta
-    g = gamma[p.dg_subgrid]
-    stat = max(_max(np.abs(lam - g - mu_lo + mu_hi)), _max(np.abs(c - gamma)))
-    bal = _max(np.abs(p.subgrid_sum(P) + P_M - D))
-    PUG = seg.W.T @ P_M
-    bounds = _nan_max([_max(p.p_min - P), _max(P - p.p_max),
-                       _max(np.maximum(p.pm_min - P_M, 0) + np.maximum(P_M - p.pm_max, 0)),
-                       _max(np.maximum(p.ug_min - PUG, 0) + np.maximum(PUG - p.ug_max, 0))])
+    c0 = seg.blended_prices
+    c = c0 - n_lo + n_hi + seg.W @ (e_hi - e_lo) if nu else c0
+    D = p.subgrid_loads(seg)
     mults = (mu_lo, mu_hi, n_lo, n_hi, e_lo, e_hi)
-    lows = [float(np.min(x, initial=0)) for x in mults]
+    coupled_mults = mults[2:]
+    dg = _dg_residuals(p, P, gamma, mu_lo, mu_hi, lam, g)
+    # the coupled multipliers are the zeros above when no nu is given: nothing to scan
+    lows = [dg["mu_lo_min"], dg["mu_hi_min"]]
+    lows += [float(np.min(x, initial=0)) for x in coupled_mults] if nu else []
     dual = float("nan") if any(np.isnan(lows)) else max(0.0, -min(lows))
+    stat = max(dg["stationarity"], _absmax(c - gamma))
+    sum_P = p.subgrid_sum(P)
+    bal = _absmax(sum_P + P_M - D)
+    PUG = seg.W.T @ P_M
+    comp = dg["complementarity"]
     with np.errstate(invalid="ignore"):  # an absent limit: slack +inf (x finite)
-        s_dg = (P - p.p_min, p.p_max - P)
         s_pm = (P_M - p.pm_min, p.pm_max - P_M)
         s_ug = (PUG - p.ug_min, p.ug_max - PUG)
-    comp = 0.0
-    for mult, sl in zip(mults, s_dg + s_pm + s_ug):
-        comp = max(comp, _complementarity(mult, sl))
-    coupled_mults = (n_lo, n_hi, e_lo, e_hi)
-    if any(np.any(x != 0) for x in coupled_mults):
+    # a violation is the negative part of a slack (at most one side of a limit pair is
+    # negative, as min <= max): max_j(max(−s_lo, 0) + max(−s_hi, 0)) = max(−min s_lo, −min s_hi, 0)
+    viol_pm, viol_ug = (_nan_max([0.0] + [-float(np.min(x, initial=0)) for x in sl])
+                        for sl in (s_pm, s_ug))
+    bounds = _nan_max([dg["viol_lo"], dg["viol_hi"], viol_pm, viol_ug])
+    if nu:
+        comp = _nan_max([comp] + [_complementarity(mult, sl)
+                                  for mult, sl in zip(coupled_mults, s_pm + s_ug)])
+    if nu and any(np.any(x != 0) for x in coupled_mults):
         kap_m, kap_u = _sensitivity(p, seg.W)
-    else:  # κ·0 = 0 for every (finite) κ: the natural map is min(slack, 0)
-        kap_m, kap_u = 0.0, 0.0
-    natural = 0.0
-    with np.errstate(invalid="ignore"):
-        for mult, sl, kap in zip(coupled_mults, s_pm + s_ug, (kap_m, kap_m, kap_u, kap_u)):
-            natural = max(natural, _max(np.abs(np.minimum(sl, kap * mult))))
-    proj = np.abs(P - np.clip((g - p.beta) / (2 * p.alpha), p.p_min, p.p_max))
-    projection = max(_max(proj), natural)
-    ps, ws = residual_scales(p, seg, P, P_M, gamma, lam=lam, D=D, c=c0)
+        natural = 0.0
+        with np.errstate(invalid="ignore"):
+            for mult, sl, kap in zip(coupled_mults, s_pm + s_ug, (kap_m, kap_m, kap_u, kap_u)):
+                natural = max(natural, _max(np.abs(np.minimum(sl, kap * mult))))
+    else:  # κ·0 = 0 for every (finite) κ: the natural map is min(slack, 0), the violations
+        natural = _nan_max([viol_pm, viol_ug])
+    projection = max(dg["projection"], natural)
+    sum_abs_P = sum_P if not dg["P_min"] < 0 else None
+    ps, ws = residual_scales(p, seg, P, P_M, gamma, lam=dg["lam_absmax"], D=D, c=c0, PUG=PUG,
+                             sum_abs_P=sum_abs_P)
     return KKT(stat, bal, bounds, dual, comp, ps, ws, projection)
+
+
+#: DGs per block of the per-DG residuals: a block's dozen work arrays (~0.7 MB) stay in a
+#: core's L2 cache, so each of the check's passes reads cache, not memory (issue 30).
+KKT_BLOCK = 16384
+
+
+def _dg_residuals(p: Problem, P, gamma, mu_lo, mu_hi, lam=None, g=None) -> dict:
+    """The per-DG residuals, block by block (:data:`KKT_BLOCK` DGs): max|λ − γ − μ_lo + μ_hi|,
+    the violations max(p_min − P) = −min(P − p_min) and max(P − p_max), complementarity
+    with the DG limits, the projection |P − clip((γ_j − β_i)/(2α_i), p_min, p_max)| (the
+    operations of ``np.clip``: max with p_min, then min with p_max), max|λ|, min P and the
+    least entry of each multiplier.
+
+    Every entry is the same floating-point operation as on the whole arrays and min/max
+    are exact in any order, so the blocks change no bit of the answer; NaN anywhere gives
+    NaN.  A block whose multiplier is zero throughout takes no complementarity pass.
+    """
+    n = len(P)
+    B = max(1, min(KKT_BLOCK, n))
+    lb, buf, ub = np.empty(B), np.empty(B), np.empty(B)
+    keys = ("stat", "lo", "hi", "proj", "lam", "P", "mlo", "mhi")
+    lows: dict[str, list] = {k: [0.0] if k in ("mlo", "mhi") else [] for k in keys}
+    highs: dict[str, list] = {k: [] for k in keys}
+    comp = [0.0]
+    idx = p.dg_subgrid
+    al2, be, pmin, pmax = p.alpha_twice, p.beta, p.p_min, p.p_max
+    with np.errstate(invalid="ignore"):  # an absent limit: slack ±inf (P finite)
+        for s in range(0, n, B):
+            e = min(s + B, n)
+            k = e - s
+            Ps, b, u, ml, mh = P[s:e], buf[:k], ub[:k], mu_lo[s:e], mu_hi[s:e]
+            gs = gamma[idx[s:e]] if g is None else g[s:e]
+            if lam is None:
+                ls = np.multiply(al2[s:e], Ps, out=lb[:k])
+                ls += be[s:e]
+            else:
+                ls = lam[s:e]
+            for key, x in (("mlo", ml), ("mhi", mh), ("lam", ls), ("P", Ps)):
+                lows[key].append(x.min())
+                highs[key].append(x.max())
+            np.subtract(ls, gs, out=b)
+            b -= ml
+            b += mh
+            lows["stat"].append(b.min())
+            highs["stat"].append(b.max())
+            np.subtract(Ps, pmin[s:e], out=b)
+            lows["lo"].append(b.min())
+            comp.append(_complementarity(ml, b, u, lows["mlo"][-1], highs["mlo"][-1]))
+            np.subtract(Ps, pmax[s:e], out=b)
+            highs["hi"].append(b.max())
+            comp.append(_complementarity(mh, np.negative(b, out=b), u, lows["mhi"][-1],
+                                         highs["mhi"][-1]))
+            np.subtract(gs, be[s:e], out=b)
+            b /= al2[s:e]
+            np.maximum(b, pmin[s:e], out=b)
+            np.minimum(b, pmax[s:e], out=b)
+            b -= Ps
+            lows["proj"].append(b.min())
+            highs["proj"].append(b.max())
+
+    def lo_(key):  # min over blocks (NaN if one is NaN; 0 for no DG)
+        return float(np.min(lows[key])) if lows[key] else 0.0
+
+    def hi_(key):
+        return float(np.max(highs[key])) if highs[key] else 0.0
+
+    def absmax(key):
+        return abs(max(-lo_(key), hi_(key)))
+
+    def positive_part(x):
+        return x if np.isnan(x) else max(0.0, x)
+    return {"stationarity": absmax("stat"), "viol_lo": positive_part(-lo_("lo")),
+            "viol_hi": positive_part(hi_("hi")), "complementarity": _nan_max(comp),
+            "projection": absmax("proj"), "lam_absmax": absmax("lam"), "P_min": lo_("P"),
+            "mu_lo_min": lo_("mlo"), "mu_hi_min": lo_("mhi")}
