@@ -4,7 +4,8 @@ parses, calls the API and prints."""
 from __future__ import annotations
 
 from ..errors import OptionError
-from .options import EXIT, add_common, add_json, add_quiet
+from .common import execution_model
+from .options import EXIT, add_common, add_json, add_quiet, add_sampled
 from .output import say
 
 __all__ = ["add_bench", "add_day", "add_selftest", "add_sweep", "run_bench", "run_day", "run_selftest",
@@ -41,9 +42,10 @@ def add_day(d) -> None:
     d.add_argument("--report", default=None, metavar="DIR",
                    help="write report.md, day.json, intervals.csv and the figures into DIR (default: print only)")
     d.add_argument("--dt", type=float, default=5.0, metavar="S",
-                   help="output step of the exact trajectory [s] (default 5; the cost integral's grid)")
+                   help="output step of the trajectory [s] (default 5; the cost integral's grid)")
     d.add_argument("--rules", default="fixed,redesign,local,warm", metavar="LIST",
                    help="comma-separated weight rules (default fixed,redesign,local,warm)")
+    add_sampled(d)
     add_common(d, json_help="print the day's totals per rule as one JSON document")
 
 
@@ -58,7 +60,9 @@ def run_day(args) -> int:
         raise OptionError(f"--rules: choose among {', '.join(DAY_RULES)}, found {args.rules!r}")
     if not args.dt > 0:
         raise OptionError(f"--dt: must be > 0, found {args.dt!r}")
-    st = day_study(load_problem(args.file), rules=rules, dt=args.dt)
+    model, options = execution_model(args)  # --delay etc. without --sample: an error
+    st = day_study(load_problem(args.file), rules=rules, dt=args.dt, model=model,
+                   options=options)
     central = st.runs[0].central_cost.sum()
     if args.report:
         render_day_report(st, args.report)
@@ -68,18 +72,22 @@ def run_day(args) -> int:
         print(dumps(round_json({
             "problem": st.problem_name, "intervals": len(st.t_start),
             "centralized_cost": float(central), "report": args.report,
+            "model": {"name": st.model, **st.model_options},
             "rules": [{"rule": r.rule, "cost_of_distribution": float(r.cost_gap.sum()),
                        "imbalance_kwh": float(r.imbalance_kwh.sum()),
                        "settled": int(r.settled.sum()), "messages": int(r.messages.sum())}
                       for r in st.runs]})))
         return 0
-    say(args, f"{st.problem_name}: {len(st.t_start)} intervals; centralized cost {central:.6g} $")
+    say(args, f"{st.problem_name}: {len(st.t_start)} intervals; {st.model_words}; "
+        f"centralized cost {central:.6g} $")
     for r in st.runs:
         say(args, f"{r.rule:<9} cost of distribution {r.cost_gap.sum():.3g} $ "
             f"({r.cost_gap.sum() / central:.3g} of the centralized), imbalance "
             f"{r.imbalance_kwh.sum():.3g} kWh, {int(r.settled.sum())} of {len(st.t_start)} "
             f"intervals settled, {int(r.messages.sum())} design messages; simulation "
-            f"{r.sim_time:.3g} s, plan {r.plan_time:.3g} s")
+            f"{r.sim_time:.3g} s, plan {r.plan_time:.3g} s"
+            + ("" if r.diverged_at is None else
+               f"; DIVERGED at t = {r.diverged_at:.6g} s (later intervals: no numbers)"))
     if args.report:
         say(args, f"wrote {args.report}/report.md")
     return 0

@@ -130,7 +130,7 @@ def render_day_report(st, out) -> list[Path]:
     K = len(st.t_start)
     central = st.runs[0].central_cost.sum()
     md = [f"# A day of operation: {st.problem_name}", "",
-          f"{K} intervals of {_g(st.t_end[0] - st.t_start[0])} s; exact continuous model, output "
+          f"{K} intervals of {_g(st.t_end[0] - st.t_start[0])} s; {st.model_words}, output "
           f"step {_g(st.dt)} s; cost of distribution = ∫ (C(t) − C*) dt with C(t) the "
           "distributed dispatch's DG costs plus UG purchases at ρ (docs/how-to/day.md).", "",
           f"Centralized cost of the day: {_g(central, 6)} $.", "",
@@ -141,6 +141,11 @@ def render_day_report(st, out) -> list[Path]:
         gap = r.cost_gap.sum()
         md.append(f"| {r.rule} | {_g(gap)} | {_g(gap / central)} | {_g(r.imbalance_kwh.sum())} | "
                   f"{int(r.settled.sum())} of {K} | {int(r.messages.sum())} |")
+    for r in st.runs:
+        if r.diverged_at is not None:
+            md += ["", f"**{r.rule}: the sampled run diverged at t = {_g(r.diverged_at, 6)} s**; "
+                   "its intervals from that one on have no numbers (NaN), so its day totals "
+                   "cover only the intervals before."]
     md += ["", "On target: every tracking error at the interval's end below 1e-3 of its "
            "scale. Off target: the interval is longer than 5 slowest time constants, so the loop "
            "has settled, but on the point its weights define, not on the interval's optimum. "

@@ -94,6 +94,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import OptionError
+from ..util.matvec import MatVec
 from .loop import closed_loop, step_membership
 from ..model.problem import Problem
 from .continuous import run_inputs
@@ -168,7 +169,7 @@ LOSS_COMPENSATIONS = ("none", "running-sum")
 
 def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
                      loss: float = 0.0, seed=None, times=(), dt: float | None = None,
-                     loss_compensation: str = "none") -> SampledTrajectory:
+                     loss_compensation: str = "none", cost: bool = False) -> SampledTrajectory:
     """Run the plan's scheme as sampled agents with delayed, lossy links (module doc).
 
     Parameters
@@ -193,6 +194,12 @@ def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
         How the estimator's messages survive loss: ``none`` (the receiver keeps the last
         value; the invariant drifts) or ``running-sum`` (mass-preserving running sums: the
         invariant holds and P_M settles at the power deficit; module docstring).
+    cost : bool
+        Also integrate the distributed dispatch's cost rate C(t) = Σ_i (α_iP_i² + β_iP_i)
+        + ρᵀP_UG [$/h] of each segment, exactly: the agents hold their states between
+        samples, so the integral over a segment's steps is the sum h·C(x[k]) [$ after /3600]
+        (``execution["cost_integral_usd"]``, one per segment, over the sample-aligned span
+        ``execution["cost_span_s"]``; a diverged run's last entry is partial).
 
     Returns
     -------
@@ -220,12 +227,18 @@ def simulate_sampled(problem: Problem, plan, *, sample: float, delay: int = 0,
     bounds = sample_bounds([s.segment for s in plan.segments], p.horizon, h)
     run = _SampledRun(p, plan, h, d, loss, rng, output_columns(bounds, stride, times, h),
                       compensate=loss_compensation == "running-sum", bounds=bounds)
+    if cost:
+        run.costs = []
     for s_idx, sp_ in enumerate(plan.segments):
         if run.run_segment(s_idx, sp_, bounds[s_idx + 1]):
             break
     execution = {"model": "sampled", "sample": h, "delay": d, "loss": loss, "seed": seed_used}
     if loss_compensation != "none":
         execution["loss_compensation"] = loss_compensation
+    if cost:
+        execution["cost_integral_usd"] = list(run.costs)
+        execution["cost_span_s"] = [(bounds[i] * h, bounds[i + 1] * h)
+                                    for i in range(len(run.costs))]
     return run.trajectory(plan, execution, t_wall)
 
 
@@ -286,6 +299,7 @@ class _SampledRun:
         # in-flight estimator mass h K2 Σ_{s=k−d}^{k−1} 𝒬ᵀ(o∘χ[s]) (module docstring)
         self.hist0 = d * p.subgrid_sum(ch.out_deg * chi)
         self.runs, self.sat_any = [], np.zeros(n, bool)
+        self.costs: list | None = None  # per segment ∫ C dt [$] (simulate_sampled's cost)
         self.incs: deque = deque(maxlen=6)
         self.diverged_at, self.growth, self.growth_lower = None, None, False
         self.P_new = np.empty(n)
@@ -411,12 +425,13 @@ class _SampledRun:
         self.inject_loads(sp_.segment, sp_.handover)
         self.active = None if not sp_.segment.partial else np.asarray(sp_.segment.active, float)
         F = SegmentStep(p, self.ch, sp_).folded(h)
-        Mlam, Mchi, Mug, Mref = self.matrices(F)
+        Mlam, Mchi, Mug, Mref = (MatVec(M) for M in self.matrices(F))
         h_lam_loc, h_g = F.lam_self, F.g
         h_chi_loc, h_pm_loc, h_ug_loc = F.chi_self, F.pm_self, F.ug_self
         self.inv_start, self.drift = None, 0.0
         loads, k, P, P_new = sp_.segment.loads, self.k, self.P, self.P_new
         lossy, rec, stopped = self.lossy, self.next_record(s_idx), False
+        costs, acc, prices = self.costs, 0.0, sp_.segment.prices
         while True:
             cur = k % L
             lam, chi, pm, ug = (b[cur] for b in bufs)
@@ -424,14 +439,21 @@ class _SampledRun:
                 rec = self.record(k, s_idx, cur, P, loads)
             if k >= k_end:
                 break
+            if costs is not None:  # C(x[k]), held on [t_k, t_k+1)
+                Pc = np.multiply(lam, inv2a)
+                Pc -= binv
+                if limited:
+                    np.clip(Pc, lo, hi, out=Pc)
+                acc += float(Pc @ (p.alpha * Pc + p.beta)) + float(prices @ ug)
             nxt = (k + 1) % L
             lam_n, chi_n, pm_n, ug_n = (b[nxt] for b in bufs)
             if lossy:
                 r_lam, r_chi, r_ug, r_pm = self.received((k - d) % L, k - d)
             else:
                 r_lam, r_chi, r_pm, r_ug = (b[(k - d) % L] for b in bufs)
-            nb_lam, nb_chi = Mlam @ r_lam, Mchi @ r_chi
-            nb_ug = Mug @ r_ug + Mref @ r_pm
+            nb_lam, nb_chi = Mlam(r_lam), Mchi(r_chi)  # each its own reused output
+            nb_ug = Mug(r_ug)
+            nb_ug += Mref(r_pm)
             # λ: own state current, neighbours' received (h folded into the messages)
             np.multiply(h_lam_loc, lam, out=lam_n)
             lam_n += nb_lam
@@ -460,6 +482,8 @@ class _SampledRun:
                 stopped = True
                 break
         self.k, self.P, self.P_new = k, P, P_new
+        if costs is not None:
+            costs.append(acc * h / 3600.0)
         self.finish_segment(s_idx, sp_, stopped)
         return stopped
 

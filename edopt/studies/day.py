@@ -43,15 +43,19 @@ import scipy.sparse as sp
 from scipy.integrate import simpson
 
 from ..design import plan as planning
+from ..errors import OptionError
+from ..pipeline import run_plan
 from ..run.continuous import simulate
 from ..run.piecewise import simulate_piecewise, spectrum
 from ..run.loop import closed_loop, ug_allocation
 
-__all__ = ["DAY_RULES", "DayRun", "DayStudy", "day_study", "run_rule", "with_rule", "cost_rate",
+__all__ = ["DAY_MODELS", "DAY_RULES", "DayRun", "DayStudy", "day_study", "run_rule", "with_rule", "cost_rate",
            "interval_columns", "refined_times", "SETTLE_TOL", "REFINE"]
 
 #: The weight rules compared at the intervals (edopt.design.events.RULES).
 DAY_RULES = ("fixed", "redesign", "local", "warm")
+#: The execution models a day runs (the agents would take hours: 864 000 rounds at 0.1 s).
+DAY_MODELS = ("continuous", "sampled")
 #: An interval has settled when every tracking error at its end is below this fraction of
 #: its scale (MC: max γ; powers: max |P_M*| and max |P_UG*|).
 SETTLE_TOL = 1e-3
@@ -98,12 +102,16 @@ class DayRun:
     plan_time: float
     mc_series: np.ndarray = field(repr=False)  # (m, T) flexible agents' MCs
     gap_series: np.ndarray = field(repr=False)  # (T,) C − C* [$/h]
+    diverged_at: float | None = None  # [s] a sampled run that stopped (None: ran the day)
 
     def to_dict(self) -> dict:
-        return {"rule": self.rule, "cost_of_distribution_usd": float(self.cost_gap.sum()),
-                "imbalance_kwh": float(self.imbalance_kwh.sum()),
-                "intervals_settled": int(self.settled.sum()),
-                "design_messages": int(self.messages.sum())}
+        d = {"rule": self.rule, "cost_of_distribution_usd": float(self.cost_gap.sum()),
+             "imbalance_kwh": float(self.imbalance_kwh.sum()),
+             "intervals_settled": int(self.settled.sum()),
+             "design_messages": int(self.messages.sum())}
+        if self.diverged_at is not None:
+            d["diverged_at_s"] = float(self.diverged_at)
+        return d
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,10 +130,27 @@ class DayStudy:
     runs: tuple  # DayRun per rule
     time: np.ndarray = field(repr=False)  # (T,) the output grid (every run's)
     dt: float = 0.0
+    model: str = "continuous"  # execution model (DAY_MODELS)
+    model_options: dict = field(default_factory=dict)  # the sampled model's options
+
+    @property
+    def model_words(self) -> str:
+        """The execution model in words, for the report and the CLI."""
+        if self.model == "continuous":
+            return "exact continuous model"
+        o = self.model_options
+        extra = "" if o.get("loss_compensation", "none") == "none" else \
+            f", loss compensation {o['loss_compensation']}"
+        return (f"sampled model (h = {o.get('sample'):g} s, delay {o.get('delay', 0)} steps, "
+                f"loss {o.get('loss', 0.0):g}, seed {o.get('seed')}{extra}; cost summed exactly over "
+                "the held samples)")
 
     def to_dict(self) -> dict:
-        return {"problem": self.problem_name, "intervals": len(self.t_start), "dt_s": self.dt,
-                "rules": [r.to_dict() for r in self.runs]}
+        d = {"problem": self.problem_name, "intervals": len(self.t_start), "dt_s": self.dt,
+             "rules": [r.to_dict() for r in self.runs]}
+        if self.model != "continuous":  # the continuous day's file stays as it was
+            d["model"] = {"name": self.model, **self.model_options}
+        return d
 
 
 def with_rule(p, rule: str):
@@ -183,17 +208,28 @@ def refined_times(p, dt: float) -> list[float]:
                   if s.t_start + o < s.t_end)
 
 
-def run_rule(p, rule: str, *, dt: float):
+def run_rule(p, rule: str, *, dt: float, model: str = "continuous", options=None):
     """Plan and simulate ``p`` with every event's rule set to ``rule``: (plan, trajectory,
-    plan time, simulation time).  The exact continuous model: the piecewise route
-    (:func:`edopt.run.piecewise.simulate_piecewise`) without DG limits, else ``simulate``."""
+    plan time, simulation time).  ``continuous`` (default) is the exact continuous model:
+    the piecewise route (:func:`edopt.run.piecewise.simulate_piecewise`) without DG limits,
+    else ``simulate``.  ``sampled`` runs :func:`edopt.run.sampled.simulate_sampled` with
+    ``options`` (``sample``, ``delay``, ``loss``, ``seed``, ``loss_compensation``) through
+    :func:`edopt.pipeline.run_plan`, recording every ``dt`` and at the refined times."""
+    if model not in DAY_MODELS:
+        raise OptionError(f"model: a day runs one of {', '.join(DAY_MODELS)}, found {model!r}")
     q = with_rule(p, rule)
     t0 = time.perf_counter()
     pl = planning.plan(q, ground_truth=q.has_dg_limits)
     t1 = time.perf_counter()
     times = refined_times(q, dt)
-    tr = simulate(q, pl, dt=dt, times=times) if q.has_dg_limits else \
-        simulate_piecewise(q, pl, dt=dt, times=times, cost=True)
+    if model == "sampled":
+        tr = run_plan(q, pl, model="sampled", options={**(options or {}), "dt": dt,
+                                                        "times": times, "cost": True})
+    elif options:
+        raise OptionError(f"the continuous day takes no model options, found {sorted(options)}")
+    else:
+        tr = simulate(q, pl, dt=dt, times=times) if q.has_dg_limits else \
+            simulate_piecewise(q, pl, dt=dt, times=times, cost=True)
     return pl, tr, t1 - t0, time.perf_counter() - t1
 
 
@@ -201,44 +237,61 @@ def _optimum(sp_):
     return sp_.optimum if sp_.optimum is not None else sp_.reachable
 
 
-def day_study(p, *, rules=DAY_RULES, dt: float = 5.0, progress=None) -> DayStudy:
-    """Every number of the day report: each rule of ``rules`` run on ``p`` (the exact
-    continuous model, output step ``dt`` [s]) against each interval's centralized optimum."""
+def day_study(p, *, rules=DAY_RULES, dt: float = 5.0, progress=None,
+              model: str = "continuous", options=None) -> DayStudy:
+    """Every number of the day report: each rule of ``rules`` run on ``p`` (output step
+    ``dt`` [s]) against each interval's centralized optimum.  ``model``: ``continuous``
+    (default: exact) or ``sampled`` with ``options`` (see :func:`run_rule`).  A sampled run
+    that diverges stops there: every interval from the one it diverged in on is NaN (not
+    settled) and the run's ``diverged_at`` says when."""
     say = progress or (lambda *a: None)
+    options = dict(options or {})
+    if model == "sampled" and options.get("seed") is None:
+        # one seed for every rule (they meet the same losses), drawn here and reported
+        options["seed"] = int(np.random.SeedSequence().entropy)
     segs = p.segments
     K = len(segs)
     kind = tuple("first" if s.index == 0 else
                  ("tariff" if s.prices is not segs[s.index - 1].prices else "load") for s in segs)
     runs = []
-    T = None
+    T = np.zeros(0)
     central_rate = target = None
     for r_i, rule in enumerate(rules):
         say(r_i, len(rules), f"day: rule {rule}")
-        pl, tr, t_plan, t_sim = run_rule(p, rule, dt=dt)
+        pl, tr, t_plan, t_sim = run_rule(p, rule, dt=dt, model=model, options=options)
+        stop = getattr(tr, "diverged_at", None)
         q = tr.problem
-        T = tr.time
+        if len(tr.time) > len(T):
+            T = tr.time
         opt = [_optimum(s) for s in pl.segments]
         P_UG_opt = np.array([s.segment.W.T @ o.P_M for s, o in zip(pl.segments, opt)])
         central_rate = np.array([float(np.sum(q.alpha * o.P**2 + q.beta * o.P)
                                        + s.segment.prices @ u)
                                  for s, o, u in zip(pl.segments, opt, P_UG_opt)])
         target = np.array([s.segment.target_prices for s in pl.segments])
-        arr = {k: np.zeros(K) for k in ("gap", "cen", "imb", "mce", "pme", "uge", "mci", "pmi",
-                                        "ugi", "slow")}
+        arr = {k: np.full(K, np.nan) for k in ("gap", "imb", "mce", "pme", "uge", "mci", "pmi",
+                                               "ugi", "slow")}
+        arr["cen"] = np.zeros(K)
         settled = np.zeros(K, bool)
         eig_cache: dict = {}
-        gap_series = np.zeros(len(T))
+        gap_series = np.full(len(tr.time), np.nan)
         for k, s in enumerate(pl.segments):
             seg = s.segment
-            cols = interval_columns(T, seg.t_start, seg.t_end)
-            t = T[cols]
+            arr["cen"][k] = central_rate[k] * (seg.t_end - seg.t_start) / 3600.0
+            arr["slow"][k] = _slowest(q, s, eig_cache)
+            if stop is not None and seg.t_end > stop - 1e-9:
+                continue  # the run stopped in or before this interval: no numbers
+            cols = interval_columns(tr.time, seg.t_start, seg.t_end)
+            t = tr.time[cols]
             lam, PM, PUG = tr.lam[:, cols], tr.P_M[:, cols], tr.P_UG[:, cols]
             gap = cost_rate(q, lam, PUG, seg.prices) - central_rate[k]
             gap_series[cols] = gap
             hours = t / 3600.0
-            arr["cen"][k] = central_rate[k] * (seg.t_end - seg.t_start) / 3600.0
             exact = tr.execution.get("cost_integral_usd")
-            arr["gap"][k] = exact[k] - arr["cen"][k] if exact is not None else simpson(gap, x=hours)
+            # the sampled model's sums cover its sample-aligned span of the interval
+            span = tr.execution.get("cost_span_s", [(seg.t_start, seg.t_end)] * K)[k]
+            arr["gap"][k] = (exact[k] - central_rate[k] * (span[1] - span[0]) / 3600.0
+                             if exact is not None else simpson(gap, x=hours))
             bal = q.output(lam).sum(axis=0) + PUG.sum(axis=0) - seg.loads.sum()
             arr["imb"][k] = simpson(bal, x=hours)
             gam = target[k][q.dg_subgrid]
@@ -252,12 +305,21 @@ def day_study(p, *, rules=DAY_RULES, dt: float = 5.0, progress=None) -> DayStudy
             settled[k] = (e_mc[-1] <= SETTLE_TOL * np.max(gam)
                           and e_pm[-1] <= SETTLE_TOL * max(np.max(np.abs(opt[k].P_M)), 1.0)
                           and e_ug[-1] <= SETTLE_TOL * max(np.max(np.abs(P_UG_opt[k])), 1.0))
-            arr["slow"][k] = _slowest(q, s, eig_cache)
-        runs.append(DayRun(rule, arr["gap"], arr["cen"], arr["imb"], arr["mce"], arr["pme"],
-                           arr["uge"], arr["mci"], arr["pmi"], arr["ugi"], settled,
-                           _messages(q, pl, rule), arr["slow"], t_sim, t_plan,
-                           tr.lam[p.flexible], gap_series))
+        runs.append(dict(rule=rule, cost_gap=arr["gap"], central_cost=arr["cen"],
+                         imbalance_kwh=arr["imb"], mc_end=arr["mce"], pm_end=arr["pme"],
+                         ug_end=arr["uge"], mc_int=arr["mci"], pm_int=arr["pmi"],
+                         ug_int=arr["ugi"], settled=settled, messages=_messages(q, pl, rule),
+                         slowest=arr["slow"], sim_time=t_sim, plan_time=t_plan,
+                         mc_series=tr.lam[p.flexible], gap_series=gap_series, diverged_at=stop))
     say(len(rules), len(rules), "day: done")
+    # a diverged run's series stop early: NaN to the common grid (the longest run's)
+    for r in runs:
+        for key in ("mc_series", "gap_series"):
+            x = r[key]
+            if x.shape[-1] < len(T):
+                pad = np.full(x.shape[:-1] + (len(T) - x.shape[-1],), np.nan)
+                r[key] = np.concatenate([x, pad], axis=-1)
     return DayStudy(p.name, np.array([s.t_start for s in segs]), np.array([s.t_end for s in segs]),
                     kind, np.array([s.loads.sum() for s in segs]), np.array([s.prices for s in segs]),
-                    target, central_rate, tuple(runs), T, dt)
+                    target, central_rate, tuple(DayRun(**r) for r in runs), T, dt, model,
+                    options)
