@@ -92,7 +92,7 @@ def test_fastest_sampled_with_delay_against_a_brute_force_grid():
     A = np.ones((3, 3)) - np.eye(3)
     g = design_graph(A, v, objective="fastest-sampled", pinned=pinned.astype(bool), K=K,
                      sample=h, delay=d)
-    W = _grid_points(A, v, g.rho, g.lo, 17)
+    W = _grid_points(A, v, g.rho, g.lo, 9)  # 729 designs (17 per row, 4913, took 10-25 s)
     rads = [spectral_radius_delayed(Block("b", K, 1 + pinned, sp.csr_array(Wk / g.rho)), h, d)
             for Wk in W]
     assert g.certificate.design_radius <= min(rads) + 1e-9

@@ -135,10 +135,11 @@ def test_random_problem_250_with_limits_runs():
     rel = np.linspace(0.0, 200.0, 401)
     X, log = propagate_clipped(p, Mp, gp, x0, rel)
     assert log.count > 100 and np.all(np.isfinite(X))
-    # a spot check of the state at 5 s against solve_ivp of the clipped loop
-    Y = integrate_ivp(Mp, gp, x0, rel[:11], method="DOP853", rtol=1e-11, atol=1e-11,
+    # a spot check of the first 2 s against solve_ivp of the clipped loop (DOP853 at 1e-11
+    # over 5 s took 7-15 s of the suite)
+    Y = integrate_ivp(Mp, gp, x0, rel[:5], method="DOP853", rtol=1e-11, atol=1e-11,
                       saturation=p)
-    assert np.abs(X[:, :11] - Y).max() <= 1e-6 * np.abs(Y).max()
+    assert np.abs(X[:, :5] - Y).max() <= 1e-6 * np.abs(Y).max()
 
 
 def test_sign_pieces_finds_every_sign_change_of_a_random_polynomial():
