@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from .bench_more import bench_day, bench_robust, bench_saturated
+from .bench_more import bench_day, bench_robust, bench_sampled, bench_saturated
 from .benchgoals import goals_markdown
 from .benchcore import PROBLEMS_DIR, SLOW_SINGLE_RUN, Row, bench_graph, machine, timed
 
@@ -389,7 +389,7 @@ def run_bench(*, quick: bool = False, repeat: int = 5, sizes: dict | None = None
                 f"({r.runs}) {ratio}  {r.accuracy}")
     for fn in (_bench_weights, _bench_objectives, _bench_fastest, _bench_centralized, _bench_simulate):
         fn(sz, repeat, rows, show)
-    for fn in (bench_saturated, bench_robust, bench_day):  # full: the default full sizes only
+    for fn in (bench_saturated, bench_robust, bench_day, bench_sampled):  # full: the default full sizes only
         fn(sz | {"full": not quick and sizes is None}, repeat, rows, show)
     return rows
 

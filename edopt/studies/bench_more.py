@@ -1,13 +1,14 @@
 """Benchmark groups of ``edopt bench`` beside :mod:`edopt.studies.bench`: the network-aware
-objectives' design time, a day of 96 intervals, and the clipped loop with DG limits (each
-against a baseline run in the same process)."""
+objectives' design time, a day of 96 intervals, the clipped loop with DG limits and the
+sampled model per step (each against a baseline run in the same process)."""
 from __future__ import annotations
 
 import numpy as np
 
 from .benchcore import PROBLEMS_DIR, Row, bench_graph, timed
 
-__all__ = ["bench_robust", "bench_day", "bench_saturated", "RK45_SATURATED_MAX", "DAY_GOALS", "RK45_DAY_ALL_RULES"]
+__all__ = ["bench_robust", "bench_day", "bench_saturated", "bench_sampled", "SAMPLED_H",
+           "RK45_SATURATED_MAX", "DAY_GOALS", "RK45_DAY_ALL_RULES"]
 
 #: Largest state count at which the saturated benchmark runs RK45 on the clipped loop.
 RK45_SATURATED_MAX = 20_000
@@ -199,5 +200,62 @@ def bench_saturated(sizes, repeat, rows, log):
                Row("simulation with DG limits (clipped loop)", N,
                    "edopt exact (saturate: switches on exact P̂)", te, ne, acc, tr / te)]
         for r in new:
+            rows.append(r)
+            log(r)
+
+
+#: Steps of the sampled-model benchmark: the paper-sized problem over its horizon, the large
+#: one over a tenth of it (h = SAMPLED_H).
+SAMPLED_H = 0.1
+
+
+def bench_sampled(sizes, repeat, rows, log):
+    """The sampled execution model per step (edopt.run.sampled, d = 0, no loss, no DG
+    limits) against the bare loop it must equal: forward Euler x ← (I + hM)x + hg on the
+    same closed loop, one sparse product per step (the floor), in the same process.  The
+    accuracy column is the largest difference of the two trajectories.  Sizes: m subgrids
+    × 4 DGs of ``random_problem`` (8: the paper's size; ``sizes["sampled"]``, default
+    [8, 10 000] in full mode, [8] in quick mode)."""
+    from dataclasses import replace
+
+    import scipy.sparse as sp
+
+    from ..design.plan import plan
+    from ..model.synth import random_problem
+    from ..run.loop import closed_loop
+    from ..run.sampled import simulate_sampled
+
+    h = SAMPLED_H
+    for m in sizes.get("sampled", [8, 10_000] if sizes.get("full", False) else [8]):
+        p = random_problem(m, seed=3, n_pinned=max(1, m // 10))
+        if m > 100:
+            p = replace(p, horizon=p.horizon / 10)
+        steps = int(round(p.horizon / h))
+        pl = plan(p, ground_truth=False)
+        sp0 = pl.segments[0]
+        M, g = closed_loop(p, p.segments[0], sp0.omega, sp0.R)
+        N = M.shape[0]
+        F = sp.csr_array(sp.identity(N, format="csr") + h * M)
+        c = h * np.asarray(g, float)
+        x0 = np.concatenate([p.initial.lam, p.initial.chi, p.initial.P_M, p.initial.P_UG])
+
+        def bare():
+            x = x0.copy()
+            for _ in range(steps):
+                x = F @ x + c
+            return x
+
+        tb, nb, xb = timed(bare, min(repeat, 3))
+        te, ne, tr = timed(lambda: simulate_sampled(p, pl, sample=h, dt=p.horizon / 10),
+                           min(repeat, 3))
+        xe = np.concatenate([tr.lam[:, -1], tr.chi[:, -1], tr.P_M[:, -1], tr.P_UG[:, -1]])
+        err = float(np.abs(xe - xb).max())
+        grp = "sampled model (d = 0, h = 0.1 s)"
+        for r in (Row(grp, N, "bare loop x ← (I + hM)x + hg, one sparse product per step", tb,
+                      nb, f"{m} subgrids × 4 DGs, {steps} steps: {tb / steps * 1e6:.3g} µs per "
+                      "step", note="baseline"),
+                  Row(grp, N, "edopt simulate_sampled", te, ne,
+                      f"{te / steps * 1e6:.3g} µs per step; max |Δ| vs the bare loop at "
+                      f"the end {err:.1e}", tb / te)):
             rows.append(r)
             log(r)
