@@ -421,7 +421,7 @@ class _SampledRun:
         n, flexible, lo, hi = p.n, p.flexible, p.p_min, p.p_max
         inv2a, binv, limited = self.inv2a, p.beta * self.inv2a, p.has_dg_limits
         folf = (~p.is_flexible).astype(float)
-        dP, dP_fol, pm_fix = np.empty(n), np.empty(n), np.empty(p.m)
+        dP, dP_fol = np.empty(n), np.empty(n)
         self.inject_loads(sp_.segment, sp_.handover)
         self.active = None if not sp_.segment.partial else np.asarray(sp_.segment.active, float)
         F = SegmentStep(p, self.ch, sp_).folded(h)
@@ -432,9 +432,10 @@ class _SampledRun:
         loads, k, P, P_new = sp_.segment.loads, self.k, self.P, self.P_new
         lossy, rec, stopped = self.lossy, self.next_record(s_idx), False
         costs, acc, prices = self.costs, 0.0, sp_.segment.prices
+        rows = [tuple(b[r] for b in bufs) for r in range(L)]  # the ring's row views, once
         while True:
             cur = k % L
-            lam, chi, pm, ug = (b[cur] for b in bufs)
+            lam, chi, pm, ug = rows[cur]
             if k == rec:
                 rec = self.record(k, s_idx, cur, P, loads)
             if k >= k_end:
@@ -446,11 +447,11 @@ class _SampledRun:
                     np.clip(Pc, lo, hi, out=Pc)
                 acc += float(Pc @ (p.alpha * Pc + p.beta)) + float(prices @ ug)
             nxt = (k + 1) % L
-            lam_n, chi_n, pm_n, ug_n = (b[nxt] for b in bufs)
+            lam_n, chi_n, pm_n, ug_n = rows[nxt]
             if lossy:
                 r_lam, r_chi, r_ug, r_pm = self.received((k - d) % L, k - d)
             else:
-                r_lam, r_chi, r_pm, r_ug = (b[(k - d) % L] for b in bufs)
+                r_lam, r_chi, r_pm, r_ug = rows[(k - d) % L]
             nb_lam, nb_chi = Mlam(r_lam), Mchi(r_chi)  # each its own reused output
             nb_ug = Mug(r_ug)
             nb_ug += Mref(r_pm)
@@ -465,7 +466,7 @@ class _SampledRun:
                 np.clip(P_new, lo, hi, out=P_new)
             np.subtract(P_new, P, out=dP)
             # χ (followers; χ_f stays: its row is zero) and P_M (the flexible agent's)
-            np.take(chi, flexible, out=pm_fix)
+            pm_fix = chi[flexible]  # (indexing: np.take with out= is the slower path)
             pm_fix *= h_pm_loc
             np.multiply(h_chi_loc, chi, out=chi_n)
             chi_n += nb_chi[:n]
@@ -473,7 +474,7 @@ class _SampledRun:
             chi_n -= dP_fol
             np.add(pm, pm_fix, out=pm_n)
             pm_n += nb_chi[n:]
-            pm_n -= np.take(dP, flexible, out=pm_fix)
+            pm_n -= dP[flexible]
             np.multiply(h_ug_loc, ug, out=ug_n)
             ug_n += nb_ug
             k += 1
