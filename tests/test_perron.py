@@ -203,3 +203,89 @@ def test_warm_start_from_the_previous_vector_takes_few_steps():
     fresh = perron_root(B)
     assert warm.converged and warm.iterations < fresh.iterations
     np.testing.assert_allclose(warm.rho, fresh.rho, rtol=1e-12, atol=0)
+
+
+def _cw(A, x):
+    """Collatz–Wielandt bounds of A at x > 0, computed here (not by edopt)."""
+    r = (A @ x) / x
+    return r.min(), r.max()
+
+
+def _skewed_digraph(m, seed, decades):
+    """A random strong digraph whose weights span ``decades`` (Perron vector skewed)."""
+    e = random_strong_digraph(m, 3.0, seed=seed)
+    w = 10.0 ** np.random.default_rng(seed).uniform(-decades / 2, decades / 2, len(e))
+    return sp.csr_array((w, (e[:, 0], e[:, 1])), shape=(m, m))
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e200, 1e-200])
+@pytest.mark.parametrize("kind", ["random", "skewed", "cycle+chord", "periodic"])
+def test_power_route_with_buffers_and_carried_bounds_matches_lapack(kind, scale):
+    """Above DENSE_RHO_MAX (the power route): ρ against LAPACK's eigenvalues on small
+    graphs, with weights scaled so that an iterate would overflow / underflow within a
+    few unnormalised steps; the returned bracket is the CW bracket of the returned x."""
+    m = 260
+    if kind == "random":
+        A = _adj(random_strong_digraph(m, 3.0, seed=3), m)
+    elif kind == "skewed":
+        A = _skewed_digraph(m, 4, decades=8)
+    elif kind == "cycle+chord":  # a long cycle and one chord: cycles 260 and 131, gcd 1
+        e = np.array([((i + 1) % m, i) for i in range(m)] + [(0, 130)])
+        A = _adj(e, m)
+    else:  # a bidirectional ring of even length: period 2
+        e = np.array([(i, (i + s) % m) for i in range(m) for s in (1, -1)])
+        A = _adj(e, m)
+    want = float(np.max(np.linalg.eigvals(A.toarray()).real)) * scale
+    r = spectral_radius(A * scale)
+    assert r.converged and r.lower <= r.rho <= r.upper
+    np.testing.assert_allclose(r.rho, want, rtol=2e-11, atol=0)
+    x = np.exp(r.log_x)
+    lo, hi = _cw(A * scale, x)
+    np.testing.assert_allclose([r.lower, r.upper], [lo, hi], rtol=1e-13, atol=0)
+    np.testing.assert_allclose(r.x, x, rtol=1e-13, atol=0)
+
+
+@pytest.mark.parametrize("shift", [1.0, 0.5, -0.3])
+def test_given_shifts_give_the_same_root(shift):
+    """N + sI with a given shift (fastest passes 1.0), and a negative one (tried while
+    the iterate stays positive): the same ρ as LAPACK."""
+    m = 300
+    A = _adj(random_strong_digraph(m, 3.0, seed=11), m)
+    want = float(np.max(np.linalg.eigvals(A.toarray()).real))
+    r = perron_root(A, tol=1e-12, shift=shift)
+    assert r.converged and r.route == "power"
+    np.testing.assert_allclose(r.rho, want, rtol=1e-11, atol=0)
+    assert r.lower <= r.rho <= r.upper and r.width <= 1e-12
+
+
+def test_a_reducible_input_above_the_dense_size_still_brackets_rho():
+    """Two strong blocks, the first feeding the second: ρ = the larger block's; the answer
+    never raises and its bracket holds the LAPACK value."""
+    m = 240
+    a = random_strong_digraph(120, 3.0, seed=1)
+    b = random_strong_digraph(120, 2.0, seed=2) + 120
+    e = np.vstack([a, b, [[120, 0]]])  # receiver 120 (block b) hears sender 0 (block a)
+    A = _adj(e, m)
+    want = float(np.max(np.linalg.eigvals(A.toarray()).real))
+    r = perron_root(A, tol=1e-11)
+    assert r.lower <= want * (1 + 1e-12) and r.upper >= want * (1 - 1e-12)
+    if r.converged:
+        np.testing.assert_allclose(r.rho, want, rtol=1e-10, atol=0)
+
+
+def test_int64_and_int32_indices_and_duplicates_give_the_same_answer():
+    """The 32-bit copy of the indices and the kept duplicates change nothing: duplicate
+    entries add (scipy's product), as in the matrix the caller meant."""
+    m = 400
+    e = random_strong_digraph(m, 3.0, seed=6)
+    A = _adj(e, m)
+    A64 = sp.csr_array((A.data, A.indices.astype(np.int64), A.indptr.astype(np.int64)),
+                       shape=A.shape)
+    rows = np.repeat(np.arange(m), np.diff(A.indptr))
+    order = np.argsort(np.r_[rows, rows], kind="stable")
+    dup = sp.csr_array((np.ones(2 * A.nnz), np.r_[A.indices, A.indices][order],
+                        2 * A.indptr), shape=(m, m))  # every entry twice, not summed
+    assert not dup.has_canonical_format
+    r32, r64, r2 = spectral_radius(A), spectral_radius(A64), spectral_radius(dup)
+    assert r32.matvecs == r64.matvecs and r32.rho == r64.rho
+    np.testing.assert_allclose(r2.rho, 2 * r32.rho, rtol=1e-11, atol=0)

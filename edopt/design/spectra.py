@@ -47,6 +47,11 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+try:  # y += M x into a given buffer: the kernel scipy's own ``M @ x`` calls
+    from scipy.sparse._sparsetools import csr_matvec as _csr_matvec
+except ImportError:  # pragma: no cover - then M @ x and a copy
+    _csr_matvec = None
+
 __all__ = ["PerronRoot", "perron_root", "spectral_radius", "metzler_abscissa",
            "DENSE_RHO_MAX", "DENSE_FALLBACK_MAX", "RHO_TOL"]
 
@@ -117,10 +122,21 @@ class _Scaled:
         self.M = N
         self._rows = None
         self.matvecs = 0
+        self.flat = True  # l = 0: this basis is N's own
 
-    def matvec(self, x):
+    def product(self, x: np.ndarray, y: np.ndarray, s: float) -> None:
+        """y <- (M + sI) x in the buffer y: scipy's C kernel behind ``M @ x``, without
+        the new array (a new 8 MB array costs a tenth of a product at 10^6)."""
         self.matvecs += 1
-        return self.M @ x
+        M = self.M
+        if _csr_matvec is None:  # pragma: no cover - a scipy without the kernel
+            y[:] = M @ x + s * x if s else M @ x
+            return
+        if s:
+            np.multiply(x, s, out=y)
+        else:
+            y.fill(0.0)
+        _csr_matvec(M.shape[0], M.shape[1], M.indptr, M.indices, M.data, x, y)  # y += M x
 
     def to(self, lx: np.ndarray) -> None:
         """Move to the basis D = diag(exp(lx)) (then the vector exp(lx) is x = 1 here)."""
@@ -130,6 +146,7 @@ class _Scaled:
         if self._rows is None:
             self._rows = np.repeat(np.arange(self.N.shape[0]), np.diff(self.N.indptr))
         self.l = lx
+        self.flat = False
         # entry (i, j) of D⁻¹ N D is N_ij x_j / x_i <= (N x)_i / x_i: bounded near x*;
         # the clip only guards a wild start
         e = np.clip(lx[self.N.indices] - lx[self._rows], -745.0, 700.0)
@@ -148,6 +165,17 @@ class _Scaled:
         top = float(np.max(lx, initial=-np.inf))
         return lx - top if np.isfinite(top) else np.zeros(len(x))
 
+    def vector(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(exp(log x), log x) of :meth:`log_of`; in N's own basis without the exp."""
+        top = float(np.max(np.abs(x), initial=0.0))
+        if not self.flat or not (np.isfinite(top) and top > 0):
+            lx = self.log_of(x)
+            with np.errstate(under="ignore"):
+                return np.exp(lx), lx
+        xn = np.abs(x) / top
+        with np.errstate(divide="ignore"):
+            return xn, np.log(xn)
+
 
 def _bracket(M, x: np.ndarray, y=None) -> tuple[float, float, np.ndarray]:
     """Collatz–Wielandt bounds of M at x (x normalised to max 1); (−inf, inf) if x ≯ 0."""
@@ -163,67 +191,129 @@ def _bracket(M, x: np.ndarray, y=None) -> tuple[float, float, np.ndarray]:
 
 
 def _power(B: _Scaled, x, tol, max_iter, shift, probe: bool = True):
-    """Power iteration on B.M + s·I from x (this basis); the bracket is checked every
-    ``every`` steps (every step once it is close).
+    """Power iteration on B.M + s·I from x (this basis, positive), stopped by the bracket.
 
     ``shift=None``: s = 0, and s = AUTO_SHIFT·upper if the bracket has not contracted by
     :data:`AUTO_SLOW` per step after :data:`AUTO_PROBE` steps.  Returns (lower, upper,
     x, iterations, converged, left): with ``probe``, after :data:`POWER_PROBE` steps the
     bracket's observed contraction predicts the steps ``left``; if that exceeds
     10·POWER_PROBE the iteration stops so that the caller may choose a faster route.
+
+    A step is one product into a preallocated buffer and nothing else.  The bracket is
+    checked at steps 1 and 2, then every 4 steps, and once it contracts by less than
+    :data:`AUTO_SLOW` per step at 3/4 of the steps its contraction predicts are left (at
+    most :data:`CHECK_GAP`).  The iterate is rescaled only when needed: a check at x with
+    bracket [lo, hi] bounds every later iterate componentwise, lo^k x <= (N + sI)^k x <=
+    hi^k x (N + sI nonnegative), so log-bounds on the largest and smallest entries are
+    carried from check to check, and the iterate is normalised (its smallest entry looked
+    at, absorbed into the basis below :data:`RESCALE_MIN`) only when they would leave
+    [1e-290, 1e300], or span more than 250 decades, before the next check, or cannot be
+    carried (s < 0).
     """
     auto = shift is None
     s = 0.0 if auto else float(shift)
+    m = len(x)
+    x = np.array(x, dtype=float)  # own buffers: the caller's vector is never written
+    y, r = np.empty(m), np.empty(m)
+    bufs = (x, y, np.empty(m))
     lo_, hi_, xc = -np.inf, np.inf, x  # the last check: xc certifies [lo_, hi_]
     widths: list[tuple[int, float]] = []  # (step, width) at each check since the last shift
     period = None
     # at s = 0 a tail of length L is flushed exactly in L steps: wait that long (bounded)
     patience = max(POWER_PROBE, min(B.N.shape[0], 10 * POWER_PROBE)) if auto else POWER_PROBE
-    every = 4
-    it = 0
+    # log of bounds on the iterate's largest and smallest entries
+    with np.errstate(divide="ignore"):
+        lmax, lmin = math.log(max(float(x.max()), 1e-300)), float(np.log(max(float(x.min()), 0.0)))
+    gap, it, check = 4, 0, 1
     while it < max_iter:
         it += 1
-        y = B.matvec(x)
-        if it % every == 0 or it <= 2 or it == max_iter:
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ratio = y / x
-            lo_, hi_, xc = float(ratio.min()), float(ratio.max()), x
-            w = hi_ - lo_
-            if w <= tol * max(abs(hi_), 1e-300):
-                return lo_, hi_, x, it, True, 0.0
-            widths.append((it, w))
-            i0, w0 = widths[len(widths) // 2]  # contraction over the later half
-            if it - i0 >= 8 and np.isfinite(w) and w0 > 0:
-                q = (w / w0) ** (1.0 / (it - i0)) if w > 0 else 0.0
-                need = tol * max(abs(hi_), 1e-300) / max(w, 1e-300)
-                left = math.log(need) / math.log(q) if 0 < q < 1 else math.inf
-                every = 1 if left < 6 else 4
-                if auto and s == 0.0 and it >= AUTO_PROBE and not q < AUTO_SLOW \
-                        and period is None:
-                    # not contracting at s = 0: periodic (then N + sI, primitive for any
-                    # s > 0; s = ρ/2 maps −ρ to ρ/2), or a long tail still being
-                    # flushed (exactly, in as many steps as it is long: keep s = 0)
-                    period = _period(B.N)
-                    if period > 1:
-                        s, widths = AUTO_SHIFT * hi_, []
-                elif probe and it >= patience and left > 10 * POWER_PROBE:
-                    return lo_, hi_, x, it, False, left
-        if s:
-            y = y + s * x
-        top = float(y.max())
-        if not (np.isfinite(top) and top > 0):
-            break
-        if s < 0 and not y.min() > 0:
-            s = 0.0  # a shift below the diagonal lost positivity: back to N itself
+        if it < check and it < max_iter:  # a plain step: y <- (M + sI) x, nothing else
+            B.product(x, y, s)
+            x, y = y, x
             continue
-        x = y / top
-        if x.min() < RESCALE_MIN:
-            if not x.min() > 0:
-                break  # a zero entry: reducible input, the bracket cannot close
-            xc = xc / x  # the checked vector in the new basis
-            xc = xc / xc.max()
-            x = B.absorb(x)
+        B.product(x, y, 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            np.divide(y, x, out=r)
+        lo_, hi_, xc = float(r.min()), float(r.max()), x
+        w = hi_ - lo_
+        if w <= tol * max(abs(hi_), 1e-300):
+            return lo_, hi_, x, it, True, 0.0
+        widths.append((it, w))
+        i0, w0 = widths[len(widths) // 2]  # contraction over the later half
+        gap = 4
+        if it - i0 >= 8 and np.isfinite(w) and w0 > 0:
+            q = (w / w0) ** (1.0 / (it - i0)) if w > 0 else 0.0
+            need = tol * max(abs(hi_), 1e-300) / max(w, 1e-300)
+            left = math.log(need) / math.log(q) if 0 < q < 1 else math.inf
+            if q < AUTO_SLOW:
+                gap = max(1, min(CHECK_GAP, int(0.75 * left)))
+            if auto and s == 0.0 and it >= AUTO_PROBE and not q < AUTO_SLOW \
+                    and period is None:
+                # not contracting at s = 0: periodic (then N + sI, primitive for any
+                # s > 0; s = ρ/2 maps −ρ to ρ/2), or a long tail still being
+                # flushed (exactly, in as many steps as it is long: keep s = 0)
+                period = _period(B.N)
+                if period > 1:
+                    s, widths = AUTO_SHIFT * hi_, []
+            elif probe and it >= patience and left > 10 * POWER_PROBE:
+                return lo_, hi_, x, it, False, left
+        if s:
+            np.multiply(x, s, out=r)
+            y += r
+        # bounds on the iterates z_j = (N + sI)^j y, j = 0 .. gap (the next check's
+        # product): z_j <= (hi + s)^(j+1) x, z_j >= (lo + s)^(j+1) x
+        lg_hi, lg_lo = _log_pos(hi_ + s), _log_pos(lo_ + s)
+        gap = 1 if it < 2 or s < 0 else gap
+        lmax, lmin = lmax + lg_hi, lmin + lg_lo
+        if s < 0 or not _carried(lmax, lmin, lg_hi, lg_lo, gap):
+            top = float(y.max())  # rescale: the bounds would not last until the next check
+            if not (np.isfinite(top) and top > 0):
+                break
+            if s < 0 and not y.min() > 0:
+                s = 0.0  # a shift below the diagonal lost positivity: back to N itself
+                xc = next(b for b in bufs if b is not x and b is not y)
+                np.copyto(xc, x)  # x stays the iterate: keep the checked copy apart
+                lmax, lmin = lmax - lg_hi, lmin - lg_lo
+                check = it + 1
+                continue
+            np.divide(y, top, out=y)
+            low = float(y.min())
+            if low < RESCALE_MIN:
+                if not low > 0:
+                    break  # a zero entry: reducible input, the bracket cannot close
+                np.divide(x, y, out=x)  # the checked vector in the new basis
+                x /= x.max()
+                B.absorb(y)
+                y.fill(1.0)
+                low = 1.0
+            # y = z_0 exactly in [low, 1]; x <= y/(lo + s) and x >= y/(hi + s)
+            lmax, lmin = lg_hi - lg_lo, math.log(low) + lg_lo - lg_hi
+            if not _carried(lmax, lmin, lg_hi, lg_lo, gap):
+                gap = 1
+        lmax, lmin = lmax + (gap - 1) * lg_hi, lmin + (gap - 1) * lg_lo  # of z_(gap-1)
+        xc, x = x, y
+        y = next(b for b in bufs if b is not x and b is not xc)
+        check = it + gap
     return lo_, hi_, xc, it, False, math.inf
+
+
+#: Most steps between two bracket checks (the prediction of the steps left may be off).
+CHECK_GAP = 16
+# the range the iterate's entries must stay in between two rescalings: absolute, and
+# relative (smallest / largest: so that the vector normalised to max 1 keeps no zeros)
+_LOG_BIG, _LOG_SMALL, _LOG_SPREAD = (d * math.log(10.0) for d in (300.0, -290.0, -250.0))
+
+
+def _log_pos(v: float) -> float:
+    return math.log(v) if v > 0 and math.isfinite(v) else math.nan
+
+
+def _carried(lmax: float, lmin: float, lg_hi: float, lg_lo: float, k: int) -> bool:
+    """Whether log-bounds [lmin, lmax] on an iterate's entries, growing by at most lg_hi
+    and at least lg_lo (logs of the shifted bracket) per step, stay in range (above) for
+    k more steps (False when a bound is unknown: nan)."""
+    return bool(lmax + k * max(lg_hi, 0.0) < _LOG_BIG and lmin + k * min(lg_lo, 0.0) > _LOG_SMALL
+                and lmin - lmax + k * (lg_lo - lg_hi) > _LOG_SPREAD)
 
 
 def _period(N) -> int:
@@ -327,6 +417,19 @@ def _dense(M) -> np.ndarray:
     return np.abs(V[:, k].real)
 
 
+def _compact(N: sp.csr_array) -> sp.csr_array:
+    """N with 32-bit indices when they fit (its products are ~7-14 % faster than with
+    64-bit ones; the data are shared, not copied).  Duplicate entries are left alone:
+    every use here (products, the balanced basis, BFS, LU, dense) sums or ignores them."""
+    if N.indices.dtype == np.int32 and N.indptr.dtype == np.int32:
+        return N
+    if max(N.nnz, N.shape[0]) >= np.iinfo(np.int32).max:
+        return N
+    out = sp.csr_array(N.shape, dtype=float)
+    out.data, out.indices, out.indptr = N.data, N.indices.astype(np.int32), N.indptr.astype(np.int32)
+    return out
+
+
 def perron_root(N, *, tol: float = 1e-13, max_iter: int = 100_000, x0=None,
                 shift: float | None = None) -> PerronRoot:
     """ρ(N), its Perron vector and a Collatz–Wielandt bracket, for a nonnegative N.
@@ -353,8 +456,7 @@ def perron_root(N, *, tol: float = 1e-13, max_iter: int = 100_000, x0=None,
         Never raises for a nonnegative square input; see the module docstring for the
         order of the routes.
     """
-    N = sp.csr_array(N, dtype=float)
-    N.sum_duplicates()
+    N = _compact(sp.csr_array(N, dtype=float))
     m = N.shape[0]
     if m == 0:
         return PerronRoot(0.0, np.zeros(0), 0.0, 0.0, "empty", 0, True, np.zeros(0))
@@ -363,10 +465,11 @@ def perron_root(N, *, tol: float = 1e-13, max_iter: int = 100_000, x0=None,
     B = _Scaled(N)
     cands = []  # (lower, upper, log x, route, iterations)
 
-    def done(lo_, hi_, lx, route, it, conv):
+    def done(lo_, hi_, lx, route, it, conv, x=None):
         rho = 0.5 * (lo_ + hi_) if np.isfinite(hi_) and np.isfinite(lo_) else float(hi_)
-        with np.errstate(under="ignore"):
-            x = np.exp(lx)
+        if x is None:
+            with np.errstate(under="ignore"):
+                x = np.exp(lx)
         return PerronRoot(float(rho), x, float(lo_), float(hi_), route, int(it), bool(conv),
                           lx, B.matvecs)
 
@@ -377,15 +480,16 @@ def perron_root(N, *, tol: float = 1e-13, max_iter: int = 100_000, x0=None,
 
     def power(x, n, probe=True):
         lo_, hi_, x, it, conv, left = _power(B, x, tol, n, shift, probe)
-        return lo_, hi_, B.log_of(x), it, conv, left
+        x, lx = B.vector(x)
+        return lo_, hi_, lx, it, conv, left, x
 
     if m <= DENSE_RHO_MAX:
         lo_, hi_, x = _bracket(N, _dense(N))
         if ok(lo_, hi_):
             # polish with a few power steps: the bracket certifies it either way
-            plo, phi, plx, it, conv, _ = power(x, 50, probe=False)
+            plo, phi, plx, it, conv, _, px = power(x, 50, probe=False)
             if phi - plo < hi_ - lo_:
-                return done(plo, phi, plx, "dense", it, True)
+                return done(plo, phi, plx, "dense", it, True, px)
             return done(lo_, hi_, B.log_of(x), "dense", 0, True)
         if np.isfinite(hi_ - lo_):
             cands.append((lo_, hi_, B.log_of(x), "dense", 0))
@@ -396,9 +500,9 @@ def perron_root(N, *, tol: float = 1e-13, max_iter: int = 100_000, x0=None,
             x = x0 / x0.max()
             if x.min() < RESCALE_MIN:
                 x = B.absorb(x)
-    lo_, hi_, lx, it, conv, left = power(x, max_iter)
+    lo_, hi_, lx, it, conv, left, px = power(x, max_iter)
     if conv:
-        return done(lo_, hi_, lx, "power", it, True)
+        return done(lo_, hi_, lx, "power", it, True, px)
     cands.append((lo_, hi_, lx, "power", it))
     # power iteration is slow here: shift-invert when its LU is cheaper than the power
     # steps still needed (a long cycle: tiny envelope), else Arnoldi, else keep iterating
@@ -436,9 +540,9 @@ def perron_root(N, *, tol: float = 1e-13, max_iter: int = 100_000, x0=None,
     best = min(finite, key=lambda c: c[1] - c[0], default=None)
     if best is not None and it < max_iter:
         B.to(best[2])
-        plo, phi, plx, pit, pconv, _ = power(np.ones(m), max_iter - it, probe=False)
+        plo, phi, plx, pit, pconv, _, px = power(np.ones(m), max_iter - it, probe=False)
         if pconv:
-            return done(plo, phi, plx, "power", it + pit, True)
+            return done(plo, phi, plx, "power", it + pit, True, px)
         if np.isfinite(phi - plo):
             cands.append((plo, phi, plx, "power", it + pit))
     finite = [c for c in cands if np.isfinite(c[1] - c[0])]
