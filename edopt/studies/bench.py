@@ -83,7 +83,9 @@ def _bench_weights(sizes, repeat, rows, log):
                         note="baseline"))
         rows.append(Row("weights: ρ(𝒜) (power iteration, CW bracket)", m, "edopt", tr, nr,
                         f"ρ = {rho:.6f}, width {root.width:.1e}, converged {root.converged}, "
-                        f"{root.matvecs} mat-vecs = {tr / tm:.0f} mat-vecs' worth", tb / tr))
+                        f"{root.matvecs} mat-vecs = {tr / tm:.0f} mat-vecs' worth", tb / tr,
+                        note=f"products on a 32-bit-index copy; the unit stays A @ x on A as "
+                             f"given ({A.indices.dtype} indices)"))
         rows.append(Row("weights: min-norm design + certificate", m, "edopt", ts, ns,
                         f"residual {c.residual:.1e}, min ω {c.min_weight:.2e}, strongly connected {c.irreducible}"))
         rows.append(Row("weights: design + certificate + ρ (defaults)", m, "edopt", ta, na,
