@@ -166,13 +166,14 @@ class _Scaled:
         return lx - top if np.isfinite(top) else np.zeros(len(x))
 
     def vector(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(exp(log x), log x) of :meth:`log_of`; in N's own basis without the exp."""
+        """(exp(log x), log x) of :meth:`log_of`; in N's own basis without the exp, and
+        in x's place (x is a buffer the caller gives away)."""
         top = float(np.max(np.abs(x), initial=0.0))
         if not self.flat or not (np.isfinite(top) and top > 0):
             lx = self.log_of(x)
             with np.errstate(under="ignore"):
                 return np.exp(lx), lx
-        xn = np.abs(x) / top
+        xn = np.divide(np.abs(x, out=x), top, out=x)  # x is the iteration's own buffer
         with np.errstate(divide="ignore"):
             return xn, np.log(xn)
 
@@ -213,9 +214,9 @@ def _power(B: _Scaled, x, tol, max_iter, shift, probe: bool = True):
     auto = shift is None
     s = 0.0 if auto else float(shift)
     m = len(x)
-    x = np.array(x, dtype=float)  # own buffers: the caller's vector is never written
-    y, r = np.empty(m), np.empty(m)
-    bufs = (x, y, np.empty(m))
+    x = np.asarray(x, dtype=float)  # a buffer from here on (every caller passes its own)
+    y = np.empty(m)
+    bufs = (x, y, np.empty(m))  # the iterate, the product, the last checked (or scratch)
     lo_, hi_, xc = -np.inf, np.inf, x  # the last check: xc certifies [lo_, hi_]
     widths: list[tuple[int, float]] = []  # (step, width) at each check since the last shift
     period = None
@@ -232,6 +233,7 @@ def _power(B: _Scaled, x, tol, max_iter, shift, probe: bool = True):
             x, y = y, x
             continue
         B.product(x, y, 0.0)
+        r = next(b for b in bufs if b is not x and b is not y)  # xc is x from here on
         with np.errstate(divide="ignore", invalid="ignore"):
             np.divide(y, x, out=r)
         lo_, hi_, xc = float(r.min()), float(r.max()), x
@@ -487,7 +489,7 @@ def perron_root(N, *, tol: float = 1e-13, max_iter: int = 100_000, x0=None,
         lo_, hi_, x = _bracket(N, _dense(N))
         if ok(lo_, hi_):
             # polish with a few power steps: the bracket certifies it either way
-            plo, phi, plx, it, conv, _, px = power(x, 50, probe=False)
+            plo, phi, plx, it, conv, _, px = power(x.copy(), 50, probe=False)  # x is kept
             if phi - plo < hi_ - lo_:
                 return done(plo, phi, plx, "dense", it, True, px)
             return done(lo_, hi_, B.log_of(x), "dense", 0, True)
