@@ -168,12 +168,13 @@ class _Scaled:
     def vector(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(exp(log x), log x) of :meth:`log_of`; in N's own basis without the exp, and
         in x's place (x is a buffer the caller gives away)."""
-        top = float(np.max(np.abs(x), initial=0.0))
+        x = np.abs(x, out=x)  # x is the iteration's own buffer
+        top = float(np.max(x, initial=0.0))
         if not self.flat or not (np.isfinite(top) and top > 0):
             lx = self.log_of(x)
             with np.errstate(under="ignore"):
                 return np.exp(lx), lx
-        xn = np.divide(np.abs(x, out=x), top, out=x)  # x is the iteration's own buffer
+        xn = np.divide(x, top, out=x)
         with np.errstate(divide="ignore"):
             return xn, np.log(xn)
 
