@@ -13,17 +13,18 @@ vector.
 clique with a long directed tail: x decays like ρ⁻ᵏ along the tail, 40⁻²⁰⁰ ≈ 1e-320).
 Every route therefore works on a diagonal similarity D⁻¹ N D, D = diag(eˡ), with the
 log-scale l kept apart (:class:`_Scaled`): D⁻¹ N D is nonnegative with the same spectrum,
-and its bracket at x is N's bracket at D x, so nothing is lost.  Whenever an iterate's
-smallest entry falls below :data:`RESCALE_MIN` the iterate is absorbed into l (the
-iteration goes on, mathematically unchanged, at x = 1).  The answer carries ``log_x``
+and its bracket at x is N's bracket at D x, so nothing is lost.  When an iterate is
+rescaled (only as often as the range needs, :func:`_power`) and its smallest entry is
+below :data:`RESCALE_MIN`, the iterate is absorbed into l (the iteration goes on,
+mathematically unchanged, at x = 1).  The answer carries ``log_x``
 (finite everywhere) beside ``x = exp(log_x)``, which may underflow to 0 where the true
 vector is below 1e-308.
 
 The routes, tried in order (:func:`perron_root`):
 
 1. ``dense``: LAPACK eig for m <= :data:`DENSE_RHO_MAX`, kept when its bracket closes;
-2. ``power``: power iteration on N + sI, stopped by the bracket (checked every few
-   steps: a check costs a few vector passes, a mat-vec more).  With ``shift=None`` s = 0
+2. ``power``: power iteration on N + sI in preallocated buffers, stopped by the bracket
+   (checked every few steps: a check costs a few vector passes, see :func:`_power`).  With ``shift=None`` s = 0
    first (fastest when N is primitive: on a random sparse digraph the spectrum beyond ρ
    fills a disk, for which the plain power iteration is the optimal polynomial method),
    and s = :data:`AUTO_SHIFT`·ρ (N + sI is primitive for any irreducible N and s > 0)
