@@ -71,12 +71,15 @@ def _bench_weights(sizes, repeat, rows, log):
         tm, nm, _ = timed(lambda: A @ x1, max(repeat, 10))
         tb, nb, (bare_rho, bare_it) = timed(lambda: _bare_power(A, RHO_TOL), min(repeat, 3))
         tr, nr, root = timed(lambda: spectral_radius(A), min(repeat, 3))
+        tm2, nm2, _ = timed(lambda: A @ x1, max(repeat, 10))  # the unit on both sides of
+        tm, nm = 0.5 * (tm + tm2), nm + nm2  # the routes: a load change moves all three
         rho = root.rho
         ts, ns, d = timed(lambda: design_graph(A, v, rho=rho, eig_check=False), repeat)
         ta, na, da = timed(lambda: design_graph(A, v), min(repeat, 3))
         c = d.certificate
         rows.append(Row("weights: ρ(𝒜) (power iteration, CW bracket)", m, "one sparse mat-vec",
-                        tm, nm, f"|E| = {A.nnz}", note="baseline: the floor's unit"))
+                        tm, nm, f"|E| = {A.nnz}",
+                        note="baseline: the floor's unit (timed before and after the routes)"))
         rows.append(Row("weights: ρ(𝒜) (power iteration, CW bracket)", m,
                         "bare power iteration (numpy, same stopping rule)", tb, nb,
                         f"ρ = {bare_rho:.6f}, {bare_it} mat-vecs = {tb / tm:.0f} mat-vecs' worth",
