@@ -48,10 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-try:  # y += M x into a given buffer: the kernel scipy's own ``M @ x`` calls
-    from scipy.sparse._sparsetools import csr_matvec as _csr_matvec
-except ImportError:  # pragma: no cover - then M @ x and a copy
-    _csr_matvec = None
+from ..util.matvec import add_matvec, compact
 
 __all__ = ["PerronRoot", "perron_root", "spectral_radius", "metzler_abscissa",
            "DENSE_RHO_MAX", "DENSE_FALLBACK_MAX", "RHO_TOL"]
@@ -129,15 +126,11 @@ class _Scaled:
         """y <- (M + sI) x in the buffer y: scipy's C kernel behind ``M @ x``, without
         the new array (a new 8 MB array costs a tenth of a product at 10^6)."""
         self.matvecs += 1
-        M = self.M
-        if _csr_matvec is None:  # pragma: no cover - a scipy without the kernel
-            y[:] = M @ x + s * x if s else M @ x
-            return
         if s:
             np.multiply(x, s, out=y)
         else:
             y.fill(0.0)
-        _csr_matvec(M.shape[0], M.shape[1], M.indptr, M.indices, M.data, x, y)  # y += M x
+        add_matvec(self.M, x, y)  # y += M x
 
     def to(self, lx: np.ndarray) -> None:
         """Move to the basis D = diag(exp(lx)) (then the vector exp(lx) is x = 1 here)."""
@@ -421,19 +414,6 @@ def _dense(M) -> np.ndarray:
     return np.abs(V[:, k].real)
 
 
-def _compact(N: sp.csr_array) -> sp.csr_array:
-    """N with 32-bit indices when they fit (its products are ~7-14 % faster than with
-    64-bit ones; the data are shared, not copied).  Duplicate entries are left alone:
-    every use here (products, the balanced basis, BFS, LU, dense) sums or ignores them."""
-    if N.indices.dtype == np.int32 and N.indptr.dtype == np.int32:
-        return N
-    if max(N.nnz, N.shape[0]) >= np.iinfo(np.int32).max:
-        return N
-    out = sp.csr_array(N.shape, dtype=float)
-    out.data, out.indices, out.indptr = N.data, N.indices.astype(np.int32), N.indptr.astype(np.int32)
-    return out
-
-
 def perron_root(N, *, tol: float = 1e-13, max_iter: int = 100_000, x0=None,
                 shift: float | None = None) -> PerronRoot:
     """ρ(N), its Perron vector and a Collatz–Wielandt bracket, for a nonnegative N.
@@ -460,7 +440,7 @@ def perron_root(N, *, tol: float = 1e-13, max_iter: int = 100_000, x0=None,
         Never raises for a nonnegative square input; see the module docstring for the
         order of the routes.
     """
-    N = _compact(sp.csr_array(N, dtype=float))
+    N = compact(sp.csr_array(N, dtype=float))
     m = N.shape[0]
     if m == 0:
         return PerronRoot(0.0, np.zeros(0), 0.0, 0.0, "empty", 0, True, np.zeros(0))

@@ -18,7 +18,28 @@ try:  # scipy's CSR kernel: the one M @ x calls (a private module, hence the fal
 except ImportError:  # pragma: no cover - a scipy without it: the public product
     _csr_matvec = None
 
-__all__ = ["MatVec"]
+__all__ = ["MatVec", "add_matvec", "compact"]
+
+
+def compact(M: sp.csr_array) -> sp.csr_array:
+    """M with 32-bit indices when they fit (its products are ~7-14 % faster than with
+    64-bit ones; the data are shared, not copied).  Duplicate entries are left alone."""
+    if M.indices.dtype == np.int32 and M.indptr.dtype == np.int32:
+        return M
+    if max(M.nnz, M.shape[0]) >= np.iinfo(np.int32).max:
+        return M
+    out = sp.csr_array(M.shape, dtype=M.dtype)
+    out.data, out.indices, out.indptr = M.data, M.indices.astype(np.int32), M.indptr.astype(np.int32)
+    return out
+
+
+def add_matvec(M: sp.csr_array, x: np.ndarray, y: np.ndarray) -> None:
+    """y += M x in place (float64 CSR ``M`` with one index type, contiguous float64 x, y):
+    scipy's kernel, the sums ``M @ x`` makes; the public product where it is missing."""
+    if _csr_matvec is None:  # pragma: no cover - a scipy without the kernel
+        y += M @ x
+        return
+    _csr_matvec(M.shape[0], M.shape[1], M.indptr, M.indices, M.data, x, y)
 
 
 class MatVec:
@@ -29,14 +50,13 @@ class MatVec:
     """
 
     def __init__(self, M):
-        M = sp.csr_array(M)
+        M = compact(sp.csr_array(M))
         self.M = M
         self.shape = M.shape
         self.out = np.zeros(M.shape[0])
         self._fast = (_csr_matvec is not None and M.dtype == np.float64
                       and M.indptr.dtype == M.indices.dtype)
         if self._fast:
-            self._args = (M.shape[0], M.shape[1], M.indptr, M.indices, M.data)
             try:  # one trial call: a refusal (a changed signature) means the public product
                 self(np.zeros(M.shape[1]))
             except (TypeError, ValueError):  # pragma: no cover
@@ -47,5 +67,6 @@ class MatVec:
             return self.M @ x
         y = self.out
         y.fill(0.0)
-        _csr_matvec(*self._args, x, y)
+        _csr_matvec(self.shape[0], self.shape[1], self.M.indptr, self.M.indices, self.M.data,
+                    x, y)
         return y
