@@ -289,3 +289,20 @@ def test_int64_and_int32_indices_and_duplicates_give_the_same_answer():
     r32, r64, r2 = spectral_radius(A), spectral_radius(A64), spectral_radius(dup)
     assert r32.matvecs == r64.matvecs and r32.rho == r64.rho
     np.testing.assert_allclose(r2.rho, 2 * r32.rho, rtol=1e-11, atol=0)
+
+
+def test_tiny_entries_are_scaled_up_exactly_not_run_into_the_dense_fallback():
+    """ρ(2^e N) = 2^e ρ(N): a matrix with entries near 1e-200 (or subnormal) is scaled up by
+    a power of two first.  Unscaled, the long cycle's shift-invert LU underflowed and the
+    power route ran 10^5 products into the dense fallback (5 s at m = 260)."""
+    m = 260
+    e = np.array([((i + 1) % m, i) for i in range(m)] + [(0, 130)])
+    A = _adj(e, m)
+    base = perron_root(A, tol=1e-11)
+    for scale in (1e-200, 1e-310):
+        r = perron_root(A * scale, tol=1e-11, shift=None)
+        assert r.converged and r.route != "dense" and r.matvecs < 1000
+        assert r.lower <= r.rho <= r.upper
+        assert r.rho / scale == pytest.approx(base.rho, rel=1e-10)
+    r = perron_root(A * 1e-200, tol=1e-11, shift=1e-200)  # a given shift is scaled with N
+    assert r.converged and r.rho / 1e-200 == pytest.approx(base.rho, rel=1e-10)

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import math
 import warnings
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -76,6 +77,8 @@ RESCALE_MIN = 1e-100
 #: normalisation of eq. (MC), printed to 10 digits; the design uses the value it is given,
 #: so any accuracy is consistent, and 1e-11 saves ~8 power steps over 1e-13.
 RHO_TOL = 1e-11
+#: perron_root scales a matrix whose largest entry is below this up by a power of two.
+TINY_SCALE = 2.0 ** -64
 
 
 @dataclass(frozen=True, eq=False)
@@ -441,6 +444,18 @@ def perron_root(N, *, tol: float = 1e-13, max_iter: int = 100_000, x0=None,
         order of the routes.
     """
     N = compact(sp.csr_array(N, dtype=float))
+    # tiny entries: scale up by a power of two (exact; ρ(2^e N) = 2^e ρ(N)) so that the LU
+    # of shift-invert and the dense fallback do not underflow (at 1e-200 the power route
+    # ran 10^5 products into the dense fallback)
+    top = float(np.max(N.data, initial=0.0)) if N.nnz else 0.0
+    e = -int(np.frexp(top)[1]) if 0.0 < top < TINY_SCALE else 0
+    if e:
+        up = sp.csr_array((np.ldexp(N.data, e), N.indices, N.indptr), shape=N.shape)
+        s_ = None if shift is None else float(np.ldexp(shift, e))
+        r = perron_root(up, tol=tol, max_iter=max_iter, x0=x0, shift=s_)
+        return dataclasses.replace(r, rho=float(np.ldexp(r.rho, -e)),
+                                   lower=float(np.ldexp(r.lower, -e)),
+                                   upper=float(np.ldexp(r.upper, -e)))
     m = N.shape[0]
     if m == 0:
         return PerronRoot(0.0, np.zeros(0), 0.0, 0.0, "empty", 0, True, np.zeros(0))
