@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from edopt.design.krylov import perron_krylov
+from edopt.design.krylov import perron_krylov, perron_power
+from edopt.design import spectra
 from edopt.design.spectra import perron_root
 from edopt.model.synth import random_strong_digraph
 from edopt.studies.perron_cases import SPAN_DECADES, perron_case
@@ -47,3 +48,39 @@ def test_krylov_on_vectors_spanning_1e300_in_the_warm_basis(seed):
     r = perron_krylov(case.N, tol=1e-13, x0=x0)
     assert r.converged and r.route == "krylov"
     np.testing.assert_allclose(r.rho, case.rho, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_power_in_place_matches_lapack_and_the_power_route(seed, monkeypatch):
+    """perron_power against LAPACK's rightmost eigenvalue on small primitive digraphs
+    (odd seeds: weights over six decades, a vector over up to seven), and bit for bit against
+    perron_root's power route from the same warm start (the same steps and checks)."""
+    rng = np.random.default_rng(100 + seed)
+    m = int(rng.integers(40, 160))
+    e = random_strong_digraph(m, float(rng.uniform(2.0, 4.0)), seed=seed)
+    w = rng.uniform(0.5, 1.5, len(e)) if seed % 2 == 0 else np.exp(rng.uniform(-6, 0, len(e)))
+    N = sp.csr_array(sp.csr_array((w, (e[:, 0], e[:, 1])), shape=(m, m)) + sp.diags_array(rng.uniform(0.5, 1, m)))
+    want = float(np.max(np.linalg.eigvals(N.toarray()).real))
+    x0 = perron_root(N, tol=1e-13).x * np.exp(0.1 * rng.standard_normal(m))
+    monkeypatch.setattr(spectra, "DENSE_RHO_MAX", 0)  # perron_root's power route at this m
+    for tol in (1e-2, 1e-6, 1e-13):
+        r = perron_power(N, tol=tol, x0=x0)
+        assert r.converged and r.route == "power" and r.matvecs == r.iterations > 0
+        assert r.lower <= want * (1 + 1e-13) and r.upper >= want * (1 - 1e-13)
+        assert r.upper - r.lower <= tol * r.upper
+        ratio = (N @ r.x) / r.x  # the bracket is certified by the returned vector
+        assert ratio.min() >= r.lower * (1 - 1e-14) and ratio.max() <= r.upper * (1 + 1e-14)
+        ref = perron_root(N, tol=tol, x0=x0, shift=0.0)
+        assert ref.route == "power" and (ref.lower, ref.upper, ref.matvecs) == (r.lower, r.upper, r.matvecs)
+        assert np.array_equal(ref.x, r.x)
+    np.testing.assert_allclose(r.rho, want, rtol=1e-12, atol=0)
+
+
+def test_power_in_place_hands_over_when_it_cannot_start_or_converge():
+    """No positive start: perron_root's answer; a periodic matrix (a 3-cycle, the power
+    iteration at shift 0 never contracts): the hand-over still returns ρ = 1."""
+    C = sp.csr_array((np.ones(3), ([0, 1, 2], [1, 2, 0])), shape=(3, 3))
+    r = perron_power(C, tol=1e-12, x0=np.array([1.0, 0.5, 0.25]), max_iter=50)
+    assert r.converged and abs(r.rho - 1.0) < 1e-12 and r.matvecs >= 50
+    r0 = perron_power(C, tol=1e-12, x0=np.array([1.0, 0.0, 1.0]))
+    assert r0.converged and abs(r0.rho - 1.0) < 1e-12

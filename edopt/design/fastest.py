@@ -66,7 +66,7 @@ import scipy.sparse as sp
 
 from ..errors import OptionError
 from .rows import RowProblem, knapsack, waterfill
-from .krylov import perron_krylov
+from .krylov import perron_krylov, perron_power
 from .spectra import DENSE_RHO_MAX, perron_root
 
 __all__ = ["FastestResult", "fastest", "default_lo", "LO_FRACTION", "GAP_RTOL", "GAP_ATOL"]
@@ -87,15 +87,69 @@ TOL_GAP = 1e-1
 TOL_EXACT = 1e-8
 
 
-def _row_step(rp: RowProblem, w: np.ndarray, x: np.ndarray, b: np.ndarray):
-    """The rows' minimisers for the vector x (a knapsack with cost x_j per edge), which
-    rows they improve (the selective rule) and the rate bound they give (module docstring)."""
-    rows, cols, m = rp.rows, rp.cols, rp.m
-    w_star = knapsack(rows, m, x[cols], rp.v_cols, rp.c, rp.lo, rp.hi)
-    cur = np.bincount(rows, weights=w * x[cols], minlength=m)
-    new = np.bincount(rows, weights=w_star * x[cols], minlength=m)
-    bound = rp.K * float(np.max(1.0 + b - new / (rp.rho * x)))
-    return w_star, (cur - new) > SELECT_RTOL * np.abs(cur), bound
+class _Greedy:
+    """The greedy's per-iteration work on the edge list, with its buffers made once.
+
+    :meth:`at` gathers x at the edges' senders once and gives the rate's bracket at x
+    (:meth:`bracket`) and the rows' minimisers (:meth:`step`) from it: the same numbers as
+    ``bincount`` over ``w * x[cols]`` and :func:`~edopt.design.rows.knapsack`, written
+    into buffers (at 3·10^6 edges a new vector costs page faults, a gather ~10 ms).
+    """
+
+    def __init__(self, rp: RowProblem, b: np.ndarray):
+        self.rp, self.b = rp, b
+        rows, m = rp.rows, rp.m
+        n = len(rows)
+        self.xc, self.buf, self.buf2 = np.empty(n), np.empty(n), np.empty(n)
+        self.eq = np.empty(n, bool)
+        self.inf = not np.isfinite(rp.hi) and n > 0
+        if self.inf:  # knapsack's sort-free route: each row's cheapest edge takes the rest
+            self.starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+            self.seg = np.repeat(np.arange(len(self.starts)), np.diff(np.r_[self.starts, n]))
+            self.need = rp.c - np.bincount(rows, weights=rp.lo * rp.v_cols, minlength=m)
+        self.x = self.cur = None
+
+    def at(self, x: np.ndarray, w: np.ndarray) -> None:
+        """Gather x at the senders and Σ_j ω_ij x_j per row (ρ·(N x)_i)."""
+        rp = self.rp
+        self.x = x
+        np.take(x, rp.cols, out=self.xc)
+        np.multiply(w, self.xc, out=self.buf)
+        self.cur = np.bincount(rp.rows, weights=self.buf, minlength=rp.m)
+
+    def bracket(self) -> tuple[float, float]:
+        """Collatz–Wielandt bracket of the rate at x: K·[min g, max g],
+        g_i = 1 + b_i − (N x)_i / x_i, N = (𝒜∘Ω)/c (written without the shift, so the
+        rate's absolute accuracy is that of (N x)_i / x_i ~ 1e-16, not of ρ(T) ~ 2)."""
+        g = 1.0 + self.b - (self.cur / self.rp.rho) / self.x
+        return self.rp.K * float(g.min()), self.rp.K * float(g.max())
+
+    def _cheapest(self) -> np.ndarray:
+        """:func:`~edopt.design.rows.knapsack` for hi = inf with cost x_j (the same numbers)."""
+        rp, rows = self.rp, self.rp.rows
+        lo = float(rp.lo)
+        ratio = np.divide(self.xc, rp.v_cols, out=self.buf)
+        low = np.minimum.reduceat(ratio, self.starts)
+        np.equal(ratio, np.take(low, self.seg, out=self.buf2), out=self.eq)
+        cand = np.flatnonzero(self.eq)
+        k = cand[np.r_[True, rows[cand[1:]] != rows[cand[:-1]]]]  # first cheapest per row
+        w = np.full(len(rows), lo)
+        w[k] = lo + self.need[rows[k]] / rp.v_cols[k]
+        res = rp.c - np.bincount(rows, weights=np.multiply(w, rp.v_cols, out=self.buf2), minlength=rp.m)
+        p = k[w[k] > lo]  # each row's partial edge: its equation made exact there
+        w[p] = np.clip(w[p] + res[rows[p]] / rp.v_cols[p], lo, rp.hi)
+        return w
+
+    def step(self, w: np.ndarray):
+        """The rows' minimisers for x (a knapsack with cost x_j per edge), which rows they
+        improve (the selective rule) and the rate bound they give (module docstring)."""
+        rp = self.rp
+        w_star = self._cheapest() if self.inf else \
+            knapsack(rp.rows, rp.m, self.xc, rp.v_cols, rp.c, rp.lo, rp.hi)
+        new = np.bincount(rp.rows, weights=np.multiply(w_star, self.xc, out=self.buf), minlength=rp.m)
+        bound = rp.K * float(np.max(1.0 + self.b - new / (rp.rho * self.x)))
+        cur = self.cur
+        return w_star, (cur - new) > SELECT_RTOL * np.abs(cur), bound
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,15 +195,6 @@ def default_lo(rp: RowProblem) -> float:
     return min(lo, 0.5 * rp.hi) if np.isfinite(rp.hi) else lo
 
 
-def _rate_at(rp: RowProblem, w: np.ndarray, x: np.ndarray, b: np.ndarray):
-    """Collatz–Wielandt bracket of the rate at positive x: K·[min g, max g],
-    g_i = 1 + b_i − (N x)_i / x_i, N = (𝒜∘Ω)/c (written without the shift, so the
-    rate's absolute accuracy is that of (N x)_i / x_i ~ 1e-16, not of ρ(T) ~ 2)."""
-    Nx = np.bincount(rp.rows, weights=w * x[rp.cols], minlength=rp.m) / rp.rho
-    g = 1.0 + b - Nx / x
-    return rp.K * float(g.min()), rp.K * float(g.max())
-
-
 def fastest(rp: RowProblem, *, max_iter: int = 200, tol: float = 1e-13) -> FastestResult:
     """Maximise K·(−abscissa(S(Ω))) over lo <= ω <= hi, (sle) by the selective greedy.
 
@@ -181,9 +226,14 @@ def fastest(rp: RowProblem, *, max_iter: int = 200, tol: float = 1e-13) -> Faste
     P = sp.csr_array((np.r_[np.arange(1, len(rows) + 1), -1 - d], (np.r_[rows, d], np.r_[cols, d])),
                      shape=(m, m))
     at_edge = P.data > 0
+    edge_of = P.data[at_edge] - 1
     t_data = np.empty(P.nnz)
     t_data[~at_edge] = (1.0 - b)[-1 - P.data[~at_edge]]
-    edge_of = P.data[at_edge] - 1
+    # 32-bit indices when they fit (products ~7 % faster at 10^6); the same T, rewritten
+    idx = np.int32 if max(P.nnz, m) < np.iinfo(np.int32).max else P.indices.dtype
+    T = sp.csr_array((t_data, P.indices.astype(idx), P.indptr.astype(idx)), shape=(m, m))
+    T.has_canonical_format = True  # P's pattern: sorted, no duplicates
+    greedy = _Greedy(rp, b)
     # T is primitive when some diagonal entry 1 − b_i is positive: iterate T itself, whose
     # second eigenvalue is relatively farther from ρ(T) than in T + I (35 % fewer steps)
     shift = 0.0 if np.any(b < 1.0) else 1.0
@@ -193,16 +243,19 @@ def fastest(rp: RowProblem, *, max_iter: int = 200, tol: float = 1e-13) -> Faste
     matvecs = 0
 
     def solve(w, tol_k, x):
-        t_data[at_edge] = w[edge_of] / rp.rho
-        T = sp.csr_array((t_data.copy(), P.indices, P.indptr), shape=(m, m))
+        T.data[at_edge] = w[edge_of] / rp.rho
         # warm-started at the last x; the exact vectors by Krylov–Schur (at the optimum
         # |λ₂|/ρ ≈ 0.98: about half the power iteration's mat-vecs) above the sizes
-        # where perron_root takes LAPACK's dense eigenvector first
+        # where perron_root takes LAPACK's dense eigenvector first, the inexact ones by
+        # the same power iteration as perron_root's, in place
         if tol_k <= tol and m > DENSE_RHO_MAX:
             pr = perron_krylov(T, tol=tol_k, x0=x, shift=shift)
+        elif m > DENSE_RHO_MAX and shift == 0.0 and x is not None:
+            pr = perron_power(T, tol=tol_k, x0=x)
         else:
             pr = perron_root(T, tol=tol_k, x0=x, shift=shift)
-        return pr, *_rate_at(rp, w, pr.x, b)
+        greedy.at(pr.x, w)  # x at the senders, once: the bracket and the row step use it
+        return pr, *greedy.bracket()
 
     # phase 1, inexact: the same greedy on Perron vectors solved only to TOL_GAP × the
     # gap left (any x > 0 gives a feasible step and a valid bound); it ends near the
@@ -219,7 +272,7 @@ def fastest(rp: RowProblem, *, max_iter: int = 200, tol: float = 1e-13) -> Faste
         if probe is None or r_lo > probe[0]:
             probe = (r_lo, w, x)
             history.append(r_lo)  # certified progress: the rate is at least this
-        w_star, improve, bound = _row_step(rp, w, x, b)
+        w_star, improve, bound = greedy.step(w)
         if bound - r_lo <= GAP_RTOL * abs(bound) + GAP_ATOL * rp.K or not improve.any():
             break
         w = np.where(improve[rows], w_star, w)
@@ -238,7 +291,7 @@ def fastest(rp: RowProblem, *, max_iter: int = 200, tol: float = 1e-13) -> Faste
             # beyond the brackets' widths would be a failure: keep the last design
             break
         x = pr.x
-        w_star, improve, bound = _row_step(rp, w, x, b)
+        w_star, improve, bound = greedy.step(w)
         best = (w, rate, r_lo, r_hi, bound, x)
         history.append(rate)
         if bound - r_lo <= GAP_RTOL * abs(bound) + GAP_ATOL * rp.K:  # certified gap
