@@ -193,6 +193,7 @@ def perron_krylov(N, *, tol: float = 1e-13, x0=None, dim: int = KRYLOV_DIM,
     M = sp.csr_array((N.data * np.exp(e), N.indices, N.indptr), shape=N.shape)
     keep = max(1, min(keep, dim - 2))
     V = np.empty((dim + 1, m))
+    tmp = np.empty(m)
     H = np.zeros((dim + 1, dim))
     V[0] = 1.0 / np.sqrt(m)
     j0 = 0
@@ -200,27 +201,27 @@ def perron_krylov(N, *, tol: float = 1e-13, x0=None, dim: int = KRYLOV_DIM,
     best = (-np.inf, np.inf, np.ones(m))  # (lower, upper, x) of the narrowest bracket
     for cycle in range(1, restarts + 1):
         for j in range(j0, dim):
-            w = M @ V[j]
+            w = _matvec_into(M, V[j], V[j + 1])  # formed in place as the next basis vector
             matvecs += 1
             Vj = V[: j + 1]
             n0 = float(np.linalg.norm(w))
             h = Vj @ w
-            w -= h @ Vj
+            w -= np.matmul(h, Vj, out=tmp)  # the same products as h @ Vj, in a buffer
             beta = float(np.linalg.norm(w))
             if beta < REORTH * n0:  # classical Gram–Schmidt, again when it cancelled (DGKS)
                 h2 = Vj @ w
-                w -= h2 @ Vj
+                w -= np.matmul(h2, Vj, out=tmp)
                 h += h2
                 beta = float(np.linalg.norm(w))
             H[: j + 1, j] = h
             H[j + 1, j] = beta
             if beta <= 1e-14 * float(np.abs(H[: j + 1, j]).max(initial=1.0)):
-                w = np.random.default_rng(j).random(m)  # invariant subspace: go on
+                w[:] = np.random.default_rng(j).random(m)  # invariant subspace: go on
                 w -= (Vj @ w) @ Vj
                 w -= (Vj @ w) @ Vj
                 H[j + 1, j] = 0.0
                 beta = float(np.linalg.norm(w))
-            V[j + 1] = w / beta
+            np.divide(w, beta, out=w)
         theta, y = _ritz_perron(H[:dim, :dim])
         x = y @ V[:dim]
         x = x if x.sum() > 0 else -x
