@@ -274,3 +274,41 @@ def test_fastest_answers_exactly_whatever_max_iter():
         assert r.iterations <= k
         assert r.rate_lower - 1e-13 <= dense_rate(r.weights) <= r.rate_upper + 1e-13
         assert r.rate <= full.rate_bound + 1e-13 and r.rate_bound >= full.rate - 1e-13
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_greedy_step_in_buffers_is_the_knapsack_bit_for_bit(seed):
+    """The greedy's in-place step (rows grouped by in-degree, one gather of x) against
+    rows.knapsack and the bincount formulas it replaces, on random rows of degree 1 to
+    8 with tied ratios (x and v from a few values) and skewed x (seeds 2, 3)."""
+    from edopt.design.fastest import _Greedy
+    from edopt.design.rows import RowProblem, knapsack
+
+    rng = np.random.default_rng(seed)
+    m = 300
+    deg = rng.integers(1, 9, m)
+    rows = np.repeat(np.arange(m), deg)
+    cols = np.concatenate([np.sort(rng.choice(m, d, replace=False)) for d in deg])
+    v = rng.choice([0.25, 0.5, 1.0], m)
+    x = rng.choice([0.5, 1.0, 2.0], m) if seed < 2 else np.exp(rng.uniform(-30, 0, m))
+    pinned = rng.random(m) < 0.1
+    rp = RowProblem(rows, cols, m, v, 1.7, 0.05, np.inf, pinned=pinned, K=2.0)
+    b = pinned.astype(float)
+    w = rng.uniform(0.05, 1.0, len(rows))
+    g = _Greedy(rp, b)
+    g.at(x, w)
+    want = knapsack(rows, m, x[cols], rp.v_cols, rp.c, rp.lo, rp.hi)
+    w_star, improve, bound = g.step(w)
+    assert np.array_equal(w_star, want)
+    cur = np.bincount(rows, weights=w * x[cols], minlength=m)
+    new = np.bincount(rows, weights=want * x[cols], minlength=m)
+    assert np.array_equal(improve, (cur - new) > 1e-12 * np.abs(cur))
+    assert bound == rp.K * float(np.max(1.0 + b - new / (rp.rho * x)))
+    g_ = 1.0 + b - (cur / rp.rho) / x
+    assert g.bracket() == (rp.K * float(g_.min()), rp.K * float(g_.max()))
+    # every row's equation holds, and each row's cost is the least over its vertices
+    np.testing.assert_allclose(np.bincount(rows, weights=w_star * rp.v_cols, minlength=m), rp.c, rtol=1e-14)
+    for i in range(0, m, 37):
+        e = np.flatnonzero(rows == i)
+        verts = row_vertices(rp.v_cols[e], rp.c[i], rp.lo, rp.hi)
+        assert new[i] <= (verts @ x[cols[e]]).min() * (1 + 1e-12)

@@ -101,12 +101,18 @@ class _Greedy:
         rows, m = rp.rows, rp.m
         n = len(rows)
         self.xc, self.buf, self.buf2 = np.empty(n), np.empty(n), np.empty(n)
-        self.eq = np.empty(n, bool)
         self.inf = not np.isfinite(rp.hi) and n > 0
         if self.inf:  # knapsack's sort-free route: each row's cheapest edge takes the rest
-            self.starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
-            self.seg = np.repeat(np.arange(len(self.starts)), np.diff(np.r_[self.starts, n]))
-            self.need = rp.c - np.bincount(rows, weights=rp.lo * rp.v_cols, minlength=m)
+            starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+            deg = np.diff(np.r_[starts, n])
+            # rows grouped by in-degree d: a (d, rows) table of their edges, column by
+            # column in CSR order, so a row's cheapest edge is d elementwise passes
+            self.groups = [(sel, starts[sel], starts[sel] + np.arange(d)[:, None])
+                           for d in np.unique(deg) for sel in [np.flatnonzero(deg == d)]]
+            self.nseg = len(starts)
+            self.seg_row = rows[starts]
+            need = rp.c - np.bincount(rows, weights=rp.lo * rp.v_cols, minlength=m)
+            self.need = need[self.seg_row]
         self.x = self.cur = None
 
     def at(self, x: np.ndarray, w: np.ndarray) -> None:
@@ -129,15 +135,20 @@ class _Greedy:
         rp, rows = self.rp, self.rp.rows
         lo = float(rp.lo)
         ratio = np.divide(self.xc, rp.v_cols, out=self.buf)
-        low = np.minimum.reduceat(ratio, self.starts)
-        np.equal(ratio, np.take(low, self.seg, out=self.buf2), out=self.eq)
-        cand = np.flatnonzero(self.eq)
-        k = cand[np.r_[True, rows[cand[1:]] != rows[cand[:-1]]]]  # first cheapest per row
+        k = np.empty(self.nseg, np.int64)  # each row's first cheapest edge (CSR order on ties)
+        for sel, first, E in self.groups:
+            G = ratio[E]
+            ne = G != G.min(axis=0)
+            for j in range(1, len(ne)):  # ne[j]: edge j is before the row's first minimum
+                ne[j] &= ne[j - 1]
+            k[sel] = first + ne.sum(axis=0)
+        vk = rp.v_cols[k]
+        wk = lo + self.need / vk
         w = np.full(len(rows), lo)
-        w[k] = lo + self.need[rows[k]] / rp.v_cols[k]
+        w[k] = wk
         res = rp.c - np.bincount(rows, weights=np.multiply(w, rp.v_cols, out=self.buf2), minlength=rp.m)
-        p = k[w[k] > lo]  # each row's partial edge: its equation made exact there
-        w[p] = np.clip(w[p] + res[rows[p]] / rp.v_cols[p], lo, rp.hi)
+        part = wk > lo  # each row's partial edge: its equation made exact there
+        w[k[part]] = np.clip(wk[part] + res[self.seg_row[part]] / vk[part], lo, rp.hi)
         return w
 
     def step(self, w: np.ndarray):
