@@ -81,9 +81,11 @@ GAP_ATOL = 1e-12
 SELECT_RTOL = 1e-12
 #: Phase 1 (inexact): the first Perron vector to a relative TOL_FIRST, each later one to
 #: TOL_GAP × the gap left (relative to ρ(T)), until that falls below TOL_EXACT; then
-#: phase 2 solves every vector to ``tol``.
-TOL_FIRST = 1e-1
-TOL_GAP = 1e-1
+#: phase 2 solves every vector to ``tol``.  0.3 rather than 0.1: a few more greedy
+#: iterations (+4 to +16) for about 30 % fewer products in all (the benchmark graphs at
+#: 3·10^4 to 10^6: 666 -> 482, 964 -> 660, 1368 -> 1028, 1397 -> 1002), the same certificate.
+TOL_FIRST = 0.3
+TOL_GAP = 0.3
 TOL_EXACT = 1e-8
 
 
