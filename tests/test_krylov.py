@@ -53,8 +53,8 @@ def test_krylov_on_vectors_spanning_1e300_in_the_warm_basis(seed):
 @pytest.mark.parametrize("seed", range(6))
 def test_power_in_place_matches_lapack_and_the_power_route(seed, monkeypatch):
     """perron_power against LAPACK's rightmost eigenvalue on small primitive digraphs
-    (odd seeds: weights over six decades, a vector over up to seven), and bit for bit against
-    perron_root's power route from the same warm start (the same steps and checks)."""
+    (odd seeds: weights over six decades, a vector over up to seven), and against
+    perron_root from the same warm start (both brackets hold LAPACK's root)."""
     rng = np.random.default_rng(100 + seed)
     m = int(rng.integers(40, 160))
     e = random_strong_digraph(m, float(rng.uniform(2.0, 4.0)), seed=seed)
@@ -71,8 +71,8 @@ def test_power_in_place_matches_lapack_and_the_power_route(seed, monkeypatch):
         ratio = (N @ r.x) / r.x  # the bracket is certified by the returned vector
         assert ratio.min() >= r.lower * (1 - 1e-14) and ratio.max() <= r.upper * (1 + 1e-14)
         ref = perron_root(N, tol=tol, x0=x0, shift=0.0)
-        assert ref.route == "power" and (ref.lower, ref.upper, ref.matvecs) == (r.lower, r.upper, r.matvecs)
-        assert np.array_equal(ref.x, r.x)
+        assert ref.lower <= r.upper and r.lower <= ref.upper  # both certify the same root
+        np.testing.assert_allclose(r.x / r.x.max(), ref.x / ref.x.max(), rtol=10 * tol / (1 - 0.98), atol=0)
     np.testing.assert_allclose(r.rho, want, rtol=1e-12, atol=0)
 
 

@@ -75,10 +75,11 @@ def perron_power(N, *, tol: float = 1e-13, x0=None, max_iter: int = 100_000) -> 
     """ρ(N) of a primitive nonnegative N by the power iteration, bracket-stopped, in place.
 
     The steps and bracket checks of :func:`~edopt.design.spectra.perron_root`'s power
-    route at shift 0 (checks at steps 1, 2 and every fourth, every step once the
-    bracket's observed contraction predicts fewer than six left; the vector returned as
-    exp(log x)), so the same answer, without a new vector per step: the hot path of
-    ``fastest``'s phase 1.  Where that route would leave the plain iteration (an entry
+    route at shift 0 before that route was made in place too (checks at steps 1, 2 and
+    every fourth, every step once the bracket's observed contraction predicts fewer than
+    six left; the vector returned as exp(log x)), so ``fastest``'s phase-1 vectors, and its
+    iterations, are those of the route before issue 30's third wave, without a new vector
+    per step.  Where that route would leave the plain iteration (an entry
     below RESCALE_MIN, a bracket predicted to need over 10·POWER_PROBE more steps after
     POWER_PROBE, a start that is not positive, ``max_iter`` steps) it hands over to
     :func:`~edopt.design.spectra.perron_root` at the current vector (``matvecs`` count both).
