@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from edopt.design.krylov import perron_krylov, perron_power
+from edopt.design.krylov import perron_krylov
 from edopt.design import spectra
 from edopt.design.spectra import perron_root
 from edopt.model.synth import random_strong_digraph
@@ -51,10 +51,10 @@ def test_krylov_on_vectors_spanning_1e300_in_the_warm_basis(seed):
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_power_in_place_matches_lapack_and_the_power_route(seed, monkeypatch):
-    """perron_power against LAPACK's rightmost eigenvalue on small primitive digraphs
-    (odd seeds: weights over six decades, a vector over up to seven), and against
-    perron_root from the same warm start (both brackets hold LAPACK's root)."""
+def test_warm_started_power_route_matches_lapack(seed, monkeypatch):
+    """fastest's inexact vectors: perron_root's in-place power route from a warm start,
+    against LAPACK's rightmost eigenvalue on small primitive digraphs (odd seeds: weights
+    over six decades, a vector over up to seven); the bracket is the returned vector's."""
     rng = np.random.default_rng(100 + seed)
     m = int(rng.integers(40, 160))
     e = random_strong_digraph(m, float(rng.uniform(2.0, 4.0)), seed=seed)
@@ -64,23 +64,10 @@ def test_power_in_place_matches_lapack_and_the_power_route(seed, monkeypatch):
     x0 = perron_root(N, tol=1e-13).x * np.exp(0.1 * rng.standard_normal(m))
     monkeypatch.setattr(spectra, "DENSE_RHO_MAX", 0)  # perron_root's power route at this m
     for tol in (1e-2, 1e-6, 1e-13):
-        r = perron_power(N, tol=tol, x0=x0)
-        assert r.converged and r.route == "power" and r.matvecs == r.iterations > 0
+        r = perron_root(N, tol=tol, x0=x0, shift=0.0)
+        assert r.converged and r.route == "power" and r.matvecs > 0
         assert r.lower <= want * (1 + 1e-13) and r.upper >= want * (1 - 1e-13)
         assert r.upper - r.lower <= tol * r.upper
         ratio = (N @ r.x) / r.x  # the bracket is certified by the returned vector
         assert ratio.min() >= r.lower * (1 - 1e-14) and ratio.max() <= r.upper * (1 + 1e-14)
-        ref = perron_root(N, tol=tol, x0=x0, shift=0.0)
-        assert ref.lower <= r.upper and r.lower <= ref.upper  # both certify the same root
-        np.testing.assert_allclose(r.x / r.x.max(), ref.x / ref.x.max(), rtol=10 * tol / (1 - 0.98), atol=0)
     np.testing.assert_allclose(r.rho, want, rtol=1e-12, atol=0)
-
-
-def test_power_in_place_hands_over_when_it_cannot_start_or_converge():
-    """No positive start: perron_root's answer; a periodic matrix (a 3-cycle, the power
-    iteration at shift 0 never contracts): the hand-over still returns ρ = 1."""
-    C = sp.csr_array((np.ones(3), ([0, 1, 2], [1, 2, 0])), shape=(3, 3))
-    r = perron_power(C, tol=1e-12, x0=np.array([1.0, 0.5, 0.25]), max_iter=50)
-    assert r.converged and abs(r.rho - 1.0) < 1e-12 and r.matvecs >= 50
-    r0 = perron_power(C, tol=1e-12, x0=np.array([1.0, 0.0, 1.0]))
-    assert r0.converged and abs(r0.rho - 1.0) < 1e-12

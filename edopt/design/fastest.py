@@ -66,7 +66,7 @@ import scipy.sparse as sp
 
 from ..errors import OptionError
 from .rows import RowProblem, knapsack, waterfill
-from .krylov import perron_krylov, perron_power
+from .krylov import perron_krylov
 from .spectra import DENSE_RHO_MAX, perron_root
 
 __all__ = ["FastestResult", "fastest", "default_lo", "LO_FRACTION", "GAP_RTOL", "GAP_ATOL"]
@@ -260,11 +260,9 @@ def fastest(rp: RowProblem, *, max_iter: int = 200, tol: float = 1e-13) -> Faste
         # warm-started at the last x; the exact vectors by Krylov–Schur (at the optimum
         # |λ₂|/ρ ≈ 0.98: about half the power iteration's mat-vecs) above the sizes
         # where perron_root takes LAPACK's dense eigenvector first, the inexact ones by
-        # the same power iteration as perron_root's, in place
+        # perron_root (its power route runs in place)
         if tol_k <= tol and m > DENSE_RHO_MAX:
             pr = perron_krylov(T, tol=tol_k, x0=x, shift=shift)
-        elif m > DENSE_RHO_MAX and shift == 0.0 and x is not None:
-            pr = perron_power(T, tol=tol_k, x0=x)
         else:
             pr = perron_root(T, tol=tol_k, x0=x, shift=shift)
         greedy.at(pr.x, w)  # x at the senders, once: the bracket and the row step use it

@@ -25,20 +25,15 @@ always answers as that does.
 """
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-from .spectra import POWER_PROBE, RESCALE_MIN, PerronRoot, perron_root
+from ..util.matvec import add_matvec
+from .spectra import PerronRoot, perron_root
 
-try:  # y += N x into a preallocated y: a fresh 8 MB result costs its page faults (~2.5 ms at 10^6)
-    from scipy.sparse._sparsetools import csr_matvec as _csr_matvec
-except ImportError:  # pragma: no cover - a scipy without it: N @ x
-    _csr_matvec = None
-
-__all__ = ["perron_krylov", "perron_power", "KRYLOV_DIM", "KRYLOV_KEEP", "KRYLOV_RESTARTS"]
+__all__ = ["perron_krylov", "KRYLOV_DIM", "KRYLOV_KEEP", "KRYLOV_RESTARTS"]
 
 #: Krylov space dimension at each restart (orthogonalisation costs ~2·m·dim² flops a cycle).
 KRYLOV_DIM = 20
@@ -62,68 +57,10 @@ KRYLOV_RESTARTS = 60
 
 
 def _matvec_into(N: sp.csr_array, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """y = N x written into y (N canonical CSR of float64, x and y float64 contiguous)."""
-    if _csr_matvec is None:  # pragma: no cover
-        y[:] = N @ x
-    else:
-        y.fill(0.0)
-        _csr_matvec(N.shape[0], N.shape[1], N.indptr, N.indices, N.data, x, y)
+    """y = N x written into y (N CSR of float64 with one index type, x and y contiguous)."""
+    y.fill(0.0)
+    add_matvec(N, x, y)
     return y
-
-
-def perron_power(N, *, tol: float = 1e-13, x0=None, max_iter: int = 100_000) -> PerronRoot:
-    """ρ(N) of a primitive nonnegative N by the power iteration, bracket-stopped, in place.
-
-    The steps and bracket checks of :func:`~edopt.design.spectra.perron_root`'s power
-    route at shift 0 before that route was made in place too (checks at steps 1, 2 and
-    every fourth, every step once the bracket's observed contraction predicts fewer than
-    six left; the vector returned as exp(log x)), so ``fastest``'s phase-1 vectors, and its
-    iterations, are those of the route before issue 30's third wave, without a new vector
-    per step.  Where that route would leave the plain iteration (an entry
-    below RESCALE_MIN, a bracket predicted to need over 10·POWER_PROBE more steps after
-    POWER_PROBE, a start that is not positive, ``max_iter`` steps) it hands over to
-    :func:`~edopt.design.spectra.perron_root` at the current vector (``matvecs`` count both).
-    """
-    N = sp.csr_array(N, dtype=float)
-    N.sum_duplicates()
-    m = N.shape[0]
-    x = None if x0 is None else np.abs(np.asarray(x0, float))
-    if m <= 1 or N.nnz == 0 or x is None or x.shape != (m,) or not np.all(np.isfinite(x)) \
-            or not x.min() > 0:
-        return perron_root(N, tol=tol, x0=x0, shift=0.0)
-    x = x / x.max()
-    y = np.empty(m)
-    r = np.empty(m)
-    widths: list[tuple[int, float]] = []
-    every, it = 4, 0
-    while x.min() >= RESCALE_MIN and it < max_iter:
-        it += 1
-        _matvec_into(N, x, y)
-        if it % every == 0 or it <= 2:
-            np.divide(y, x, out=r)
-            lo_, hi_ = float(r.min()), float(r.max())
-            w = hi_ - lo_
-            if w <= tol * max(abs(hi_), 1e-300):
-                lx = np.log(x)
-                return PerronRoot(0.5 * (lo_ + hi_), np.exp(lx), lo_, hi_, "power", it, True, lx, it)
-            widths.append((it, w))
-            i0, w0 = widths[len(widths) // 2]  # contraction over the later half
-            if it - i0 >= 8 and np.isfinite(w) and w0 > 0:
-                q = (w / w0) ** (1.0 / (it - i0)) if w > 0 else 0.0
-                need = tol * max(abs(hi_), 1e-300) / max(w, 1e-300)
-                left = math.log(need) / math.log(q) if 0 < q < 1 else math.inf
-                every = 1 if left < 6 else 4
-                if it >= POWER_PROBE and left > 10 * POWER_PROBE:
-                    break
-        top = float(y.max())
-        if not (np.isfinite(top) and top > 0):
-            break
-        np.divide(y, top, out=x)
-    if not x.min() > 0:
-        x = x0
-    r = perron_root(N, tol=tol, x0=x, shift=0.0)
-    return PerronRoot(r.rho, r.x, r.lower, r.upper, r.route, r.iterations, r.converged,
-                      r.log_x, r.matvecs + it)
 
 
 def _ritz_perron(H: np.ndarray):
