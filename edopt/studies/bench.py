@@ -17,7 +17,7 @@ import scipy.sparse as sp
 
 from .bench_more import bench_day, bench_robust, bench_sampled, bench_saturated
 from .benchgoals import goals_markdown
-from .benchcore import PROBLEMS_DIR, SLOW_SINGLE_RUN, Row, bench_graph, machine, timed
+from .benchcore import PROBLEMS_DIR, SLOW_SINGLE_RUN, Row, bench_graph, machine, timed, timed_together
 
 __all__ = ["Row", "run_bench", "write_markdown", "SIZES", "machine"]
 
@@ -296,12 +296,13 @@ def _bench_centralized(sizes, repeat, rows, log):
     for n in sizes["centralized"]:
         p = load_problem(here) if n == 32 and here.exists() else random_problem(max(n // 4, 2), seed=7,
                                                                                  limits=True)
-        ta, na, a = timed(lambda: analytic_optimum(p), repeat)
-        tb, nb, (Pb, _) = timed(lambda: _numpy_closed_form(p), repeat)
-        tc, nc, Pc = timed(lambda: _plain_cvxpy(p), repeat)
+        # each ratio's two routes timed in turns (benchcore.timed_together)
+        (ta, na, a), (tb, nb, (Pb, _)) = timed_together(
+            [lambda: analytic_optimum(p), lambda: _numpy_closed_form(p)], repeat)
+        (tc, nc, Pc), (td, nd, d) = timed_together(
+            [lambda: _plain_cvxpy(p), lambda: solve_centralized(p)], repeat)
         add(Row(group, p.n, "plain cvxpy + CLARABEL (default settings)", tc, nc,
                 f"max|P − P*| {float(np.abs(Pc - a.P).max()):.1e} kW", note="baseline"))
-        td, nd, d = timed(lambda: solve_centralized(p), repeat)
         add(Row(group, p.n, "edopt solve_centralized() default route", td, nd,
                 f"route {d.route}; KKT {d.kkt.worst:.1e}, max|P − P*| "
                 f"{float(np.abs(d.P - a.P).max()):.1e} kW", tc / td))
@@ -333,8 +334,9 @@ def _bench_simulate(sizes, repeat, rows, log):
     for label, p in cases:
         N = 2 * p.n + p.m + p.mu
         # end to end: the plan (weights, certificates; no ground truth) and the run
-        te, ne, tr = timed(lambda: simulate(p, plan(p, ground_truth=False), dt=p.horizon / 240),
-                           repeat)
+        def end_to_end():
+            return simulate(p, plan(p, ground_truth=False), dt=p.horizon / 240)
+        tr = end_to_end()
         sp0 = tr.plan.segments[0]
         M, g = closed_loop(p, p.segments[0], sp0.omega, sp0.R)
         # the same system in the same (power) coordinates as edopt's propagation
@@ -346,10 +348,17 @@ def _bench_simulate(sizes, repeat, rows, log):
         X_exact = scale[:, None] * (X_exact - shift[:, None])
         sat = p if p.has_dg_limits else None  # the paper's cases saturate at p_min = 0
         rows_new = []
+        meth = "dense" if tr.method == "dense" else "krylov"
+        rel = t_eval - t_eval[0]
+        # the end-to-end run, the propagation and RK45 (the ratios' baseline) in turns
+        routes = [end_to_end, lambda: integrate_ivp(Mp, gp, x0, t_eval, method="RK45",
+                                                    rtol=1e-6, atol=1e-6, saturation=sat)]
         if sat is None:
-            meth = "dense" if tr.method == "dense" else "krylov"
-            rel = t_eval - t_eval[0]
-            tp, npr, Xp = timed(lambda: propagate_linear(Mp, gp, x0, rel, meth), repeat)
+            routes.append(lambda: propagate_linear(Mp, gp, x0, rel, meth))
+        together = timed_together(routes, repeat)
+        (te, ne, tr), rk45 = together[0], together[1]
+        if sat is None:
+            tp, npr, Xp = together[2]
             errp = float(np.abs(Xp - X_exact).max())
             ours = Row("simulation over the horizon", N, f"edopt exact propagation ({meth})", tp, npr,
                        f"{label}; max |Δ| vs simulate() {errp:.1e} kW")
@@ -365,8 +374,9 @@ def _bench_simulate(sizes, repeat, rows, log):
                 base = Row("simulation over the horizon", N, "solve_ivp LSODA", float("nan"), 0,
                            "not run: LSODA factorises a dense N × N Jacobian", note="baseline")
             else:
-                tt, nt, Y = timed(lambda: integrate_ivp(Mp, gp, x0, t_eval, method=method, rtol=tol,
-                                                        atol=tol, saturation=sat), repeat)
+                tt, nt, Y = rk45 if method == "RK45" else \
+                    timed(lambda: integrate_ivp(Mp, gp, x0, t_eval, method=method, rtol=tol,
+                                                atol=tol, saturation=sat), repeat)
                 err = float(np.abs(Y - X_exact).max())
                 base = Row("simulation over the horizon", N, f"solve_ivp {method} (rtol = atol = {tol:g})"
                            + (", clipped loop" if sat is not None else ""),

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .benchcore import PROBLEMS_DIR, Row, bench_graph, timed
+from .benchcore import PROBLEMS_DIR, Row, bench_graph, timed, timed_together
 
 __all__ = ["bench_robust", "bench_day", "bench_saturated", "bench_sampled", "SAMPLED_H",
            "RK45_SATURATED_MAX", "DAY_GOALS", "RK45_DAY_ALL_RULES"]
@@ -173,7 +173,13 @@ def bench_saturated(sizes, repeat, rows, log):
         span = seg.t_end - seg.t_start
         rel = np.linspace(0.0, span, 241)
         N = len(x0)
-        te, ne, (X, sw) = timed(lambda: propagate_clipped(p, Mp, gp, x0, rel), repeat)
+        if N > RK45_SATURATED_MAX:
+            te, ne, (X, sw) = timed(lambda: propagate_clipped(p, Mp, gp, x0, rel), repeat)
+        else:  # the ratio's two routes timed in turns (benchcore.timed_together)
+            (te, ne, (X, sw)), (tr, nr, Y) = timed_together(
+                [lambda: propagate_clipped(p, Mp, gp, x0, rel),
+                 lambda: integrate_ivp(Mp, gp, x0, rel, method="RK45", rtol=1e-6, atol=1e-6,
+                                       saturation=p)], repeat)
         acc = f"{label}; {sw.count} switches"
         if N > RK45_SATURATED_MAX:  # RK45 on the clipped loop: ~850 s for the first 60 s alone
             new = [Row("simulation with DG limits (clipped loop)", N, "solve_ivp RK45 (rtol = atol = 1e-8)",
@@ -185,8 +191,6 @@ def bench_saturated(sizes, repeat, rows, log):
                 rows.append(r)
                 log(r)
             continue
-        tr, nr, Y = timed(lambda: integrate_ivp(Mp, gp, x0, rel, method="RK45", rtol=1e-6,
-                                                atol=1e-6, saturation=p), repeat)
         err = float(np.abs(Y - X).max())
         size = float(np.abs(X).max())
         if N <= 1000:

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["Row", "timed", "bench_graph", "machine", "PROBLEMS_DIR", "SLOW_SINGLE_RUN"]
+__all__ = ["Row", "timed", "timed_together", "bench_graph", "machine", "PROBLEMS_DIR", "SLOW_SINGLE_RUN"]
 
 #: The repository's problems/ folder (two levels above this package), when the package
 #: runs from a clone; absent in a plain install, where the rows that need it are skipped.
@@ -83,3 +83,31 @@ def machine() -> dict:
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
             "numpy": np.__version__, "scipy": scipy.__version__, "cvxpy": cvxpy.__version__,
             "blas": blas, "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE", "")}
+
+
+def timed_together(fns, repeat: int):
+    """[(median seconds, runs, last result)] of each of ``fns``, timed in turns: one
+    warm-up each, then ``repeat`` rounds with the order rotated every round, so that every
+    route's median sees the same stretches of a shared machine (whose speed drifts by up to
+    2× over seconds; timed one after the other, a ratio of two routes took that drift in).
+    A route whose warm-up exceeds SLOW_SINGLE_RUN is timed once, as :func:`timed` does."""
+    from ..util.console import solver_output_off
+
+    fns = list(fns)
+    out, times, slow = [None] * len(fns), [[] for _ in fns], [False] * len(fns)
+    with solver_output_off():
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            out[i] = fn()
+            first = time.perf_counter() - t0
+            if first > SLOW_SINGLE_RUN:
+                slow[i], times[i] = True, [first]
+        for r in range(repeat):
+            for j in range(len(fns)):
+                i = (j + r) % len(fns)
+                if slow[i]:
+                    continue
+                t0 = time.perf_counter()
+                out[i] = fns[i]()
+                times[i].append(time.perf_counter() - t0)
+    return [(statistics.median(ts), len(ts), o) for ts, o in zip(times, out)]
