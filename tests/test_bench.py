@@ -77,3 +77,38 @@ def test_a_per_rule_goal_is_judged_on_its_slowest_rule():
     assert (v.state, v.value) == ("not met", 1.2)
     v = next(x for x in judge(rows[:1] + rows[2:]) if "paper's day" in x.goal.what)
     assert (v.state, v.value) == ("met", 0.4)
+
+
+def test_goals_on_several_runs_take_the_median_of_each_runs_own_figure(tmp_path):
+    """judge_runs: each run forms its own figure (here the analytic ratio 3, 1.5, 2.5 and
+    the default route's 40×, absent, 10×); the verdict is on the median of those figures;
+    the report lists every run's.  rows_from_markdown reads back what write_markdown wrote."""
+    from edopt.studies.bench import write_markdown
+    from edopt.studies.benchgoals import goals_markdown, judge_runs, rows_from_markdown
+
+    cent = "centralized ED"
+
+    def run(analytic, default):
+        rows = [Row(cent, 100_000, "bare numpy closed form (eq. MCc, no residuals)", 0.002, 5,
+                    "max|P − P*| 0.0e+00 kW", note="baseline"),
+                Row(cent, 100_000, "edopt analytic (eq. MCc)", 0.002 * analytic, 5, "x |Δ| y")]
+        if default is not None:
+            rows += [Row(cent, 100_000, "plain cvxpy + CLARABEL (default settings)", 1.0, 5),
+                     Row(cent, 100_000, "edopt solve_centralized() default route", 1.0 / default, 5,
+                         ratio=default)]
+        return rows
+    runs = [run(3.0, 40.0), run(1.5, None), run(2.5, 10.0)]
+    got = {v.goal.what: (v.state, v.value, vals) for v, vals in judge_runs(runs)}
+    state, med, vals = next(x for w, x in got.items() if "analytic" in w)
+    assert state == "not met" and med == pytest.approx(2.5) and vals == pytest.approx([3.0, 1.5, 2.5])
+    state, med, vals = next(x for w, x in got.items() if "default route" in w)
+    assert state == "met" and med == pytest.approx(25.0) and vals[1] is None  # mean of the two
+    text = "\n".join(goals_markdown(runs[-1], runs[:-1]))
+    assert "| 2.5× | 3× / 1.5× / 2.5× | not met |" in text and "median of 3 full runs" in text
+    out = tmp_path / "b.md"
+    write_markdown(runs[0], out, quick=True, repeat=5)
+    back = rows_from_markdown(out.read_text())
+    assert [(r.group, r.size, r.method, r.runs, r.note) for r in back] == \
+        [(r.group, r.size, r.method, r.runs, r.note) for r in runs[0]]
+    assert [r.seconds for r in back] == pytest.approx([r.seconds for r in runs[0]], rel=1e-3)
+    assert back[1].accuracy == "x |Δ| y" and back[3].ratio == pytest.approx(40.0)

@@ -409,9 +409,12 @@ def run_bench(*, quick: bool = False, repeat: int = 5, sizes: dict | None = None
     return rows
 
 
-def write_markdown(rows: list[Row], path, *, quick: bool, repeat: int, note: str = "") -> None:
+def write_markdown(rows: list[Row], path, *, quick: bool, repeat: int, note: str = "",
+                   other_runs=()) -> None:
     """Write the table, the machine and a log-log plot (PNG beside the Markdown file);
-    ``note``: a sentence on how the run was made, when not by one ``edopt bench --out``."""
+    ``note``: a sentence on how the run was made, when not by one ``edopt bench --out``;
+    ``other_runs``: earlier full runs' rows, whose figures join the Goals table's median
+    (:func:`~edopt.studies.benchgoals.goals_markdown`)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -439,7 +442,7 @@ def write_markdown(rows: list[Row], path, *, quick: bool, repeat: int, note: str
     png = path.with_suffix(".png")
     lines += ["", "Size is m (flexible agents) for weights, n (DGs) for the centralized problem, "
               "the state dimension N = 2n + m + μ for the simulation.", ""]
-    lines += goals_markdown(rows) + [f"![time against size]({png.name})", ""]
+    lines += goals_markdown(rows, other_runs) + [f"![time against size]({png.name})", ""]
     groups = {}
     for r in rows:
         if np.isfinite(r.seconds):
@@ -460,7 +463,8 @@ def write_markdown(rows: list[Row], path, *, quick: bool, repeat: int, note: str
         ax.set_xlabel("size")
         ax.set_ylabel("time [s]")
         ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=6)
+        if ax.get_legend_handles_labels()[0]:  # a panel with no row (e.g. --quick) has none
+            ax.legend(fontsize=6)
     fig.tight_layout()
     import io as _io
     buf = _io.BytesIO()

@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["Goal", "Verdict", "GOALS", "judge", "goals_markdown"]
+__all__ = ["Goal", "Verdict", "GOALS", "judge", "judge_runs", "goals_markdown", "rows_from_markdown"]
 
 
 @dataclass(frozen=True)
@@ -122,12 +122,68 @@ def judge(rows) -> list[Verdict]:
     return out
 
 
-def goals_markdown(rows) -> list[str]:
-    """The "Goals" section of the benchmark report: one table row per goal."""
+def judge_runs(runs) -> list[tuple[Verdict, list]]:
+    """Each goal on several runs' rows: (the verdict on the median of the runs' own
+    figures, each run's figure or None).  A figure is always formed within one run (a ratio
+    of two routes timed in that run), never from rows of different runs; the median of an
+    even count is the mean of the middle two; "not run" only when no run has the rows."""
+    per_run = [judge(rows) for rows in runs]
+    out = []
+    for k, g in enumerate(GOALS):
+        vals = [v[k].value for v in per_run]
+        got = sorted(x for x in vals if x is not None)
+        if not got:
+            out.append((Verdict(g, None, "not run"), vals))
+            continue
+        n = len(got)
+        med = got[n // 2] if n % 2 else 0.5 * (got[n // 2 - 1] + got[n // 2])
+        ok = med <= g.limit if g.kind in ("time", "at_most") else med >= g.limit
+        out.append((Verdict(g, med, "met" if ok else "not met"), vals))
+    return out
+
+
+def goals_markdown(rows, other_runs=()) -> list[str]:
+    """The "Goals" section of the benchmark report: one table row per goal.  With
+    ``other_runs`` (earlier runs' rows), each goal is judged on the median of every run's
+    own figure (:func:`judge_runs`) and each run's figure is listed, this file's run last."""
+    if not other_runs:
+        lines = ["## Goals", "",
+                 "Each goal of the issues, judged on the rows above (a ratio is of two routes in "
+                 "this run; \"mat-vecs' worth\" is a time over this run's one sparse mat-vec).", "",
+                 "| issue | goal | measured | verdict |", "|---:|---|---:|---|"]
+        for v in judge(rows):
+            lines.append(f"| {v.goal.issue} | {v.goal.what} | {v.text} | {v.state} |")
+        return lines + [""]
+    runs = list(other_runs) + [rows]
     lines = ["## Goals", "",
-             "Each goal of the issues, judged on the rows above (a ratio is of two routes in "
-             "this run; \"mat-vecs' worth\" is a time over this run's one sparse mat-vec).", "",
-             "| issue | goal | measured | verdict |", "|---:|---|---:|---|"]
-    for v in judge(rows):
-        lines.append(f"| {v.goal.issue} | {v.goal.what} | {v.text} | {v.state} |")
+             f"Each goal of the issues, judged on the median of {len(runs)} full runs' own figures "
+             "(each figure formed within one run: a ratio is of two routes timed in turns in that "
+             "run, \"mat-vecs' worth\" a time over that run's one sparse mat-vec); the rows "
+             "above are the last run's.  The machine is shared and its speed drifts between "
+             "runs, so every run's figure is listed.", "",
+             "| issue | goal | measured (median) | each run | verdict |", "|---:|---|---:|---|---|"]
+    for v, vals in judge_runs(runs):
+        each = " / ".join("n/a" if x is None else Verdict(v.goal, x, "").text for x in vals)
+        lines.append(f"| {v.goal.issue} | {v.goal.what} | {v.text} | {each} | {v.state} |")
     return lines + [""]
+
+
+def rows_from_markdown(text: str) -> list:
+    """The rows of a benchmark report written by ``write_markdown`` (for judging an earlier
+    run's goals): group, size, method, time, runs; the accuracy column whole (its text may
+    hold "|"), the speed-up as the ratio.  A time "n/a" is NaN."""
+    from .benchcore import Row
+
+    out = []
+    for line in text.splitlines():
+        if not line.startswith("| ") or line.startswith("| group |") or line.startswith("| issue |"):
+            continue
+        parts = line[2:].rstrip().removesuffix(" |").split(" | ")
+        if len(parts) < 6 or not parts[1].isdigit():
+            continue
+        group, size, method, t, runs, ratio = parts[:6]
+        acc = " | ".join(parts[6:])
+        out.append(Row(group, int(size), method, float("nan") if t == "n/a" else float(t),
+                       int(runs), acc, float(ratio.rstrip("×")) if ratio else None,
+                       "baseline" if acc == "baseline" or acc.endswith("; baseline") else ""))
+    return out
