@@ -141,7 +141,8 @@ class DayStudy:
         o = self.model_options
         extra = "" if o.get("loss_compensation", "none") == "none" else \
             f", loss compensation {o['loss_compensation']}"
-        return (f"sampled model (h = {o.get('sample'):g} s, delay {o.get('delay', 0)} steps, "
+        d = o.get("delay", 0)
+        return (f"sampled model (h = {o.get('sample'):g} s, delay {d} step{'' if d == 1 else 's'}, "
                 f"loss {o.get('loss', 0.0):g}, seed {o.get('seed')}{extra}; cost summed exactly over "
                 "the held samples)")
 
