@@ -595,3 +595,31 @@ def test_library_warnings_are_one_edopt_line(capfd, monkeypatch):
     assert rc == 0 and err == "edopt: warning: Solution may be inaccurate. Try another solver.\n"
     json.loads(out)
     assert run(capfd, ["solve", CASE1, "--json", "-q"])[2] == ""
+
+
+def test_bench_also_joins_earlier_runs_to_the_goals_table(tmp_path, monkeypatch, capfd):
+    """--also RUN.md: the earlier reports' rows are read before any timing (a bad file is
+    exit 2 at once) and the Goals table takes the median of every run's own figure."""
+    import edopt.studies.bench as B
+    from edopt.studies.benchcore import Row
+    from edopt.studies.bench import write_markdown
+
+    cent = "centralized ED"
+
+    def rows(ratio):
+        return [Row(cent, 100_000, "bare numpy closed form (eq. MCc, no residuals)", 0.002, 5, note="baseline"),
+                Row(cent, 100_000, "edopt analytic (eq. MCc)", 0.002 * ratio, 5)]
+    for k, r in enumerate((1.5, 4.0)):
+        write_markdown(rows(r), tmp_path / f"run{k}.md", quick=True, repeat=5)
+    calls = []
+    monkeypatch.setattr(B, "run_bench", lambda **kw: calls.append(1) or rows(1.8))
+    out = tmp_path / "b.md"
+    rc, _, err = run(capfd, ["bench", "--out", str(out), "--also", str(tmp_path / "nope.md"), "-q"])
+    assert rc == 2 and "--also" in err and "nope.md" in err and not calls
+    rc, _, err = run(capfd, ["bench", "--also", str(tmp_path / "run0.md"), "-q"])
+    assert rc == 2 and "needs --out" in err
+    rc, _, err = run(capfd, ["bench", "--out", str(out), "--also", str(tmp_path / "run0.md"),
+                             str(tmp_path / "run1.md"), "-q"])
+    assert rc == 0 and calls == [1]
+    text = out.read_text()
+    assert "| 1.8× | 1.5× / 4× / 1.8× | met |" in text and "2 earlier run(s)" in text

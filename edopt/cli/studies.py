@@ -145,6 +145,10 @@ def add_bench(b) -> None:
     b.add_argument("--out", default=None, metavar="FILE",
                    help="also write Markdown to FILE and a PNG plot beside it (default: print "
                    "only; the committed reports/benchmarks.md comes from a full run)")
+    b.add_argument("--also", nargs="+", default=[], metavar="RUN.md",
+                   help="with --out: earlier runs' reports (written by --out) whose figures "
+                   "join the Goals table, judged on the median of every run's own figures "
+                   "(default: this run alone)")
     add_common(b, json_help="print the rows and the machine as one JSON document")
 
 
@@ -158,6 +162,18 @@ def run_bench(args) -> int:
 
     if args.repeat < 1:
         raise OptionError(f"--repeat: must be >= 1, found {args.repeat}")
+    if args.also and not args.out:
+        raise OptionError("--also: needs --out FILE (the report whose Goals table it joins)")
+    others = []
+    for f in args.also:  # read before any timing: a bad file fails at once
+        from ..studies.benchgoals import rows_from_markdown
+        try:
+            rows_f = rows_from_markdown(Path(f).read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError) as e:
+            raise OptionError(f"--also {f}: cannot read a benchmark report ({e})") from None
+        if not rows_f:
+            raise OptionError(f"--also {f}: no benchmark row in it (a file written by edopt bench --out)")
+        others.append(rows_f)
     if args.out:
         check_out_file(args.out)
         check_out_file(Path(args.out).with_suffix(".png"))
@@ -168,7 +184,11 @@ def run_bench(args) -> int:
     rows = bench(quick=args.quick, repeat=args.repeat,
                  log=None if quiet else (lambda s: print(s, flush=True)))
     if args.out:
-        write_markdown(rows, args.out, quick=args.quick, repeat=args.repeat)
+        note = "" if not others else (
+            f"The Goals table takes the median of this run's and {len(others)} earlier run(s)' "
+            "own figures (--also) and lists each.")
+        write_markdown(rows, args.out, quick=args.quick, repeat=args.repeat, note=note,
+                       other_runs=others)
         say(args, f"wrote {args.out}")
     if args.json:
         print(dumps({"quick": args.quick, "repeat": args.repeat, "machine": machine(),
