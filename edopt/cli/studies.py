@@ -164,9 +164,10 @@ def run_bench(args) -> int:
         raise OptionError(f"--repeat: must be >= 1, found {args.repeat}")
     if args.also and not args.out:
         raise OptionError("--also: needs --out FILE (the report whose Goals table it joins)")
+    from ..studies.benchgoals import rows_from_markdown
+
     others = []
     for f in args.also:  # read before any timing: a bad file fails at once
-        from ..studies.benchgoals import rows_from_markdown
         try:
             rows_f = rows_from_markdown(Path(f).read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, ValueError) as e:

@@ -112,19 +112,19 @@ def _nan_max(values) -> float:
 
 
 def residual_scales(problem: Problem, seg: Segment, P, P_M, gamma, *, lam=None, D=None,
-                    c=None, PUG=None, sum_abs_P=None) -> tuple[float, float]:
+                    c=None, PUG=None, sum_abs_P=None, lam_absmax=None) -> tuple[float, float]:
     """``price_scale`` [$/kWh] and ``power_scale`` [kW] of a point (see :class:`KKT`); NaN
-    for a point with NaN entries.  ``lam``, ``D``, ``c``, ``PUG``, ``sum_abs_P`` (λ of P or
-    max|λ| as a float, the subgrid loads, Wρ, Wᵀ P_M, Σ_{i∈j}|P_i|) when the caller has them
-    already."""
+    for a point with NaN entries.  ``lam``, ``D``, ``c``, ``PUG``, ``sum_abs_P``,
+    ``lam_absmax`` (λ of P, the subgrid loads, Wρ, Wᵀ P_M, Σ_{i∈j}|P_i|, max|λ|) when the
+    caller has them already."""
     c = seg.blended_prices if c is None else c
-    lam = 2 * problem.alpha * P + problem.beta if lam is None else lam
     D = problem.subgrid_loads(seg) if D is None else D
     PUG = seg.W.T @ P_M if PUG is None else PUG
     if sum_abs_P is None:
         sum_abs_P = problem.subgrid_sum(np.abs(P))
-    lam_max = lam if isinstance(lam, float) else _absmax(lam)
-    ps = max(1.0, _absmax(gamma), _absmax(c), lam_max)
+    if lam_absmax is None:
+        lam_absmax = _absmax(2 * problem.alpha * P + problem.beta if lam is None else lam)
+    ps = max(1.0, _absmax(gamma), _absmax(c), lam_absmax)
     ws = max(1.0, _max(np.abs(D) + sum_abs_P), _absmax(P_M), _absmax(PUG))
     if not (np.isfinite(ps) and np.isfinite(ws)):  # a NaN point: its residuals say NaN
         return float("nan"), float("nan")
@@ -226,7 +226,7 @@ def kkt_residuals(problem: Problem, t: float, P, P_M, gamma, mu_lo, mu_hi, nu=No
         natural = _nan_max([viol_pm, viol_ug])
     projection = max(dg["projection"], natural)
     sum_abs_P = sum_P if not dg["P_min"] < 0 else None
-    ps, ws = residual_scales(p, seg, P, P_M, gamma, lam=dg["lam_absmax"], D=D, c=c0, PUG=PUG,
+    ps, ws = residual_scales(p, seg, P, P_M, gamma, lam_absmax=dg["lam_absmax"], D=D, c=c0, PUG=PUG,
                              sum_abs_P=sum_abs_P)
     return KKT(stat, bal, bounds, dual, comp, ps, ws, projection)
 

@@ -249,9 +249,8 @@ def bench_sampled(sizes, repeat, rows, log):
                 x = F @ x + c
             return x
 
-        tb, nb, xb = timed(bare, min(repeat, 3))
-        te, ne, tr = timed(lambda: simulate_sampled(p, pl, sample=h, dt=p.horizon / 10),
-                           min(repeat, 3))
+        (tb, nb, xb), (te, ne, tr) = timed_together(  # in turns, as every ratio
+            [bare, lambda: simulate_sampled(p, pl, sample=h, dt=p.horizon / 10)], min(repeat, 3))
         xe = np.concatenate([tr.lam[:, -1], tr.chi[:, -1], tr.P_M[:, -1], tr.P_UG[:, -1]])
         err = float(np.abs(xe - xb).max())
         grp = "sampled model (d = 0, h = 0.1 s)"

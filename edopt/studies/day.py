@@ -276,6 +276,7 @@ def day_study(p, *, rules=DAY_RULES, dt: float = 5.0, progress=None,
         settled = np.zeros(K, bool)
         eig_cache: dict = {}
         gap_series = np.full(len(tr.time), np.nan)
+        exact, spans = tr.execution.get("cost_integral_usd"), tr.execution.get("cost_span_s")
         for k, s in enumerate(pl.segments):
             seg = s.segment
             arr["cen"][k] = central_rate[k] * (seg.t_end - seg.t_start) / 3600.0
@@ -288,10 +289,9 @@ def day_study(p, *, rules=DAY_RULES, dt: float = 5.0, progress=None,
             gap = cost_rate(q, lam, PUG, seg.prices) - central_rate[k]
             gap_series[cols] = gap
             hours = t / 3600.0
-            exact = tr.execution.get("cost_integral_usd")
             # the sampled model's sums cover its sample-aligned span of the interval
-            span = tr.execution.get("cost_span_s", [(seg.t_start, seg.t_end)] * K)[k]
-            arr["gap"][k] = (exact[k] - central_rate[k] * (span[1] - span[0]) / 3600.0
+            a, b = spans[k] if spans is not None else (seg.t_start, seg.t_end)
+            arr["gap"][k] = (exact[k] - central_rate[k] * (b - a) / 3600.0
                              if exact is not None else simpson(gap, x=hours))
             bal = q.output(lam).sum(axis=0) + PUG.sum(axis=0) - seg.loads.sum()
             arr["imb"][k] = simpson(bal, x=hours)

@@ -50,23 +50,17 @@ class MatVec:
     """
 
     def __init__(self, M):
-        M = compact(sp.csr_array(M))
-        self.M = M
-        self.shape = M.shape
-        self.out = np.zeros(M.shape[0])
-        self._fast = (_csr_matvec is not None and M.dtype == np.float64
-                      and M.indptr.dtype == M.indices.dtype)
-        if self._fast:
-            try:  # one trial call: a refusal (a changed signature) means the public product
-                self(np.zeros(M.shape[1]))
-            except (TypeError, ValueError):  # pragma: no cover
-                self._fast = False
+        self.M = compact(sp.csr_array(M, dtype=float))
+        self.shape = self.M.shape
+        self.out = np.zeros(self.M.shape[0])
+
+    @property
+    def _fast(self) -> bool:
+        """Whether scipy's kernel is used (else the public ``M @ x``)."""
+        return _csr_matvec is not None
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        if not self._fast:
-            return self.M @ x
         y = self.out
         y.fill(0.0)
-        _csr_matvec(self.shape[0], self.shape[1], self.M.indptr, self.M.indices, self.M.data,
-                    x, y)
+        add_matvec(self.M, x, y)
         return y
