@@ -53,3 +53,26 @@ def assert_generator_output_matches(script: Path, tmp_path: Path, monkeypatch) -
     assert written
     for f in written:
         assert f.read_text() == (script.parent / f.name).read_text(), f.name
+
+
+@pytest.fixture
+def figures_drawn_once(monkeypatch):
+    """Reports draw each figure (key, format) for real once per test and reuse its bytes.
+
+    The freshness rule compares figures only for being valid images (their pixels depend
+    on matplotlib and FreeType), and each figure's numbers are in its CSV, compared as
+    data; drawing the same seven figures for thirteen cases tests nothing that drawing
+    them once does, and it was most of the committed-report regenerations' time.
+    """
+    import edopt.report.verification as verification
+
+    real, drawn = verification.render, {}
+
+    def render(data, fmt="png"):
+        todo = {k: d for k, d in data.items() if (k, fmt) not in drawn}
+        for k, img in real(todo, fmt).items() if todo else ():
+            drawn[k, fmt] = img
+        return {k: drawn[k, fmt] for k in data}
+
+    monkeypatch.setattr(verification, "render", render)
+    return drawn

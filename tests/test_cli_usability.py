@@ -113,7 +113,7 @@ def _quickstart():
     return cmds
 
 
-def test_quickstart_as_a_newcomer(tmp_path, monkeypatch, capfd):
+def test_quickstart_as_a_newcomer(tmp_path, monkeypatch, capfd, figures_drawn_once):
     cmds = _quickstart()
     assert len(cmds) >= 9 and all(c[0] == "edopt" for c, _ in cmds)
     (tmp_path / "problems").symlink_to(ROOT / "problems")

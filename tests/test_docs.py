@@ -308,7 +308,7 @@ RUNNABLE = [(n, t) for n, t in _sources() if any(not why for _, _, why in _block
 
 
 @pytest.mark.parametrize("name, text", RUNNABLE, ids=[n for n, _ in RUNNABLE])
-def test_code_blocks_run(name, text, tmp_path, monkeypatch, capfd):
+def test_code_blocks_run(name, text, tmp_path, monkeypatch, capfd, figures_drawn_once):
     from edopt.cli import main
     blocks = [(lang, code) for lang, code, why in _blocks(text) if not why]
     for folder in ("problems", "reports"):

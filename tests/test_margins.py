@@ -194,3 +194,25 @@ def test_communication_report_renders_the_computed_study(tmp_path):
     render_comm_report(st, tmp_path)
     md = (tmp_path / "communication.md").read_text()
     assert "| 0.41 | 0 |" in md and (tmp_path / "stability_map.png").stat().st_size > 1000
+
+
+def test_dense_companion_is_the_sparse_one_entry_for_entry():
+    """companion_dense (the small-block route of spectral_radius_delayed) has the sparse
+    companion's entries bit for bit, self-loops included; and a hand case: b = 1, d = 1,
+    x⁺ = (1 − hKD)x[k] + hKa·x[k−1] is [[1 − hKD, hKa], [1, 0]]."""
+    from edopt.design.sampling import companion_dense
+    rng = np.random.default_rng(3)
+    for t in range(30):
+        b = int(rng.integers(1, 10))
+        A = sp.random_array((b, b), density=0.5, rng=t).tocsr()
+        if t % 2:
+            A = (A + sp.diags_array(rng.random(b))).tocsr()
+        blk = Block("x", float(rng.uniform(0.1, 3)), 1 + rng.random(b), A)
+        for d in range(4):
+            h = float(rng.uniform(0.01, 1))
+            assert np.array_equal(companion(blk, h, d).toarray(), companion_dense(blk, h, d))
+            dense = Block("x", blk.K, blk.D, A.toarray())
+            assert np.array_equal(companion_dense(dense, h, d), companion_dense(blk, h, d))
+            assert dense.certificate(h) == blk.certificate(h)
+    one = Block("x", 2.0, np.array([1.5]), sp.csr_array(np.array([[0.25]])))
+    assert np.array_equal(companion_dense(one, 0.1, 1), [[1 - 0.1 * 2 * 1.5, 0.1 * 2 * 0.25], [1, 0]])

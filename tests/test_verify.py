@@ -228,11 +228,12 @@ def test_freshness_rule_known_answers(tmp_path):
 
 @pytest.mark.parametrize("folder, expected", [("paper", EXPECTED), ("limits", LIMITS_EXPECTED),
                                               ("plug", PLUG_EXPECTED)])
-def test_committed_reports_regenerate(tmp_path, monkeypatch, folder, expected):
+def test_committed_reports_regenerate(tmp_path, monkeypatch, figures_drawn_once, folder, expected):
     """reports/X is what `edopt report problems/X --out reports/X` writes (run from the
     repository root, as the README says, since the index names the files by the paths
     given): the same files, compared by :func:`assert_same_artefact` — text and data at
-    the precision they are written at, images only for being valid."""
+    the precision they are written at, images only for being valid (each figure drawn
+    once per format, :func:`figures_drawn_once`)."""
     monkeypatch.chdir(ROOT)
     assert main(["report", f"problems/{folder}", "--out", str(tmp_path)]) == 1
     committed = ROOT / "reports" / folder

@@ -325,7 +325,7 @@ def robust_delay(rp: RowProblem) -> RobustResult:
         # the scan of delay_margin on the dense path: d = 0, 1, … until ρ >= 1
         if fast.radius(w, h, 0) >= 1 - STABLE_TOL:
             return -1.0
-        b = block_of(rp, w)
+        b = Block("design", rp.K, fast.D, fast.N)  # dense, filled with w by radius
         steps, r_at, _, _, _ = delay_margin(b, h, DELAY_SCAN_MAX)
         if steps is None:  # every d <= scan stable, the sweep undecided: count the scan
             steps = DELAY_SCAN_MAX

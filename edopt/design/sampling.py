@@ -19,7 +19,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import ArpackNoConvergence, eigs
 
-__all__ = ["Block", "companion", "spectral_radius_delayed", "delay_margin", "frequency_sweep",
+__all__ = ["Block", "companion", "companion_dense", "spectral_radius_delayed", "delay_margin", "frequency_sweep",
            "rho_dense", "step_margin", "DENSE_MAX", "MAX_DELAY", "STABLE_TOL", "SWEEP_MAX",
            "SWEEP_POINTS", "SWEEP_TOL"]
 
@@ -63,7 +63,10 @@ class Block:
         a = 1.0 - h * self.K * self.D
         if np.any(np.abs(a) >= 1):
             return math.inf
-        return rho_dense((sp.diags_array(h * self.K / (1 - np.abs(a))) @ self.A).toarray())
+        s = h * self.K / (1 - np.abs(a))
+        if not sp.issparse(self.A):
+            return rho_dense(s[:, None] * np.asarray(self.A, float))
+        return rho_dense((sp.diags_array(s) @ self.A).toarray())
 
 
 def rho_dense(X) -> float:
@@ -85,11 +88,28 @@ def companion(block: Block, h: float, d: int) -> sp.csr_array:
     return sp.vstack([top, shift]).tocsr()
 
 
+def companion_dense(block: Block, h: float, d: int) -> np.ndarray:
+    """:func:`companion` as a dense array, built in place: the same entries (the only sums
+    are a₀ᵢ + (hKA)ᵢᵢ on the diagonal at d = 0, as in the sparse sum), without the sparse
+    stacking that costs more than the eigenvalues of a small companion."""
+    b = block.size
+    A = block.A.toarray() if sp.issparse(block.A) else np.asarray(block.A, float)
+    n = b * (d + 1)
+    C = np.zeros((n, n))
+    C[:b, b * d:] = h * block.K * A
+    i = np.arange(b)
+    C[i, i] += 1.0 - h * block.K * block.D
+    if d:
+        k = np.arange(b * d)
+        C[b + k, k] = 1.0
+    return C
+
+
 def spectral_radius_delayed(block: Block, h: float, d: int) -> float:
     """ρ of the block's companion matrix at step h and delay d (dense or ARPACK)."""
+    if block.size * (d + 1) <= DENSE_MAX:
+        return rho_dense(companion_dense(block, h, d))
     C = companion(block, h, d)
-    if C.shape[0] <= DENSE_MAX:
-        return rho_dense(C.toarray())
     try:
         vals = eigs(C, k=6, which="LM", tol=1e-10, maxiter=20 * C.shape[0],
                     return_eigenvectors=False)
