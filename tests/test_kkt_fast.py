@@ -137,3 +137,32 @@ def test_analytic_passes_its_own_lambda():
     assert np.count_nonzero(a.mu_hi) > 0 and a.kkt.within()
     _same(a.kkt, reference_kkt(p, 0.0, a.P, a.P_M, a.gamma, a.mu_lo, a.mu_hi))
     np.testing.assert_array_equal(a.mu_hi, np.where(a.P >= p.p_max, np.maximum(a.gamma[p.dg_subgrid] - a.lam, 0), 0))
+
+
+@pytest.mark.parametrize("case", ["limits", "fixed-dgs", "absent-limits", "coupled", "one-dg"])
+def test_closed_form_check_equals_the_full_check(case):
+    """The analytic route's check (kkt_closed_form: the residuals its construction makes
+    exactly 0 not recomputed) gives the full check's and the plain transcription's fields
+    bit for bit, with DGs at both limits (prices scaled down and up), fixed DGs
+    (p_min = p_max), absent limits and coupled limits ignored."""
+    hits = [0, 0]
+    for seed in range(6):
+        p = random_problem(13, dgs=1, seed=seed, limits=True) if case == "one-dg" else \
+            random_problem(9, seed=seed, limits=case != "absent-limits")
+        if case == "fixed-dgs":
+            fix = np.arange(p.n) % 3 == 0
+            p = replace(p, p_max=np.where(fix, p.p_min, p.p_max), initial=None)
+        if case == "absent-limits":
+            p = replace(p, p_min=np.where(np.arange(p.n) % 2 == 0, 0.0, -np.inf),
+                        p_max=np.where(np.arange(p.n) % 3 == 0, np.inf, p.p_max), initial=None)
+        if case == "coupled":
+            p = replace(p, pm_max=np.full(p.m, 1.0), ug_min=np.zeros(p.mu), initial=None)
+        for scale in (0.05, 1.0, 4.0):
+            q = replace(p, prices=p.prices * scale, initial=None)
+            a = analytic_optimum(q, ignore_coupled=True)
+            hits[0] += np.count_nonzero(a.mu_lo) > 0
+            hits[1] += np.count_nonzero(a.mu_hi) > 0
+            full = K.kkt_residuals(q, 0.0, a.P, a.P_M, a.gamma, a.mu_lo, a.mu_hi)
+            _same(a.kkt, full)
+            _same(a.kkt, reference_kkt(q, 0.0, a.P, a.P_M, a.gamma, a.mu_lo, a.mu_hi))
+    assert hits[0] > 0 and (hits[1] > 0 or case == "absent-limits")

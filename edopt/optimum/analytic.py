@@ -7,7 +7,7 @@ import numpy as np
 
 from ..errors import OptionError
 from ..model.problem import Problem
-from .kkt import kkt_residuals
+from .kkt import kkt_closed_form
 from .result import DispatchResult
 
 __all__ = ["analytic_optimum"]
@@ -40,21 +40,24 @@ def analytic_optimum(problem: Problem, *, t: float = 0.0,
     P_M = p.subgrid_sum(seg.loads - P)
     lam = p.alpha_twice * P
     lam += p.beta
-    mu_lo, mu_hi = _bound_multipliers(p, P, lam, g)
+    (mu_lo, at_lo), (mu_hi, at_hi) = _bound_multipliers(p, P, lam, g)
     # α_iP_i² + β_iP_i = P_i(λ_i + β_i)/2: two dot products, no temporary
     obj = float(0.5 * (P @ lam + p.beta @ P) + gamma @ P_M)
-    kkt = kkt_residuals(p, t, P, P_M, gamma, mu_lo, mu_hi, lam=lam, g=g)
+    # the residuals this construction fixes (bounds, complementarity, projection, dual
+    # feasibility: exactly 0) are not recomputed; the rest as kkt_residuals computes them
+    kkt = kkt_closed_form(p, t, P, P_M, gamma, mu_lo, mu_hi, lam=lam, g=g, at_lo=at_lo, at_hi=at_hi)
     return DispatchResult(p, t, "optimal", "analytic", obj, P, P_M, gamma, mu_lo,
                           mu_hi, kkt, 0.0, time.perf_counter() - t0, route="analytic")
 
 
-def _bound_multipliers(p: Problem, P, lam, g) -> tuple[np.ndarray, np.ndarray]:
-    """μ_lo = max(λ − γ, 0) where P is at p_min, μ_hi = max(γ − λ, 0) where it is at
-    p_max, 0 elsewhere; only the DGs at a limit are visited (none, often)."""
+def _bound_multipliers(p: Problem, P, lam, g):
+    """((μ_lo, DGs at p_min), (μ_hi, DGs at p_max)): μ_lo = max(λ − γ, 0) where P is at
+    p_min, μ_hi = max(γ − λ, 0) where it is at p_max, 0 elsewhere; only the DGs at a
+    limit are visited (none, often)."""
     out = []
     for at, sign in ((np.flatnonzero(P <= p.p_min), 1.0), (np.flatnonzero(P >= p.p_max), -1.0)):
         mu = np.zeros(p.n)
         if len(at):
             mu[at] = np.maximum(sign * (lam[at] - g[at]), 0.0)
-        out.append(mu)
+        out.append((mu, at))
     return out[0], out[1]

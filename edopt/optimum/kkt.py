@@ -182,10 +182,50 @@ def kkt_residuals(problem: Problem, t: float, P, P_M, gamma, mu_lo, mu_hi, nu=No
     Σ_{i∈j}|P_i| = Σ_{i∈j}P_i when no P_i is negative, Wρ and the subgrid loads cached per
     segment.  The plain transcription this must equal is in ``tests/test_kkt_fast.py``.
     """
-    p = problem
-    seg = p.segment_at(t)
     P, P_M, gamma = (np.asarray(x, float) for x in (P, P_M, gamma))
     mu_lo, mu_hi = np.asarray(mu_lo, float), np.asarray(mu_hi, float)
+    return _assemble(problem, t, P, P_M, gamma, nu,
+                     _dg_residuals(problem, P, gamma, mu_lo, mu_hi, lam, g))
+
+
+def kkt_closed_form(problem: Problem, t: float, P, P_M, gamma, mu_lo, mu_hi, *, lam, g,
+                    at_lo, at_hi) -> KKT:
+    """:func:`kkt_residuals` of the point :func:`~edopt.optimum.analytic.analytic_optimum`
+    builds, bit for bit, without the per-DG passes whose result that construction fixes.
+
+    The point is P = min(max((g − β)/(2α), p_min), p_max) (these operations, in this
+    order), λ = 2αP + β, μ_lo = max(λ − g, 0) at ``at_lo`` (the DGs with P <= p_min) and 0
+    elsewhere, μ_hi = max(g − λ, 0) at ``at_hi`` (P >= p_max) and 0 elsewhere, with
+    p_min <= p_max (checked on load).  Then, in IEEE arithmetic:
+
+    - projection: clip((g − β)/(2α)) − P repeats P's own operations: exactly 0;
+    - bounds: max(x, p_min) >= p_min and min(·, p_max) >= p_min, so P − p_min >= 0 and
+      P − p_max <= 0: violations 0;
+    - complementarity: μ_lo ≠ 0 only where P = p_min, a slack of exactly 0 (and a
+      multiplier 0 where a limit is absent, slack inf): every product 0;
+    - dual feasibility: every multiplier is a max with 0.
+
+    What is left is computed as :func:`kkt_residuals` does: the stationarity
+    λ − g − μ_lo + μ_hi (its correction only at the DGs at a limit: x − 0 + 0 = x, up to
+    the sign of a zero, which |·| drops), max|λ|, min P, and the balance, coupled-limit
+    and scale terms of the subgrids.  ``tests/test_kkt_fast.py`` asserts equality with
+    :func:`kkt_residuals` field for field.
+    """
+    b = np.subtract(lam, g)
+    if len(at_lo):
+        b[at_lo] -= mu_lo[at_lo]
+    if len(at_hi):
+        b[at_hi] += mu_hi[at_hi]
+    dg = {"stationarity": _absmax(b), "viol_lo": 0.0, "viol_hi": 0.0, "complementarity": 0.0,
+          "projection": 0.0, "lam_absmax": _absmax(lam),
+          "P_min": float(P.min()) if len(P) else 0.0, "mu_lo_min": 0.0, "mu_hi_min": 0.0}
+    return _assemble(problem, t, P, P_M, gamma, None, dg)
+
+
+def _assemble(p: Problem, t: float, P, P_M, gamma, nu, dg: dict) -> KKT:
+    """The KKT residuals from the per-DG part ``dg`` (:func:`_dg_residuals`) and the
+    subgrid and UG terms (balance, coupled limits, scales)."""
+    seg = p.segment_at(t)
     nu = nu or {}
     zm, zu = np.zeros(p.m), np.zeros(p.mu)
     n_lo, n_hi = nu.get("pm_min", zm), nu.get("pm_max", zm)
@@ -193,9 +233,7 @@ def kkt_residuals(problem: Problem, t: float, P, P_M, gamma, mu_lo, mu_hi, nu=No
     c0 = seg.blended_prices
     c = c0 - n_lo + n_hi + seg.W @ (e_hi - e_lo) if nu else c0
     D = p.subgrid_loads(seg)
-    mults = (mu_lo, mu_hi, n_lo, n_hi, e_lo, e_hi)
-    coupled_mults = mults[2:]
-    dg = _dg_residuals(p, P, gamma, mu_lo, mu_hi, lam, g)
+    coupled_mults = (n_lo, n_hi, e_lo, e_hi)
     # the coupled multipliers are the zeros above when no nu is given: nothing to scan
     lows = [dg["mu_lo_min"], dg["mu_hi_min"]]
     lows += [float(np.min(x, initial=0)) for x in coupled_mults] if nu else []
