@@ -276,23 +276,31 @@ def test_fastest_answers_exactly_whatever_max_iter():
         assert r.rate <= full.rate_bound + 1e-13 and r.rate_bound >= full.rate - 1e-13
 
 
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed", range(6))
 def test_greedy_step_in_buffers_is_the_knapsack_bit_for_bit(seed):
     """The greedy's in-place step (rows grouped by in-degree, one gather of x) against
     rows.knapsack and the bincount formulas it replaces, on random rows of degree 1 to
-    8 with tied ratios (x and v from a few values) and skewed x (seeds 2, 3)."""
+    8 with tied ratios (x and v from a few values) and skewed x (seeds 2, 3), and with
+    rows without in-edges and rows whose equation lo already meets (seeds 4, 5: the
+    masked route of the final correction)."""
     from edopt.design.fastest import _Greedy
     from edopt.design.rows import RowProblem, knapsack
 
     rng = np.random.default_rng(seed)
     m = 300
-    deg = rng.integers(1, 9, m)
+    deg = rng.integers(1 if seed < 4 else 0, 9, m)
     rows = np.repeat(np.arange(m), deg)
     cols = np.concatenate([np.sort(rng.choice(m, d, replace=False)) for d in deg])
     v = rng.choice([0.25, 0.5, 1.0], m)
     x = rng.choice([0.5, 1.0, 2.0], m) if seed < 2 else np.exp(rng.uniform(-30, 0, m))
     pinned = rng.random(m) < 0.1
     rp = RowProblem(rows, cols, m, v, 1.7, 0.05, np.inf, pinned=pinned, K=2.0)
+    if seed >= 4:  # some rows' right-hand side is what lo gives: no partial edge there
+        tight = rng.random(m) < 0.2
+        lo_sum = np.bincount(rows, weights=0.05 * rp.v_cols, minlength=m)
+        rp = RowProblem(rows, cols, m, v, 1.7, 0.05, np.inf, pinned=pinned, K=2.0)
+        object.__setattr__(rp, "c", np.where(tight | (deg == 0), lo_sum, rp.c))  # 0 without edges
+        assert (deg == 0).any() and tight.any()
     b = pinned.astype(float)
     w = rng.uniform(0.05, 1.0, len(rows))
     g = _Greedy(rp, b)
@@ -310,5 +318,7 @@ def test_greedy_step_in_buffers_is_the_knapsack_bit_for_bit(seed):
     np.testing.assert_allclose(np.bincount(rows, weights=w_star * rp.v_cols, minlength=m), rp.c, rtol=1e-14)
     for i in range(0, m, 37):
         e = np.flatnonzero(rows == i)
+        if len(e) == 0:
+            continue
         verts = row_vertices(rp.v_cols[e], rp.c[i], rp.lo, rp.hi)
         assert new[i] <= (verts @ x[cols[e]]).min() * (1 + 1e-12)

@@ -107,12 +107,13 @@ class _Greedy:
         if self.inf:  # knapsack's sort-free route: each row's cheapest edge takes the rest
             starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
             deg = np.diff(np.r_[starts, n])
-            # rows grouped by in-degree d: a (d, rows) table of their edges, column by
-            # column in CSR order, so a row's cheapest edge is d elementwise passes
-            self.groups = [(sel, starts[sel], starts[sel] + np.arange(d)[:, None])
+            # rows grouped by in-degree d: a (rows, d) table of their edges in CSR order,
+            # so a row's first cheapest edge is the argmin of its table row
+            self.groups = [(sel, starts[sel], starts[sel][:, None] + np.arange(d))
                            for d in np.unique(deg) for sel in [np.flatnonzero(deg == d)]]
             self.nseg = len(starts)
             self.seg_row = rows[starts]
+            self.every_row = self.nseg == m  # seg_row is then arange(m)
             need = rp.c - np.bincount(rows, weights=rp.lo * rp.v_cols, minlength=m)
             self.need = need[self.seg_row]
         self.x = self.cur = None
@@ -139,18 +140,17 @@ class _Greedy:
         ratio = np.divide(self.xc, rp.v_cols, out=self.buf)
         k = np.empty(self.nseg, np.int64)  # each row's first cheapest edge (CSR order on ties)
         for sel, first, E in self.groups:
-            G = ratio[E]
-            ne = G != G.min(axis=0)
-            for j in range(1, len(ne)):  # ne[j]: edge j is before the row's first minimum
-                ne[j] &= ne[j - 1]
-            k[sel] = first + ne.sum(axis=0)
+            k[sel] = first + ratio[E].argmin(axis=1)  # argmin: the first minimum
         vk = rp.v_cols[k]
         wk = lo + self.need / vk
         w = np.full(len(rows), lo)
         w[k] = wk
         res = rp.c - np.bincount(rows, weights=np.multiply(w, rp.v_cols, out=self.buf2), minlength=rp.m)
         part = wk > lo  # each row's partial edge: its equation made exact there
-        w[k[part]] = np.clip(wk[part] + res[self.seg_row[part]] / vk[part], lo, rp.hi)
+        if self.every_row and part.all():  # the same numbers without the masks' gathers
+            w[k] = np.clip(wk + res / vk, lo, rp.hi)
+        else:
+            w[k[part]] = np.clip(wk[part] + res[self.seg_row[part]] / vk[part], lo, rp.hi)
         return w
 
     def step(self, w: np.ndarray):
@@ -242,6 +242,8 @@ def fastest(rp: RowProblem, *, max_iter: int = 200, tol: float = 1e-13) -> Faste
     edge_of = P.data[at_edge] - 1
     t_data = np.empty(P.nnz)
     t_data[~at_edge] = (1.0 - b)[-1 - P.data[~at_edge]]
+    at_edge = np.flatnonzero(at_edge)  # positions, not a mask: a cheaper scatter
+    w_T = np.empty(len(edge_of))
     # 32-bit indices when they fit (products ~7 % faster at 10^6); the same T, rewritten
     idx = np.int32 if max(P.nnz, m) < np.iinfo(np.int32).max else P.indices.dtype
     T = sp.csr_array((t_data, P.indices.astype(idx), P.indptr.astype(idx)), shape=(m, m))
@@ -256,7 +258,8 @@ def fastest(rp: RowProblem, *, max_iter: int = 200, tol: float = 1e-13) -> Faste
     matvecs = 0
 
     def solve(w, tol_k, x):
-        T.data[at_edge] = w[edge_of] / rp.rho
+        np.take(w, edge_of, out=w_T)
+        T.data[at_edge] = np.divide(w_T, rp.rho, out=w_T)
         # warm-started at the last x; the exact vectors by Krylov–Schur (at the optimum
         # |λ₂|/ρ ≈ 0.98: about half the power iteration's mat-vecs) above the sizes
         # where perron_root takes LAPACK's dense eigenvector first, the inexact ones by

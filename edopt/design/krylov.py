@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg as sla
+from scipy.linalg.blas import dgemv as _dgemv
 import scipy.sparse as sp
 
 from ..util.matvec import add_matvec
@@ -50,8 +51,6 @@ STALL = 0.5
 #: ... and at a relative width below POLISH_WIDTH, POLISH_STEPS power steps finish.
 POLISH_WIDTH = 1e-10
 POLISH_STEPS = 100
-#: Gram–Schmidt is repeated when it leaves less than REORTH of the norm (Daniel et al. 1976).
-REORTH = 0.7071
 #: Restarts before handing over to :func:`~edopt.design.spectra.perron_root`.
 KRYLOV_RESTARTS = 60
 
@@ -61,6 +60,14 @@ def _matvec_into(N: sp.csr_array, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     y.fill(0.0)
     add_matvec(N, x, y)
     return y
+
+
+def _subtract_combination(Vj: np.ndarray, h: np.ndarray, w: np.ndarray) -> None:
+    """w −= h @ Vj in one pass over Vj and w (BLAS gemv accumulating into w: no
+    temporary; Vj C-contiguous rows, so Vj.T is the Fortran array gemv reads in place)."""
+    out = _dgemv(-1.0, Vj.T, h, beta=1.0, y=w, overwrite_y=1)
+    if out is not w:  # pragma: no cover - gemv copied (a non-contiguous w)
+        w[:] = out
 
 
 def _ritz_perron(H: np.ndarray):
@@ -131,7 +138,6 @@ def perron_krylov(N, *, tol: float = 1e-13, x0=None, dim: int = KRYLOV_DIM,
     M = sp.csr_array((N.data * np.exp(e), N.indices, N.indptr), shape=N.shape)
     keep = max(1, min(keep, dim - 2))
     V = np.empty((dim + 1, m))
-    tmp = np.empty(m)
     H = np.zeros((dim + 1, dim))
     V[0] = 1.0 / np.sqrt(m)
     j0 = 0
@@ -142,13 +148,14 @@ def perron_krylov(N, *, tol: float = 1e-13, x0=None, dim: int = KRYLOV_DIM,
             w = _matvec_into(M, V[j], V[j + 1])  # formed in place as the next basis vector
             matvecs += 1
             Vj = V[: j + 1]
-            n0 = float(np.linalg.norm(w))
             h = Vj @ w
-            w -= np.matmul(h, Vj, out=tmp)  # the same products as h @ Vj, in a buffer
+            _subtract_combination(Vj, h, w)
             beta = float(np.linalg.norm(w))
-            if beta < REORTH * n0:  # classical Gram–Schmidt, again when it cancelled (DGKS)
+            # classical Gram–Schmidt, again when it cancelled (DGKS): ‖w‖² = ‖h‖² + β²
+            # before the projection, so β < ‖w‖/√2 is β < ‖h‖ (no pass for ‖w‖)
+            if beta < float(np.linalg.norm(h)):
                 h2 = Vj @ w
-                w -= np.matmul(h2, Vj, out=tmp)
+                _subtract_combination(Vj, h2, w)
                 h += h2
                 beta = float(np.linalg.norm(w))
             H[: j + 1, j] = h
