@@ -37,7 +37,8 @@ def analytic_optimum(problem: Problem, *, t: float = 0.0,
     P /= p.alpha_twice
     np.maximum(P, p.p_min, out=P)
     np.minimum(P, p.p_max, out=P)
-    P_M = p.subgrid_sum(seg.loads - P)
+    sum_P = p.subgrid_sum(P)
+    P_M = p.subgrid_loads(seg) - sum_P  # P_M,j = D_j − Σ_{i∈j} P_i
     lam = p.alpha_twice * P
     lam += p.beta
     (mu_lo, at_lo), (mu_hi, at_hi) = _bound_multipliers(p, P, lam, g)
@@ -45,7 +46,8 @@ def analytic_optimum(problem: Problem, *, t: float = 0.0,
     obj = float(0.5 * (P @ lam + p.beta @ P) + gamma @ P_M)
     # the residuals this construction fixes (bounds, complementarity, projection, dual
     # feasibility: exactly 0) are not recomputed; the rest as kkt_residuals computes them
-    kkt = kkt_closed_form(p, t, P, P_M, gamma, mu_lo, mu_hi, lam=lam, g=g, at_lo=at_lo, at_hi=at_hi)
+    kkt = kkt_closed_form(p, t, P, P_M, gamma, mu_lo, mu_hi, lam=lam, g=g, at_lo=at_lo,
+                          at_hi=at_hi, sum_P=sum_P, overwrite_lam=True)
     return DispatchResult(p, t, "optimal", "analytic", obj, P, P_M, gamma, mu_lo,
                           mu_hi, kkt, 0.0, time.perf_counter() - t0, route="analytic")
 

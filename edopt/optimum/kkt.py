@@ -189,7 +189,7 @@ def kkt_residuals(problem: Problem, t: float, P, P_M, gamma, mu_lo, mu_hi, nu=No
 
 
 def kkt_closed_form(problem: Problem, t: float, P, P_M, gamma, mu_lo, mu_hi, *, lam, g,
-                    at_lo, at_hi) -> KKT:
+                    at_lo, at_hi, sum_P=None, overwrite_lam: bool = False) -> KKT:
     """:func:`kkt_residuals` of the point :func:`~edopt.optimum.analytic.analytic_optimum`
     builds, bit for bit, without the per-DG passes whose result that construction fixes.
 
@@ -208,48 +208,60 @@ def kkt_closed_form(problem: Problem, t: float, P, P_M, gamma, mu_lo, mu_hi, *, 
     What is left is computed as :func:`kkt_residuals` does: the stationarity
     λ − g − μ_lo + μ_hi (its correction only at the DGs at a limit: x − 0 + 0 = x, up to
     the sign of a zero, which |·| drops), max|λ|, min P, and the balance, coupled-limit
-    and scale terms of the subgrids.  ``tests/test_kkt_fast.py`` asserts equality with
-    :func:`kkt_residuals` field for field.
+    and scale terms of the subgrids; ``sum_P`` is Σ_{i∈j} P_i (:meth:`Problem.subgrid_sum`
+    of this P) when the caller has it; ``overwrite_lam`` lets the stationarity be formed
+    in λ's array (a caller that needs λ no more).  ``tests/test_kkt_fast.py`` asserts
+    equality with :func:`kkt_residuals` field for field.
     """
-    b = np.subtract(lam, g)
+    lam_absmax = _absmax(lam)
+    b = np.subtract(lam, g, out=lam if overwrite_lam else None)
     if len(at_lo):
         b[at_lo] -= mu_lo[at_lo]
     if len(at_hi):
         b[at_hi] += mu_hi[at_hi]
     dg = {"stationarity": _absmax(b), "viol_lo": 0.0, "viol_hi": 0.0, "complementarity": 0.0,
-          "projection": 0.0, "lam_absmax": _absmax(lam),
+          "projection": 0.0, "lam_absmax": lam_absmax,
           "P_min": float(P.min()) if len(P) else 0.0, "mu_lo_min": 0.0, "mu_hi_min": 0.0}
-    return _assemble(problem, t, P, P_M, gamma, None, dg)
+    return _assemble(problem, t, P, P_M, gamma, None, dg, sum_P)
 
 
-def _assemble(p: Problem, t: float, P, P_M, gamma, nu, dg: dict) -> KKT:
+def _assemble(p: Problem, t: float, P, P_M, gamma, nu, dg: dict, sum_P=None) -> KKT:
     """The KKT residuals from the per-DG part ``dg`` (:func:`_dg_residuals`) and the
-    subgrid and UG terms (balance, coupled limits, scales)."""
+    subgrid and UG terms (balance, coupled limits, scales); ``sum_P`` as in
+    :func:`kkt_closed_form`."""
     seg = p.segment_at(t)
     nu = nu or {}
-    zm, zu = np.zeros(p.m), np.zeros(p.mu)
-    n_lo, n_hi = nu.get("pm_min", zm), nu.get("pm_max", zm)
-    e_lo, e_hi = nu.get("ug_min", zu), nu.get("ug_max", zu)
     c0 = seg.blended_prices
-    c = c0 - n_lo + n_hi + seg.W @ (e_hi - e_lo) if nu else c0
+    if nu:
+        zm, zu = np.zeros(p.m), np.zeros(p.mu)
+        n_lo, n_hi = nu.get("pm_min", zm), nu.get("pm_max", zm)
+        e_lo, e_hi = nu.get("ug_min", zu), nu.get("ug_max", zu)
+        coupled_mults = (n_lo, n_hi, e_lo, e_hi)
+        c = c0 - n_lo + n_hi + seg.W @ (e_hi - e_lo)
+    else:
+        c = c0
     D = p.subgrid_loads(seg)
-    coupled_mults = (n_lo, n_hi, e_lo, e_hi)
     # the coupled multipliers are the zeros above when no nu is given: nothing to scan
     lows = [dg["mu_lo_min"], dg["mu_hi_min"]]
     lows += [float(np.min(x, initial=0)) for x in coupled_mults] if nu else []
     dual = float("nan") if any(np.isnan(lows)) else max(0.0, -min(lows))
     stat = max(dg["stationarity"], _absmax(c - gamma))
-    sum_P = p.subgrid_sum(P)
+    sum_P = p.subgrid_sum(P) if sum_P is None else sum_P
     bal = _absmax(sum_P + P_M - D)
     PUG = seg.W.T @ P_M
     comp = dg["complementarity"]
-    with np.errstate(invalid="ignore"):  # an absent limit: slack +inf (x finite)
-        s_pm = (P_M - p.pm_min, p.pm_max - P_M)
-        s_ug = (PUG - p.ug_min, p.ug_max - PUG)
-    # a violation is the negative part of a slack (at most one side of a limit pair is
-    # negative, as min <= max): max_j(max(−s_lo, 0) + max(−s_hi, 0)) = max(−min s_lo, −min s_hi, 0)
-    viol_pm, viol_ug = (_nan_max([0.0] + [-float(np.min(x, initial=0)) for x in sl])
-                        for sl in (s_pm, s_ug))
+    if not nu and not p.has_coupled_limits:
+        # every coupled limit absent: each slack is x − (−inf) or inf − x, +inf for finite
+        # x and NaN for x NaN or ±inf, so the violations below are 0, or NaN (one pass)
+        viol_pm, viol_ug = (0.0 if np.isfinite(x).all() else float("nan") for x in (P_M, PUG))
+    else:
+        with np.errstate(invalid="ignore"):  # an absent limit: slack +inf (x finite)
+            s_pm = (P_M - p.pm_min, p.pm_max - P_M)
+            s_ug = (PUG - p.ug_min, p.ug_max - PUG)
+        # a violation is the negative part of a slack (at most one side of a limit pair is
+        # negative, as min <= max): max_j(max(−s_lo, 0) + max(−s_hi, 0)) = max(−min s_lo, −min s_hi, 0)
+        viol_pm, viol_ug = (_nan_max([0.0] + [-float(np.min(x, initial=0)) for x in sl])
+                            for sl in (s_pm, s_ug))
     bounds = _nan_max([dg["viol_lo"], dg["viol_hi"], viol_pm, viol_ug])
     if nu:
         comp = _nan_max([comp] + [_complementarity(mult, sl)
