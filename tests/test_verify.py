@@ -8,7 +8,8 @@ import pytest
 
 from edopt import load_problem
 from edopt.cli import main
-from edopt.report.numbers import SIGNIFICANT
+from edopt.report.figdata import FLOORS
+from edopt.report.numbers import SIGNIFICANT, data_digits
 from edopt.report.verification import FIGURES, write_report
 from edopt.verify.verification import CHECKS
 from edopt.pipeline import verify_problem
@@ -209,8 +210,17 @@ def assert_same_artefact(new, old, rel):
     elif ext == ".csv":
         rows = [list(csv.reader(f.read_text().splitlines())) for f in (new, old)]
         assert rows[0][:1] == rows[1][:1], rel  # the header: names and units
-        assert _same_data([[_cell(x) for x in r] for r in rows[0]],
-                          [[_cell(x) for x in r] for r in rows[1]]), rel
+        floor = FLOORS.get(rel.stem)  # a figure's values near its floor have fewer digits
+        assert len(rows[0]) == len(rows[1]), rel
+        for ra, rb in zip(*rows):
+            assert len(ra) == len(rb), rel
+            for k, (a, b) in enumerate(zip(ra, rb)):
+                a, b = _cell(a), _cell(b)
+                if isinstance(a, float) and isinstance(b, float):
+                    digits = data_digits(max(abs(a), abs(b)), floor if k else None)
+                    assert _same_number(a, b, digits), (rel, ra[0], k, a, b)
+                else:
+                    assert a == b, (rel, ra[0], k, a, b)
     else:
         assert new.read_text() == old.read_text(), rel
 
@@ -283,6 +293,11 @@ def test_precision_rule_known_answers():
     assert value_text(3e-13, 1e-9) == "< 1e-12" and value_text(0.0, 1e-9) == "< 1e-12"
     assert value_text(4.2168953e-05, 1e-6, "$/kWh") == "4.22e-05 $/kWh"
     assert round_json({"v": [0.123456789, 1], "s": "x"}) == {"v": [0.123457, 1], "s": "x"}
+    # near its floor a value has no digit finer than floor/100: 1.25062e-10 over 1e-10 has
+    # its hundredths digit at 1e-12, three significant digits; two decades up, five
+    assert data_text(1.25062e-10, 1e-10) == "1.25e-10" and data_text(1.25062e-8, 1e-10) == "1.2506e-08"
+    assert data_text(-7.77777e-7, 1e-7) == "-7.78e-07" and data_text(123.456789, 1e-7) == "123.457"
+    assert data_text(9.996e-10, 1e-10) == "1e-09" and data_text(1.25062e-10) == "1.25062e-10"
 
 
 def test_tie_rule_known_answers():

@@ -37,7 +37,7 @@ import numpy as np
 from .numbers import data_text
 
 __all__ = ["Series", "FigureData", "figure_data", "MAX_SUBGRIDS_PLOTTED", "ERROR_FLOOR",
-           "PRICE_FLOOR", "POWER_FLOOR", "ERROR_LABELS", "MAX_ROWS"]
+           "PRICE_FLOOR", "POWER_FLOOR", "FLOORS", "ERROR_LABELS", "MAX_ROWS"]
 
 MAX_SUBGRIDS_PLOTTED = 12
 #: At most about this many output times are plotted and written (the figures are ~600
@@ -49,6 +49,11 @@ ERROR_FLOOR = 1e-10
 PRICE_FLOOR = 1e-9
 #: Floor of the power figures (b)–(f) [kW]: the noise floor of VF02–VF07.
 POWER_FLOOR = 1e-7
+#: Each figure's floor (its CSV's values below it are written as it, and none finer than a
+#: hundredth of it: :func:`~edopt.report.numbers.data_digits`).
+FLOORS = {"fig_a_mc": PRICE_FLOOR, "fig_b_power": POWER_FLOOR, "fig_c_chi": POWER_FLOOR,
+          "fig_d_pm": POWER_FLOOR, "fig_e_balance": POWER_FLOOR, "fig_f_ug": POWER_FLOOR,
+          "fig_g_error": ERROR_FLOOR}
 #: The curves of figure (g).
 ERROR_LABELS = ("MC max|λ − γ|", "P_M max|P_M − P_M*|", "P_UG max|P_UG − P_UG*|",
                 "balance max|ΣP + P_M − D|")
@@ -189,12 +194,12 @@ def figure_data(ver) -> dict:
     g = [Series(ERROR_LABELS[k], "", err[k], color=k) for k in range(4)]
     g.append(Series("1 % band (VF08)", "", np.full(T, 0.01), "band"))
     return {
-        "fig_a_mc": fig("fig_a_mc", a, PRICE_FLOOR),
-        "fig_b_power": fig("fig_b_power", b, POWER_FLOOR),
-        "fig_c_chi": fig("fig_c_chi", _dg_curves(p, tr.chi, "kW", rows, pos), POWER_FLOOR),
-        "fig_d_pm": fig("fig_d_pm", d, POWER_FLOOR),
+        "fig_a_mc": fig("fig_a_mc", a, FLOORS["fig_a_mc"]),
+        "fig_b_power": fig("fig_b_power", b, FLOORS["fig_b_power"]),
+        "fig_c_chi": fig("fig_c_chi", _dg_curves(p, tr.chi, "kW", rows, pos), FLOORS["fig_c_chi"]),
+        "fig_d_pm": fig("fig_d_pm", d, FLOORS["fig_d_pm"]),
         "fig_e_balance": fig("fig_e_balance", [Series(sub[j], "kW", tr.balance[j], color=j)
-                                               for j in range(m_plot)], POWER_FLOOR),
-        "fig_f_ug": fig("fig_f_ug", f, POWER_FLOOR, dropped=0),
-        "fig_g_error": fig("fig_g_error", g, ERROR_FLOOR, dropped=0),
+                                               for j in range(m_plot)], FLOORS["fig_e_balance"]),
+        "fig_f_ug": fig("fig_f_ug", f, FLOORS["fig_f_ug"], dropped=0),
+        "fig_g_error": fig("fig_g_error", g, FLOORS["fig_g_error"], dropped=0),
     }

@@ -4,7 +4,9 @@ inputs and the code, not of the machine's last bits (BLAS threads, solver versio
 - **Text** (``report.md``, ``report.html``, ``index.md``): :data:`TEXT_DIGITS` = 3
   significant digits (:func:`fmt`; exponent form outside [1e-3, 1e5)).
 - **Data** (``verification.json``, the figures' ``fig_*.csv``): :data:`SIGNIFICANT` = 6
-  significant digits (:func:`round_json`, :func:`data_text`).
+  significant digits (:func:`round_json`, :func:`data_text`); a figure's value just above
+  its floor with fewer, none finer than floor / 10^:data:`FLOOR_DIGITS`
+  (:func:`data_digits`).
 - **Floors**: a check's value whose magnitude is below its noise floor
   :data:`~edopt.verify.checks.NOISE_FACTOR` × its tolerance — an exact 0 included — is
   arithmetic noise: it is written as that floor, ``"< 1e-09"`` in the text and
@@ -32,7 +34,7 @@ from ..verify.checks import CHECKS, NOISE_FACTOR, noise_floor
 
 __all__ = ["NOISE_FACTOR", "TEXT_DIGITS", "SIGNIFICANT", "UNFLOORED", "fmt", "noise_floor",
            "is_noise", "floor_text", "value_text", "check_text", "is_noise_check", "where_text",
-           "round_json", "data_text"]
+           "round_json", "data_text", "data_digits", "FLOOR_DIGITS"]
 
 #: Significant digits of the numbers in the text of a report.
 TEXT_DIGITS = 3
@@ -119,9 +121,31 @@ def round_json(x, digits=SIGNIFICANT):
     return x
 
 
+#: A value above its floor is written to no finer than floor / 10^FLOOR_DIGITS: the floors
+#: sit a few decades above the noise, so the digits further down are rounding, which any
+#: change in the last bits of a sum (another BLAS, another summation order) would flip.
+FLOOR_DIGITS = 2
+
+
+def data_digits(x: float, floor: float | None = None) -> int:
+    """Significant digits :func:`data_text` writes ``x`` with: :data:`SIGNIFICANT`, fewer
+    near ``floor`` (none finer than floor / 10^FLOOR_DIGITS; at least one).
+
+    Examples
+    --------
+    >>> data_digits(0.123456789, 1e-10), data_digits(1.25062e-10, 1e-10), data_digits(3e-9, 1e-10)
+    (6, 3, 4)
+    """
+    if floor is None or not (np.isfinite(x) and x != 0 and floor > 0):
+        return SIGNIFICANT
+    span = int(np.floor(np.log10(abs(x)))) - int(np.floor(np.log10(floor))) + FLOOR_DIGITS + 1
+    return max(1, min(SIGNIFICANT, span))
+
+
 def data_text(x, floor: float | None = None) -> str:
-    """A number of a data file (CSV): :data:`SIGNIFICANT` significant digits, or
-    :func:`floor_text` when its magnitude is below ``floor`` (an exact 0 included).
+    """A number of a data file (CSV): :data:`SIGNIFICANT` significant digits (fewer near
+    ``floor``: :func:`data_digits`), or :func:`floor_text` when its magnitude is below
+    ``floor`` (an exact 0 included).
 
     Examples
     --------
@@ -129,10 +153,12 @@ def data_text(x, floor: float | None = None) -> str:
     '0.123457'
     >>> data_text(-3e-13, 1e-12)
     '< 1e-12'
+    >>> data_text(1.25062e-10, 1e-10)
+    '1.25e-10'
     """
     x = float(x)
     if floor is not None and np.isfinite(x) and abs(x) < floor:
         return floor_text(floor)
     if not np.isfinite(x):
         return "inf" if x > 0 else ("-inf" if x < 0 else "nan")
-    return f"{x:.{SIGNIFICANT}g}"
+    return f"{x:.{data_digits(x, floor)}g}"
