@@ -28,10 +28,9 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg as sla
-from scipy.linalg.blas import dgemv as _dgemv
 import scipy.sparse as sp
 
-from ..util.matvec import add_matvec
+from ..util.matvec import add_matvec, subtract_combination
 from .spectra import PerronRoot, perron_root
 
 __all__ = ["perron_krylov", "KRYLOV_DIM", "KRYLOV_KEEP", "KRYLOV_RESTARTS"]
@@ -60,14 +59,6 @@ def _matvec_into(N: sp.csr_array, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     y.fill(0.0)
     add_matvec(N, x, y)
     return y
-
-
-def _subtract_combination(Vj: np.ndarray, h: np.ndarray, w: np.ndarray) -> None:
-    """w −= h @ Vj in one pass over Vj and w (BLAS gemv accumulating into w: no
-    temporary; Vj C-contiguous rows, so Vj.T is the Fortran array gemv reads in place)."""
-    out = _dgemv(-1.0, Vj.T, h, beta=1.0, y=w, overwrite_y=1)
-    if out is not w:  # pragma: no cover - gemv copied (a non-contiguous w)
-        w[:] = out
 
 
 def _ritz_perron(H: np.ndarray):
@@ -149,13 +140,13 @@ def perron_krylov(N, *, tol: float = 1e-13, x0=None, dim: int = KRYLOV_DIM,
             matvecs += 1
             Vj = V[: j + 1]
             h = Vj @ w
-            _subtract_combination(Vj, h, w)
+            subtract_combination(Vj, h, w)
             beta = float(np.linalg.norm(w))
             # classical Gram–Schmidt, again when it cancelled (DGKS): ‖w‖² = ‖h‖² + β²
             # before the projection, so β < ‖w‖/√2 is β < ‖h‖ (no pass for ‖w‖)
             if beta < float(np.linalg.norm(h)):
                 h2 = Vj @ w
-                _subtract_combination(Vj, h2, w)
+                subtract_combination(Vj, h2, w)
                 h += h2
                 beta = float(np.linalg.norm(w))
             H[: j + 1, j] = h

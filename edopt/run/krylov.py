@@ -33,6 +33,8 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from scipy.linalg.blas import dgemm
 
+from ..util.matvec import add_matvec, compact, subtract_combination
+
 __all__ = ["BREAKDOWN_TOL", "KRYLOV_DIMS", "KRYLOV_TOL", "REORTH_ETA", "krylov_affine", "krylov_windows"]
 
 #: Krylov dimensions at which the a posteriori estimate is checked, the last one before
@@ -54,22 +56,28 @@ BREAKDOWN_TOL = 1e-14
 
 
 def _arnoldi_step(M, V: np.ndarray, H: np.ndarray, j: int) -> None:
-    """Column j of H and row j + 1 of V (unnormalised if h_{j+1,j} = 0): M V[j]
-    orthogonalised against V[:j+1] by classical Gram–Schmidt, a second pass when the DGKS
-    test (:data:`REORTH_ETA`) asks for it."""
-    w = M @ V[j]
+    """Column j of H and row j + 1 of V (unnormalised if h_{j+1,j} = 0): M V[j], formed
+    in V[j + 1], orthogonalised against V[:j+1] by classical Gram–Schmidt, a second pass
+    when the DGKS test (:data:`REORTH_ETA`) asks for it.  Each pass is two gemv over the
+    basis and nothing else: w −= hV accumulates in place, and the norm before a pass is
+    not taken, since ‖w‖² = ‖h‖² + ‖w − hV‖² (w's part in the basis is hV)."""
+    w = V[j + 1]
+    if sp.issparse(M):
+        w.fill(0.0)
+        add_matvec(M, V[j], w)
+    else:
+        np.matmul(M, V[j], out=w)
     Vj = V[:j + 1]
-    before = np.linalg.norm(w)
     for _ in range(2):
         h = Vj @ w
-        w -= h @ Vj
+        subtract_combination(Vj, h, w)
         H[:j + 1, j] += h
-        after = np.linalg.norm(w)
-        if after > REORTH_ETA * before:
+        after = float(np.linalg.norm(w))
+        if after > REORTH_ETA * math.hypot(after, float(np.linalg.norm(h))):
             break
-        before = after
     H[j + 1, j] = after
-    V[j + 1] = w / after if after > 0 else w
+    if after > 0:
+        w /= after
 
 
 def _project(U: np.ndarray, Vj: np.ndarray, x0: np.ndarray, out: np.ndarray) -> None:
@@ -133,6 +141,8 @@ def krylov_affine(M, g: np.ndarray, x0: np.ndarray, ts: np.ndarray, out: np.ndar
     if beta == 0:
         out[:] = x0
         return 1
+    if sp.issparse(M):  # float64 CSR with one index type: its products into the basis
+        M = compact(sp.csr_array(M, dtype=float))
     anorm = float(abs(sp.csr_array(M)).sum(axis=1).max(initial=0.0))
     kmax = dims[-1]
     V = np.empty((kmax + 1, N))

@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.linalg.blas import dgemv as _dgemv
 
 try:  # scipy's CSR kernel: the one M @ x calls (a private module, hence the fallback)
     from scipy.sparse._sparsetools import csr_matvec as _csr_matvec
 except ImportError:  # pragma: no cover - a scipy without it: the public product
     _csr_matvec = None
 
-__all__ = ["MatVec", "add_matvec", "compact"]
+__all__ = ["MatVec", "add_matvec", "compact", "subtract_combination"]
 
 
 def compact(M: sp.csr_array) -> sp.csr_array:
@@ -40,6 +41,15 @@ def add_matvec(M: sp.csr_array, x: np.ndarray, y: np.ndarray) -> None:
         y += M @ x
         return
     _csr_matvec(M.shape[0], M.shape[1], M.indptr, M.indices, M.data, x, y)
+
+
+def subtract_combination(V: np.ndarray, h: np.ndarray, w: np.ndarray) -> None:
+    """w −= h @ V in one pass over V and w: BLAS gemv accumulating into w, no temporary
+    (V's rows C-contiguous, so V.T is the Fortran array gemv reads in place; the same
+    kernel ``h @ V`` calls).  The Gram–Schmidt step of the Krylov routes."""
+    out = _dgemv(-1.0, V.T, h, beta=1.0, y=w, overwrite_y=1)
+    if out is not w:  # pragma: no cover - gemv worked on a copy (w not contiguous)
+        w[:] = out
 
 
 class MatVec:
