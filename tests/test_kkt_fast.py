@@ -166,3 +166,15 @@ def test_closed_form_check_equals_the_full_check(case):
             _same(a.kkt, full)
             _same(a.kkt, reference_kkt(q, 0.0, a.P, a.P_M, a.gamma, a.mu_lo, a.mu_hi))
     assert hits[0] > 0 and (hits[1] > 0 or case == "absent-limits")
+
+
+def test_no_residual_is_a_negative_zero():
+    """A violation −min(slack) of a slack at exactly 0 is −0.0; the residuals are +0 then
+    (`edopt solve` printed "bounds -0.0e+00 kW" on the paper's Case 1, Clarabel + polish)."""
+    import math
+    from conftest import PAPER
+    from edopt import load_problem, solve_centralized
+    r = solve_centralized(load_problem(PAPER / "case1.toml"), solver="CLARABEL")
+    assert r.kkt.bounds == 0.0
+    for f in FIELDS[:6]:
+        assert math.copysign(1.0, getattr(r.kkt, f)) == 1.0, f

@@ -106,9 +106,10 @@ class KKT:
 
 
 def _nan_max(values) -> float:
-    """max of the values, NaN if any is NaN."""
+    """max of the values, NaN if any is NaN; a zero is +0 (a violation −min(slack) of a
+    slack at 0 is −0, which would print as "-0.0e+00")."""
     v = np.asarray(values, float)
-    return float("nan") if np.isnan(v).any() else float(v.max())
+    return float("nan") if np.isnan(v).any() else float(v.max()) + 0.0
 
 
 def residual_scales(problem: Problem, seg: Segment, P, P_M, gamma, *, lam=None, D=None,
