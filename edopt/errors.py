@@ -40,6 +40,7 @@ ISSUE_CODES: dict[str, str] = {
     # DGs, subgrids, utility grids, the VPP
     "dg.alpha": "a cost coefficient alpha <= 0",
     "limits.order": "a lower limit above its upper limit",
+    "limits.infinite": "a lower limit of +inf or an upper limit of -inf (no feasible value)",
     "limits.shape": "a pair of limit vectors without the expected shape",
     "subgrid.none": "no subgrid",
     "subgrid.index": "a DG's subgrid index out of range",

@@ -3,6 +3,7 @@ magnitudes outside the sound range, events closer than a segment can be judged, 
 byte-order mark; and a duplicate UG name (item 1) is an error row, not a traceback."""
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from edopt import ProblemError, load_problem
@@ -101,3 +102,23 @@ def test_report_keeps_the_other_files_when_one_has_a_duplicate_ug_name(tmp_path,
     assert (out / "case1" / "report.md").read_text().splitlines()[2].startswith("**PASSED")
     index = (out / "index.md").read_text()
     assert "**INVALID**" in index and "utility_grid name 'UG1': duplicate name" in index
+
+
+def test_a_lower_limit_of_plus_inf_or_an_upper_of_minus_inf_is_refused():
+    """The schema refuses them in a file; a Problem built in code (replace) is checked too:
+    with p_min = +inf the analytic route's P was inf and its residuals claimed 0, and a
+    pm_min of +inf counted as no coupled limit (found by review)."""
+    from dataclasses import replace
+    from edopt import ProblemError
+    from edopt.model.synth import random_problem
+    p = random_problem(2, dgs=2, mu=2, seed=1)
+    cases = {"p_min": (dict(p_min=np.full(p.n, np.inf), p_max=np.full(p.n, np.inf)), "dg 'S0.G0'"),
+             "p_max": (dict(p_max=np.r_[1.0, -np.inf, 1.0, 1.0], p_min=np.r_[0.0, -np.inf, 0.0, 0.0]),
+                       "dg 'S0.G1'"),
+             "pm_min": (dict(pm_min=np.full(p.m, np.inf), pm_max=np.full(p.m, np.inf)), "subgrid 'S0'"),
+             "ug_max": (dict(ug_max=np.full(p.mu, -np.inf), ug_min=np.full(p.mu, -np.inf)), "utility_grid")}
+    for name, (kw, field) in cases.items():
+        with pytest.raises(ProblemError) as e:
+            replace(p, initial=None, **kw)
+        issues = [i for i in e.value.records if i.code == "limits.infinite"]
+        assert issues and issues[0].field.startswith(field) and name in issues[0].message, name

@@ -214,5 +214,6 @@ def test_dense_companion_is_the_sparse_one_entry_for_entry():
             dense = Block("x", blk.K, blk.D, A.toarray())
             assert np.array_equal(companion_dense(dense, h, d), companion_dense(blk, h, d))
             assert dense.certificate(h) == blk.certificate(h)
+            assert dense.gain() == blk.gain()
     one = Block("x", 2.0, np.array([1.5]), sp.csr_array(np.array([[0.25]])))
     assert np.array_equal(companion_dense(one, 0.1, 1), [[1 - 0.1 * 2 * 1.5, 0.1 * 2 * 0.25], [1, 0]])

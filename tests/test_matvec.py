@@ -1,5 +1,6 @@
 """edopt.util.matvec.MatVec: M @ x bit for bit, without scipy's dispatch (issue 30)."""
 import numpy as np
+import pytest
 import scipy.sparse as sp
 
 from edopt.util import matvec as mv
@@ -43,3 +44,20 @@ def test_matvec_reuses_its_output_and_falls_back(monkeypatch):
     monkeypatch.setattr(mv, "_csr_matvec", None)
     g = mv.MatVec(M)
     assert not g._fast and g(np.array([1.0, 1.0])).tolist() == [3.0, 3.0]
+
+
+def test_subtract_combination_is_w_minus_hV_in_place_and_refuses_overlap():
+    """w −= h @ V in w's own memory (C- and F-ordered V, strided w), equal to numpy's
+    to rounding; a w that is a row of V is refused (gemv would read what it writes)."""
+    from edopt.util.matvec import subtract_combination
+    rng = np.random.default_rng(4)
+    for V in (rng.random((6, 40)), np.asfortranarray(rng.random((6, 40)))):
+        h = rng.random(6)
+        for w in (rng.random(40), rng.random(80)[::2]):
+            want = w - h @ V
+            subtract_combination(V, h, w)
+            np.testing.assert_allclose(w, want, rtol=1e-14, atol=1e-14)
+    B = rng.random((5, 40))
+    subtract_combination(B[:4], rng.random(4), B[4])  # the next row: fine
+    with pytest.raises(ValueError, match="overlaps"):
+        subtract_combination(B[:4], rng.random(4), B[3])

@@ -56,6 +56,8 @@ class Block:
 
     def gain(self) -> float:
         """ρ(D⁻¹A): < 1 iff the block is Hurwitz (delay-independent in continuous time)."""
+        if not sp.issparse(self.A):  # a dense block (the searches' fast path)
+            return rho_dense((1.0 / self.D)[:, None] * np.asarray(self.A, float))
         return rho_dense((sp.diags_array(1.0 / self.D) @ self.A).toarray())
 
     def certificate(self, h: float) -> float:

@@ -51,13 +51,27 @@ def finite(arr, label) -> list[Issue]:
                   f"{int(bad[0])}")] if len(bad) else []
 
 
+def _infinite_side(lo, hi, lo_f, hi_f, names, label) -> list[Issue]:
+    """A lower limit of +inf or an upper one of -inf: no value meets it (the loader's
+    schema refuses both; a Problem built in code is checked here)."""
+    out = []
+    for f, arr, bad in ((lo_f, lo, np.inf), (hi_f, hi, -np.inf)):
+        for k in np.flatnonzero(np.asarray(arr, float) == bad):
+            out.append(Issue("limits.infinite", f"{label} {names[k]!r}",
+                             f"{label} {names[k]!r}: {f} {bad!r} (a lower limit must be finite "
+                             "or -inf, an upper one finite or +inf)"))
+    return out
+
+
 def check_limits(lo, hi, lo_f, hi_f, names, label) -> list[Issue]:
-    """A pair of limit vectors: shape (one per name), no NaN, lo <= hi."""
+    """A pair of limit vectors: shape (one per name), no NaN, no +inf lower or -inf upper
+    limit, lo <= hi."""
     field = f"{lo_f}/{hi_f}"
     if np.shape(lo) != (len(names),) or np.shape(hi) != (len(names),):
         return [Issue("limits.shape", field, f"{field}: expected shape ({len(names)},)")]
     out = [Issue("value.nan", field, f"{field}: NaN value")] \
         if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) else []
+    out += _infinite_side(lo, hi, lo_f, hi_f, names, label)
     for k in np.flatnonzero(lo > hi):
         out.append(Issue("limits.order", f"{label} {names[k]!r}", f"{label} {names[k]!r}: "
                          f"{lo_f} {float(lo[k])!r} > {hi_f} {float(hi[k])!r}"))
@@ -121,13 +135,14 @@ def check_shapes(p) -> list[Issue]:
 
 
 def check_dgs(p) -> list[Issue]:
-    """DG data: finite costs and loads, alpha > 0, p_min <= p_max."""
+    """DG data: finite costs and loads, alpha > 0, no +inf p_min or -inf p_max, p_min <= p_max."""
     out = []
     for fname in ("alpha", "beta", "load"):
         out += finite(getattr(p, fname), fname)
     for fname in ("p_min", "p_max"):
         if np.any(np.isnan(getattr(p, fname))):
             out.append(Issue("value.nan", fname, f"{fname}: NaN value"))
+    out += _infinite_side(p.p_min, p.p_max, "p_min", "p_max", p.dg_names, "dg")
     for i in np.flatnonzero(~(p.alpha > 0)):
         out.append(Issue("dg.alpha", f"dg {p.dg_names[i]!r}", f"dg {p.dg_names[i]!r}: alpha "
                          f"must be > 0 [$/kW^2h], found {float(p.alpha[i])!r}"))

@@ -46,7 +46,11 @@ def add_matvec(M: sp.csr_array, x: np.ndarray, y: np.ndarray) -> None:
 def subtract_combination(V: np.ndarray, h: np.ndarray, w: np.ndarray) -> None:
     """w −= h @ V in one pass over V and w: BLAS gemv accumulating into w, no temporary
     (V's rows C-contiguous, so V.T is the Fortran array gemv reads in place; the same
-    kernel ``h @ V`` calls).  The Gram–Schmidt step of the Krylov routes."""
+    kernel ``h @ V`` calls).  The Gram–Schmidt step of the Krylov routes.  ``w`` must not
+    overlap ``V`` (gemv would read V while writing w; the callers pass the next basis row,
+    just past V)."""
+    if np.may_share_memory(V, w):
+        raise ValueError("subtract_combination: w overlaps V")
     out = _dgemv(-1.0, V.T, h, beta=1.0, y=w, overwrite_y=1)
     if out is not w:  # pragma: no cover - gemv worked on a copy (w not contiguous)
         w[:] = out
