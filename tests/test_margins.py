@@ -217,3 +217,19 @@ def test_dense_companion_is_the_sparse_one_entry_for_entry():
             assert dense.gain() == blk.gain()
     one = Block("x", 2.0, np.array([1.5]), sp.csr_array(np.array([[0.25]])))
     assert np.array_equal(companion_dense(one, 0.1, 1), [[1 - 0.1 * 2 * 1.5, 0.1 * 2 * 0.25], [1, 0]])
+
+
+def test_large_nonnegative_companion_radius_is_the_certified_perron_root():
+    """Above DENSE_MAX states a nonnegative companion (h K D <= 1, A >= 0) takes the
+    certified Perron root, not ARPACK, whose answer near ρ = 1 varied from call to call
+    (b = 30, d = 51: 1.01373, 1.00097, 0.98561 against the dense 1.01373; found by review)."""
+    from edopt.design.sampling import DENSE_MAX, rho_dense, spectral_radius_delayed
+    rng = np.random.default_rng(0)
+    A = sp.csr_array(sp.random(30, 30, density=0.2, random_state=2, format="csr"))
+    A.setdiag(rng.random(30) * 0.1)
+    blk = Block("s", 0.7, 1.0 + rng.random(30), sp.csr_array(A))
+    assert 30 * 52 > DENSE_MAX
+    r = [spectral_radius_delayed(blk, 0.3, 51) for _ in range(3)]
+    assert r[0] == r[1] == r[2]
+    assert abs(r[0] - rho_dense(companion(blk, 0.3, 51).toarray())) < 1e-10
+    assert r[0] > 1.0  # unstable at d = 51: the answer ARPACK sometimes got wrong

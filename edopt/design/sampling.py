@@ -108,10 +108,19 @@ def companion_dense(block: Block, h: float, d: int) -> np.ndarray:
 
 
 def spectral_radius_delayed(block: Block, h: float, d: int) -> float:
-    """ρ of the block's companion matrix at step h and delay d (dense or ARPACK)."""
+    """ρ of the block's companion matrix at step h and delay d: dense eigenvalues up to
+    :data:`DENSE_MAX` states; above, the certified Perron root when the companion is
+    nonnegative (h K D_i <= 1 and A >= 0: then ρ is its Perron root, by
+    :func:`~edopt.design.spectra.perron_root` with its Collatz–Wielandt bracket), else
+    ARPACK (whose answer near ρ = 1 can vary from run to run)."""
     if block.size * (d + 1) <= DENSE_MAX:
         return rho_dense(companion_dense(block, h, d))
     C = companion(block, h, d)
+    if C.nnz and float(C.data.min()) >= 0.0:
+        from .spectra import perron_root
+        r = perron_root(C, tol=1e-12)
+        if r.converged:
+            return float(r.rho)
     try:
         vals = eigs(C, k=6, which="LM", tol=1e-10, maxiter=20 * C.shape[0],
                     return_eigenvectors=False)
