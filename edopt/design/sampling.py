@@ -19,6 +19,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import ArpackNoConvergence, eigs
 
+from .spectra import perron_root
+
 __all__ = ["Block", "companion", "companion_dense", "spectral_radius_delayed", "delay_margin", "frequency_sweep",
            "rho_dense", "step_margin", "DENSE_MAX", "MAX_DELAY", "STABLE_TOL", "SWEEP_MAX",
            "SWEEP_POINTS", "SWEEP_TOL"]
@@ -56,19 +58,21 @@ class Block:
 
     def gain(self) -> float:
         """ρ(D⁻¹A): < 1 iff the block is Hurwitz (delay-independent in continuous time)."""
-        if not sp.issparse(self.A):  # a dense block (the searches' fast path)
-            return rho_dense((1.0 / self.D)[:, None] * np.asarray(self.A, float))
-        return rho_dense((sp.diags_array(1.0 / self.D) @ self.A).toarray())
+        return rho_dense(self._rows_scaled(1.0 / self.D))
 
     def certificate(self, h: float) -> float:
         """γ(h) of the module docstring (inf when some hK D_i >= 2)."""
         a = 1.0 - h * self.K * self.D
         if np.any(np.abs(a) >= 1):
             return math.inf
-        s = h * self.K / (1 - np.abs(a))
-        if not sp.issparse(self.A):
-            return rho_dense(s[:, None] * np.asarray(self.A, float))
-        return rho_dense((sp.diags_array(s) @ self.A).toarray())
+        return rho_dense(self._rows_scaled(h * self.K / (1 - np.abs(a))))
+
+    def _rows_scaled(self, s: np.ndarray) -> np.ndarray:
+        """diag(s) A as a dense array: s_i A_ij, one product per entry, whether A is sparse
+        or (the searches' fast path) dense."""
+        if sp.issparse(self.A):
+            return (sp.diags_array(s) @ self.A).toarray()
+        return s[:, None] * np.asarray(self.A, float)
 
 
 def rho_dense(X) -> float:
@@ -117,7 +121,6 @@ def spectral_radius_delayed(block: Block, h: float, d: int) -> float:
         return rho_dense(companion_dense(block, h, d))
     C = companion(block, h, d)
     if C.nnz and float(C.data.min()) >= 0.0:
-        from .spectra import perron_root
         r = perron_root(C, tol=1e-12)
         if r.converged:
             return float(r.rho)
